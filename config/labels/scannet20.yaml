@@ -1,0 +1,23 @@
+# ScanNet-20 benchmark classes (ids 1..20) with the ScanNet colour palette; 0 = unlabeled/ignored.
+classes:
+  - {id: 0, name: unlabeled, color: [0, 0, 0]}
+  - {id: 1, name: wall, color: [174, 199, 232]}
+  - {id: 2, name: floor, color: [152, 223, 138]}
+  - {id: 3, name: cabinet, color: [31, 119, 180]}
+  - {id: 4, name: bed, color: [255, 187, 120]}
+  - {id: 5, name: chair, color: [188, 189, 34]}
+  - {id: 6, name: sofa, color: [140, 86, 75]}
+  - {id: 7, name: table, color: [255, 152, 150]}
+  - {id: 8, name: door, color: [214, 39, 40]}
+  - {id: 9, name: window, color: [197, 176, 213]}
+  - {id: 10, name: bookshelf, color: [148, 103, 189]}
+  - {id: 11, name: picture, color: [196, 156, 148]}
+  - {id: 12, name: counter, color: [23, 190, 207]}
+  - {id: 13, name: desk, color: [247, 182, 210]}
+  - {id: 14, name: curtain, color: [219, 219, 141]}
+  - {id: 15, name: refrigerator, color: [255, 127, 14]}
+  - {id: 16, name: shower curtain, color: [158, 218, 229]}
+  - {id: 17, name: toilet, color: [44, 160, 44]}
+  - {id: 18, name: sink, color: [112, 128, 144]}
+  - {id: 19, name: bathtub, color: [227, 119, 194]}
+  - {id: 20, name: otherfurniture, color: [82, 84, 163]}

@@ -1,0 +1,272 @@
+"""A sparse map of voxel blocks allocated on demand.
+
+Voxels live in cubic blocks of `block_size**3`. A block is addressed by its integer block
+coordinate; a sorted table of packed 64-bit keys maps coordinates to storage slots (lookups are
+one `torch.searchsorted`, on any device). Per voxel the map stores a TSDF value (metres), an
+accumulated weight, a label id, a label score and an RGB colour.
+
+Storage (`MapConfig.storage`): "host" keeps the volumes on the CPU (pinned when the compute
+device is CUDA) and moves only the touched blocks per frame; "device" keeps them on the compute
+device. Arithmetic is always float32 on the compute device (see `WorkingSet`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+
+from jointfusion_ros.core.config import MapConfig
+
+_LOG = logging.getLogger(__name__)
+
+_COORD_BITS = 21
+_COORD_OFFSET = 1 << (_COORD_BITS - 1)
+_COORD_MASK = (1 << _COORD_BITS) - 1
+
+
+def pack_block_keys(coords: torch.Tensor) -> torch.Tensor:
+    """Pack (M, 3) int64 block coordinates in [-2**20, 2**20) into (M,) int64 keys."""
+    c = coords.to(torch.int64) + _COORD_OFFSET
+    return (c[:, 0] << (2 * _COORD_BITS)) | (c[:, 1] << _COORD_BITS) | c[:, 2]
+
+
+def unpack_block_keys(keys: torch.Tensor) -> torch.Tensor:
+    """Inverse of `pack_block_keys`: (M,) keys to (M, 3) int64 coordinates."""
+    x = (keys >> (2 * _COORD_BITS)) & _COORD_MASK
+    y = (keys >> _COORD_BITS) & _COORD_MASK
+    z = keys & _COORD_MASK
+    return torch.stack([x, y, z], dim=1) - _COORD_OFFSET
+
+
+@dataclass
+class WorkingSet:
+    """Float32 copies of some blocks on the compute device; row i belongs to `slots[i]`.
+
+    Shapes: values, weights, scores (M, V); labels (M, V) int64; colors (M, V, 3) float32,
+    with V = block_size**3 and the voxel (i, j, k) of a block at `(i * B + j) * B + k`.
+    """
+
+    slots: torch.Tensor
+    values: torch.Tensor
+    weights: torch.Tensor
+    labels: torch.Tensor
+    scores: torch.Tensor
+    colors: torch.Tensor
+
+
+@dataclass(frozen=True)
+class AllocationResult:
+    """Slots for requested blocks (-1 where the memory budget left none) and what it cost."""
+
+    slots: torch.Tensor
+    n_new: int
+    n_evicted: int
+
+
+class BlockMap:
+    """Sparse voxel-block storage with on-demand allocation and a block budget."""
+
+    def __init__(self, config: MapConfig) -> None:
+        self.config = config
+        self.compute_device = torch.device(config.device)
+        if self.compute_device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {config.device!r} requested but CUDA is not available")
+        on_device = config.storage == "device"
+        self.storage_device = self.compute_device if on_device else torch.device("cpu")
+        self._pin = (not on_device) and self.compute_device.type == "cuda"
+        self._value_dtype = torch.float16 if config.storage_dtype == "float16" else torch.float32
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget every block."""
+        self._capacity = 0
+        v = self.config.voxels_per_block
+        self.values = self._storage_empty((0, v), self._value_dtype)
+        self.weights = self._storage_empty((0, v), torch.float32)
+        self.labels = self._storage_empty((0, v), torch.int16)
+        self.scores = self._storage_empty((0, v), self._value_dtype)
+        self.colors = self._storage_empty((0, v, 3), torch.uint8)
+        dev = self.compute_device
+        self.block_coords = torch.zeros((0, 3), dtype=torch.int64, device=dev)
+        self.active = torch.zeros(0, dtype=torch.bool, device=dev)
+        self.dirty = torch.zeros(0, dtype=torch.bool, device=dev)
+        self._keys = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._key_slots = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._free = torch.zeros(0, dtype=torch.int64, device=dev)
+        self.evicted_coords: list[torch.Tensor] = []
+
+    def _storage_empty(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        return torch.empty(shape, dtype=dtype, device=self.storage_device, pin_memory=self._pin)
+
+    @property
+    def n_blocks(self) -> int:
+        """Allocated blocks."""
+        return int(self._keys.shape[0])
+
+    @property
+    def bytes_per_voxel(self) -> int:
+        """Storage bytes per voxel: value, weight (float32), label (int16), score, RGB."""
+        value_bytes = 2 if self._value_dtype == torch.float16 else 4
+        return value_bytes + 4 + 2 + value_bytes + 3
+
+    @property
+    def storage_bytes(self) -> int:
+        """Bytes held by the allocated blocks' voxels."""
+        return self.n_blocks * self.config.voxels_per_block * self.bytes_per_voxel
+
+    def active_slots(self) -> torch.Tensor:
+        """(n_blocks,) slots of allocated blocks, in key order (deterministic)."""
+        return self._key_slots.clone()
+
+    # ------------------------------------------------------------------ lookup
+    def lookup(self, coords: torch.Tensor) -> torch.Tensor:
+        """Slots of (M, 3) block coordinates, -1 where not allocated."""
+        if coords.ndim != 2 or coords.shape[1] != 3:
+            raise ValueError(f"coords must have shape (M, 3), got {tuple(coords.shape)}")
+        keys = pack_block_keys(coords.to(self.compute_device))
+        if self._keys.numel() == 0 or keys.numel() == 0:
+            return torch.full_like(keys, -1)
+        pos = torch.searchsorted(self._keys, keys).clamp_max(self._keys.numel() - 1)
+        found = self._keys[pos] == keys
+        return torch.where(found, self._key_slots[pos], torch.full_like(keys, -1))
+
+    # ------------------------------------------------------------------ allocation
+    def allocate(self, coords: torch.Tensor, camera_W: torch.Tensor) -> AllocationResult:
+        """Make sure the (M, 3) unique block coordinates are allocated.
+
+        Past `max_blocks`, blocks not in the request and farthest from `camera_W` (3,) metres are
+        evicted with a warning; if the request alone exceeds the budget, its blocks nearest to
+        the camera are allocated and the rest get slot -1.
+        """
+        coords = coords.to(self.compute_device, torch.int64)
+        slots = self.lookup(coords)
+        missing = torch.nonzero(slots < 0, as_tuple=False).squeeze(1)
+        n_missing = int(missing.numel())
+        if n_missing == 0:
+            return AllocationResult(slots, 0, 0)
+        budget = self.config.max_blocks
+        n_evicted = 0
+        overflow = self.n_blocks + n_missing - budget
+        if overflow > 0:
+            n_evicted = self._evict_farthest(overflow, keep=slots[slots >= 0], camera_W=camera_W)
+            room = budget - self.n_blocks
+            if room < n_missing:
+                centres = (coords[missing].to(torch.float32) + 0.5) * self.config.block_size_m
+                dist = torch.linalg.norm(centres - camera_W.to(centres), dim=1)
+                order = torch.argsort(dist, stable=True)
+                _LOG.warning(
+                    "memory budget of %d blocks: %d requested blocks not allocated",
+                    budget,
+                    n_missing - room,
+                )
+                missing = missing[order[:room]]
+                n_missing = room
+        new_slots = self._take_slots(n_missing)
+        self._init_slots(new_slots)
+        self.block_coords[new_slots] = coords[missing]
+        self.active[new_slots] = True
+        self.dirty[new_slots] = True
+        slots[missing] = new_slots
+        self._insert_keys(pack_block_keys(coords[missing]), new_slots)
+        return AllocationResult(slots, n_missing, n_evicted)
+
+    def _take_slots(self, n: int) -> torch.Tensor:
+        if n > self._free.numel():
+            self._grow(max(self._capacity * 2, self._capacity + n - int(self._free.numel()), 1024))
+        taken, self._free = self._free[:n], self._free[n:]
+        return taken
+
+    def _grow(self, capacity: int) -> None:
+        old = self._capacity
+        for name in ("values", "weights", "labels", "scores", "colors"):
+            tensor = getattr(self, name)
+            bigger = self._storage_empty((capacity,) + tuple(tensor.shape[1:]), tensor.dtype)
+            bigger[:old] = tensor
+            setattr(self, name, bigger)
+        dev = self.compute_device
+        pad = capacity - old
+        self.block_coords = torch.cat([self.block_coords, torch.zeros((pad, 3), dtype=torch.int64, device=dev)])
+        self.active = torch.cat([self.active, torch.zeros(pad, dtype=torch.bool, device=dev)])
+        self.dirty = torch.cat([self.dirty, torch.zeros(pad, dtype=torch.bool, device=dev)])
+        self._free = torch.cat([self._free, torch.arange(old, capacity, dtype=torch.int64, device=dev)])
+        self._capacity = capacity
+
+    def _init_slots(self, slots: torch.Tensor) -> None:
+        idx = slots.to(self.storage_device)
+        self.values[idx] = self.config.truncation_m
+        self.weights[idx] = 0.0
+        self.labels[idx] = 0
+        self.scores[idx] = 0.0
+        self.colors[idx] = 0
+
+    def _insert_keys(self, keys: torch.Tensor, slots: torch.Tensor) -> None:
+        all_keys = torch.cat([self._keys, keys])
+        all_slots = torch.cat([self._key_slots, slots])
+        order = torch.argsort(all_keys)
+        self._keys, self._key_slots = all_keys[order], all_slots[order]
+
+    def _evict_farthest(self, n: int, keep: torch.Tensor, camera_W: torch.Tensor) -> int:
+        candidates = self._key_slots
+        if keep.numel():
+            protected = torch.zeros(self._capacity, dtype=torch.bool, device=self.compute_device)
+            protected[keep] = True
+            candidates = candidates[~protected[candidates]]
+        n = min(n, int(candidates.numel()))
+        if n == 0:
+            return 0
+        centres = (self.block_coords[candidates].to(torch.float32) + 0.5) * self.config.block_size_m
+        dist = torch.linalg.norm(centres - camera_W.to(centres), dim=1)
+        victims = candidates[torch.topk(dist, n).indices]
+        self.remove(victims)
+        _LOG.warning("memory budget of %d blocks reached: evicted %d blocks far from the camera",
+                     self.config.max_blocks, n)
+        return n
+
+    def remove(self, slots: torch.Tensor) -> None:
+        """Free the given allocated slots (their coordinates go to `evicted_coords`)."""
+        if slots.numel() == 0:
+            return
+        gone = torch.zeros(self._capacity, dtype=torch.bool, device=self.compute_device)
+        gone[slots] = True
+        keep = ~gone[self._key_slots]
+        self._keys, self._key_slots = self._keys[keep], self._key_slots[keep]
+        self.evicted_coords.append(self.block_coords[slots].clone())
+        self.active[slots] = False
+        self.dirty[slots] = False
+        self._free = torch.cat([self._free, slots])
+
+    # ------------------------------------------------------------------ transfer
+    def gather(self, slots: torch.Tensor) -> WorkingSet:
+        """Float32 copies of the blocks at (M,) slots on the compute device."""
+        dev = self.compute_device
+        idx = slots.to(self.storage_device)
+
+        def take(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+            return t.index_select(0, idx).to(device=dev, dtype=dtype, non_blocking=True)
+
+        return WorkingSet(
+            slots=slots.to(dev),
+            values=take(self.values, torch.float32),
+            weights=take(self.weights, torch.float32),
+            labels=take(self.labels, torch.int64),
+            scores=take(self.scores, torch.float32),
+            colors=take(self.colors, torch.float32),
+        )
+
+    def scatter(self, ws: WorkingSet) -> None:
+        """Write a working set back to storage and mark its blocks dirty (for meshing)."""
+        idx = ws.slots.to(self.storage_device)
+        dev = self.storage_device
+
+        def put(t: torch.Tensor, src: torch.Tensor) -> None:
+            t.index_copy_(0, idx, src.to(dtype=t.dtype).to(dev))
+
+        put(self.values, ws.values)
+        put(self.weights, ws.weights)
+        put(self.labels, ws.labels.clamp(0, 32767))
+        put(self.scores, ws.scores)
+        put(self.colors, ws.colors.round().clamp(0, 255))
+        self.dirty[ws.slots] = True

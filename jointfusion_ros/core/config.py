@@ -1,0 +1,160 @@
+"""Typed, frozen configuration of the mapping core.
+
+Every field carries its unit in its name where it has one. The ROS parameter table
+(`jointfusion_ros/ros/params.py`) and `config/mapper.yaml` mirror these fields.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+STORAGE_DTYPES = ("float16", "float32")
+STORAGE_LOCATIONS = ("host", "device")
+FUSION_MODES = ("tsdf", "v1", "v2", "v3")
+COLOR_MODES = ("label", "rgb")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Sparse block map storage.
+
+    Attributes:
+        voxel_size_m: edge length of one voxel in metres.
+        truncation_m: TSDF truncation distance in metres; unobserved voxels read +truncation.
+        block_size: voxels per block edge (a block holds block_size**3 voxels).
+        storage_dtype: dtype of TSDF values and label scores in storage ("float16" or "float32").
+            Weights are always stored in float32: float16 loses increments once the weight
+            passes ~2048 (its spacing there is 2), and per-frame increments are often below 1.
+        storage: "host" keeps the volumes in (pinned, when CUDA is used) host memory and moves
+            only the touched blocks to the compute device per frame; "device" keeps everything
+            on the compute device.
+        device: compute device ("cpu", "cuda", "cuda:1", ...).
+        max_blocks: memory budget in blocks; past it the blocks farthest from the camera are
+            evicted with a warning.
+        max_weight: cap of the accumulated weight per voxel, so the map keeps adapting.
+    """
+
+    voxel_size_m: float = 0.01
+    truncation_m: float = 0.1
+    block_size: int = 8
+    storage_dtype: str = "float16"
+    storage: str = "host"
+    device: str = "cpu"
+    max_blocks: int = 400_000
+    max_weight: float = 1000.0
+
+    def __post_init__(self) -> None:
+        if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
+            raise ValueError(f"voxel_size_m must be a positive number, got {self.voxel_size_m}")
+        if not self.truncation_m >= self.voxel_size_m:
+            raise ValueError(
+                f"truncation_m ({self.truncation_m}) must be at least voxel_size_m ({self.voxel_size_m})"
+            )
+        if not 2 <= self.block_size <= 64:
+            raise ValueError(f"block_size must be in [2, 64], got {self.block_size}")
+        if self.storage_dtype not in STORAGE_DTYPES:
+            raise ValueError(f"storage_dtype must be one of {STORAGE_DTYPES}, got {self.storage_dtype!r}")
+        if self.storage not in STORAGE_LOCATIONS:
+            raise ValueError(f"storage must be one of {STORAGE_LOCATIONS}, got {self.storage!r}")
+        if self.max_blocks < 1:
+            raise ValueError(f"max_blocks must be positive, got {self.max_blocks}")
+        if not self.max_weight > 0:
+            raise ValueError(f"max_weight must be positive, got {self.max_weight}")
+
+    @property
+    def block_size_m(self) -> float:
+        """Edge length of one block in metres."""
+        return self.voxel_size_m * self.block_size
+
+    @property
+    def voxels_per_block(self) -> int:
+        return self.block_size**3
+
+
+@dataclass(frozen=True)
+class IntegratorConfig:
+    """Ray sampling, fusion and semantic update.
+
+    Attributes:
+        fusion: "tsdf" (classic clamped signed distance) or a learned variant "v1", "v2", "v3".
+        n_samples: T, samples per ray for extraction (learned fusion), one voxel apart, centred
+            on the measured depth, camera side first.
+        n_tail: number of the T samples (from the camera side) that are integrated (learned).
+        classic_front_m: classic fusion integrates from this far in front of the surface ...
+        classic_back_m: ... to this far behind it (both rounded to whole voxels).
+        min_depth_m: depths below this are invalid.
+        max_depth_m: depths above this are invalid (also bounds the per-frame work).
+        ray_chunk: rays processed at once (bounds peak memory at large inputs).
+    """
+
+    fusion: str = "tsdf"
+    n_samples: int = 9
+    n_tail: int = 7
+    classic_front_m: float = 0.1
+    classic_back_m: float = 0.04
+    min_depth_m: float = 0.05
+    max_depth_m: float = 5.0
+    ray_chunk: int = 32768
+
+    def __post_init__(self) -> None:
+        if self.fusion not in FUSION_MODES:
+            raise ValueError(f"fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
+        if self.n_samples < 1 or self.n_samples % 2 != 1:
+            raise ValueError(f"n_samples must be a positive odd number, got {self.n_samples}")
+        if not 1 <= self.n_tail <= self.n_samples:
+            raise ValueError(f"n_tail must be in [1, n_samples], got {self.n_tail}")
+        if self.classic_front_m < 0 or self.classic_back_m < 0:
+            raise ValueError("classic_front_m and classic_back_m must be non-negative")
+        if not 0 <= self.min_depth_m < self.max_depth_m:
+            raise ValueError(
+                f"need 0 <= min_depth_m < max_depth_m, got {self.min_depth_m}, {self.max_depth_m}"
+            )
+        if self.ray_chunk < 1:
+            raise ValueError(f"ray_chunk must be positive, got {self.ray_chunk}")
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Meshing and point extraction.
+
+    Attributes:
+        min_weight: outlier filter; voxels with accumulated weight below it are ignored by
+            meshing and point extraction (the paper uses 2 at 256² input, 0.5 at 128²).
+        color_mode: "label" (label palette) or "rgb" (fused colour).
+        chunk_blocks: a mesh chunk (one marker, one meshing unit) spans chunk_blocks**3 blocks.
+    """
+
+    min_weight: float = 2.0
+    color_mode: str = "label"
+    chunk_blocks: int = 2
+
+    def __post_init__(self) -> None:
+        if self.min_weight < 0:
+            raise ValueError(f"min_weight must be non-negative, got {self.min_weight}")
+        if self.color_mode not in COLOR_MODES:
+            raise ValueError(f"color_mode must be one of {COLOR_MODES}, got {self.color_mode!r}")
+        if self.chunk_blocks < 1:
+            raise ValueError(f"chunk_blocks must be positive, got {self.chunk_blocks}")
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Everything the `Mapper` needs."""
+
+    map: MapConfig = field(default_factory=MapConfig)
+    integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+
+    @staticmethod
+    def accuracy() -> "MapperConfig":
+        """1 cm voxels, 0.1 m truncation (the default)."""
+        return MapperConfig()
+
+    @staticmethod
+    def speed() -> "MapperConfig":
+        """2 cm voxels, 0.1 m truncation, outlier threshold 0.5 (the paper's speed setting)."""
+        return MapperConfig(
+            map=MapConfig(voxel_size_m=0.02, truncation_m=0.1),
+            mesh=MeshConfig(min_weight=0.5),
+        )

@@ -1,0 +1,142 @@
+"""Fusion strategies: what TSDF observation each ray sample contributes.
+
+Both strategies share the extraction / integration path (`jointfusion_ros.core.integrator`);
+they differ only in the ray window and in how the per-sample observations are made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+
+@dataclass(frozen=True)
+class FusionInputs:
+    """Image-space inputs of a learned fusion network for one frame.
+
+    Attributes:
+        depth_m: (H, W) float32 depth, 0 where invalid.
+        valid: (H, W) bool, pixels that are rays.
+        values: (H, W, T) float32 TSDF values (metres) extracted along each ray; +truncation
+            and weight 0 at invalid pixels.
+        weights: (H, W, T) float32 extracted weights.
+        labels: (H, W) int64 class ids, or None.
+        confidence: (H, W) float32 label confidence, or None.
+    """
+
+    depth_m: torch.Tensor
+    valid: torch.Tensor
+    values: torch.Tensor
+    weights: torch.Tensor
+    labels: torch.Tensor | None = None
+    confidence: torch.Tensor | None = None
+
+
+class Fusion(Protocol):
+    """What the integrator needs from a fusion strategy."""
+
+    @property
+    def offsets_vox(self) -> torch.Tensor:
+        """(T,) sample offsets along the ray in voxels, camera side first."""
+
+    @property
+    def n_integrate(self) -> int:
+        """The first `n_integrate` samples of the window are integrated."""
+
+    @property
+    def needs_extraction(self) -> bool:
+        """Whether `observations` reads the extracted map values."""
+
+    def observations(self, n_rays: int, inputs: FusionInputs | None) -> torch.Tensor:
+        """(n_rays, n_integrate) TSDF observations in metres, in ray order of `inputs.valid`."""
+
+
+class ClassicFusion:
+    """Classic TSDF fusion: the clamped signed distance along the ray.
+
+    The window runs from `front_m` in front of the measured point to `back_m` behind it, one
+    voxel apart, so the whole truncation band in front of a surface is carved.
+    """
+
+    def __init__(self, voxel_size_m: float, truncation_m: float, front_m: float, back_m: float) -> None:
+        n_front = int(round(front_m / voxel_size_m))
+        n_back = int(round(back_m / voxel_size_m))
+        self._offsets = torch.arange(-n_front, n_back + 1, dtype=torch.float32)
+        self._obs = (-self._offsets * voxel_size_m).clamp(-truncation_m, truncation_m)
+
+    @property
+    def offsets_vox(self) -> torch.Tensor:
+        return self._offsets
+
+    @property
+    def n_integrate(self) -> int:
+        return int(self._offsets.numel())
+
+    @property
+    def needs_extraction(self) -> bool:
+        return False
+
+    def observations(self, n_rays: int, inputs: FusionInputs | None) -> torch.Tensor:
+        return self._obs[None, :].expand(n_rays, -1)
+
+
+class NetworkFusion:
+    """Learned fusion: a network maps the image-space inputs to T observations per ray.
+
+    Args:
+        net: a module taking `FusionInputs` and returning (H, W, T) observations in metres
+            (already `truncation * tanh(.)`).
+        n_samples: T, odd; the window is one voxel apart, centred on the depth.
+        n_tail: the first `n_tail` samples are integrated.
+    """
+
+    def __init__(self, net: torch.nn.Module, n_samples: int, n_tail: int) -> None:
+        half = n_samples // 2
+        self.net = net
+        self._offsets = torch.arange(-half, half + 1, dtype=torch.float32)
+        self._n_tail = n_tail
+
+    @property
+    def offsets_vox(self) -> torch.Tensor:
+        return self._offsets
+
+    @property
+    def n_integrate(self) -> int:
+        return self._n_tail
+
+    @property
+    def needs_extraction(self) -> bool:
+        return True
+
+    def observations(self, n_rays: int, inputs: FusionInputs | None) -> torch.Tensor:
+        if inputs is None:
+            raise ValueError("network fusion needs extracted inputs")
+        with torch.no_grad():
+            out = self.net(inputs)
+        expected = tuple(inputs.values.shape)
+        if tuple(out.shape) != expected:
+            raise ValueError(f"fusion network returned shape {tuple(out.shape)}, expected {expected}")
+        obs = out[inputs.valid][:, : self._n_tail]
+        if obs.shape[0] != n_rays:
+            raise ValueError("fusion network output does not match the number of rays")
+        return obs.to(torch.float32)
+
+
+class ProjectiveSdfNet(torch.nn.Module):
+    """A parameter-free stand-in for a fusion network: the clamped along-ray distance.
+
+    Runs the learned-fusion path (extraction, image-space inputs, T outputs per ray) with the
+    classic observation; used to time extraction and to test the path against classic fusion.
+    """
+
+    def __init__(self, n_samples: int, voxel_size_m: float, truncation_m: float) -> None:
+        super().__init__()
+        half = n_samples // 2
+        obs = (-torch.arange(-half, half + 1, dtype=torch.float32) * voxel_size_m).clamp(-truncation_m, truncation_m)
+        self.register_buffer("obs", obs)
+
+    def forward(self, inputs: FusionInputs) -> torch.Tensor:
+        """(H, W, T) observations."""
+        return self.obs.expand(inputs.values.shape).clone()

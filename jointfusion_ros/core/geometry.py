@@ -1,0 +1,120 @@
+"""Camera geometry: back-projection and ray samples, and trilinear corner weights."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Rays:
+    """Valid depth pixels of one frame as world-frame rays.
+
+    Attributes:
+        pixel_index: (N,) int64 flat index `row * W + col` of each valid pixel.
+        points_W: (N, 3) float32 measured surface points in the world frame, metres.
+        dirs_W: (N, 3) float32 unit ray directions (camera towards the point), world frame.
+        origin_W: (3,) float32 camera centre in the world frame, metres.
+    """
+
+    pixel_index: torch.Tensor
+    points_W: torch.Tensor
+    dirs_W: torch.Tensor
+    origin_W: torch.Tensor
+
+    @property
+    def n(self) -> int:
+        return int(self.pixel_index.shape[0])
+
+
+def rays_from_depth(
+    depth_m: torch.Tensor,
+    K: torch.Tensor,
+    T_W_C: torch.Tensor,
+    min_depth_m: float,
+    max_depth_m: float,
+    device: torch.device | str = "cpu",
+) -> Rays:
+    """Back-project valid depth pixels to world-frame rays.
+
+    Args:
+        depth_m: (H, W) z-depth in metres; 0 is invalid.
+        K: (3, 3) intrinsics; pixel centres at integer coordinates (u = col, v = row).
+        T_W_C: (4, 4) camera-to-world pose of the optical frame.
+        min_depth_m: depths below are invalid.
+        max_depth_m: depths above are invalid.
+        device: compute device of the result.
+
+    Returns:
+        The valid rays.
+    """
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth_m must have shape (H, W), got {tuple(depth_m.shape)}")
+    if K.shape != (3, 3) or T_W_C.shape != (4, 4):
+        raise ValueError("K must be (3, 3) and T_W_C (4, 4)")
+    depth = depth_m.to(device=device, dtype=torch.float32)
+    height, width = depth.shape
+    valid = (depth >= min_depth_m) & (depth <= max_depth_m) & torch.isfinite(depth)
+    pixel_index = torch.nonzero(valid.reshape(-1), as_tuple=False).squeeze(1)
+    z = depth.reshape(-1)[pixel_index].to(torch.float64)
+    rows = torch.div(pixel_index, width, rounding_mode="floor").to(torch.float64)
+    cols = (pixel_index % width).to(torch.float64)
+    K64 = K.to(device=device, dtype=torch.float64)
+    fx, fy, cx, cy, skew = K64[0, 0], K64[1, 1], K64[0, 2], K64[1, 2], K64[0, 1]
+    y_c = (rows - cy) / fy * z
+    x_c = ((cols - cx) - skew * (rows - cy) / fy) / fx * z
+    points_C = torch.stack([x_c, y_c, z], dim=1)
+    T = T_W_C.to(device=device, dtype=torch.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    points_W = points_C @ R.T + t
+    dirs_W = points_C / torch.linalg.norm(points_C, dim=1, keepdim=True).clamp_min(1e-12) @ R.T
+    return Rays(
+        pixel_index=pixel_index,
+        points_W=points_W.to(torch.float32),
+        dirs_W=dirs_W.to(torch.float32),
+        origin_W=t.to(torch.float32),
+    )
+
+
+def sample_points_vox(rays: Rays, offsets_vox: torch.Tensor, voxel_size_m: float) -> torch.Tensor:
+    """Points along each ray, in voxel units (world / voxel size).
+
+    Args:
+        rays: N rays.
+        offsets_vox: (T,) signed offsets along the ray in voxels; negative = camera side.
+        voxel_size_m: voxel edge length.
+
+    Returns:
+        (N, T, 3) float32 sample positions in voxel coordinates (voxel i is centred at i).
+    """
+    offsets = offsets_vox.to(device=rays.points_W.device, dtype=torch.float32)
+    centre = rays.points_W / voxel_size_m
+    return centre[:, None, :] + offsets[None, :, None] * rays.dirs_W[:, None, :]
+
+
+# The 8 corners of a unit cube, in the order (dx, dy, dz) with dz fastest.
+CORNER_OFFSETS = torch.tensor(
+    [[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.int64
+)
+
+
+def trilinear_corners(points_vox: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Correct trilinear interpolation stencil (voxel centres at integer coordinates).
+
+    Args:
+        points_vox: (..., 3) positions in voxel coordinates.
+
+    Returns:
+        corners: (..., 8, 3) int64 voxel indices, `floor(p) + CORNER_OFFSETS`.
+        weights: (..., 8) float32 weights, products of `1 - f` and `f` per axis with
+            `f = p - floor(p)`; they sum to 1 and reproduce linear fields exactly.
+    """
+    if points_vox.shape[-1] != 3:
+        raise ValueError(f"points_vox must end in 3, got {tuple(points_vox.shape)}")
+    base = torch.floor(points_vox)
+    frac = (points_vox - base).to(torch.float32)
+    offsets = CORNER_OFFSETS.to(points_vox.device)
+    corners = base.to(torch.int64)[..., None, :] + offsets
+    w_axis = torch.where(offsets.bool(), frac[..., None, :], 1.0 - frac[..., None, :])
+    return corners, w_axis.prod(dim=-1)

@@ -1,0 +1,380 @@
+"""Extraction and integration: the per-frame read and write of the block map.
+
+Extraction reads, for every ray sample, the trilinear interpolation of the map's values and
+weights. Integration is its exact adjoint: each sample's observation is splatted to the same 8
+corners with the same weights into a running weighted average,
+`V <- (W V + sum w v) / (W + sum w)`, `W <- min(W + sum w, max_weight)`. Several rays touching a
+voxel in one frame are summed (`index_add_`), never raced. The semantic update keeps per voxel
+the most confident label: the frame's best (score, label) per voxel wins over the stored one
+when its score is at least the stored score (ties between rays: the smaller id wins).
+
+Speed: the frame's blocks are laid out with a one-voxel apron on their +x/+y/+z sides, so all
+8 corners of a sample lie in the padded block of the sample's floor voxel and their flat indices
+are the floor voxel's plus 8 constants. The apron is filled from the neighbour blocks before
+extraction and folded back into them after integration.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from jointfusion_ros.core.block_map import BlockMap, WorkingSet, pack_block_keys, unpack_block_keys
+from jointfusion_ros.core.config import IntegratorConfig
+from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
+from jointfusion_ros.core.fusion import Fusion, FusionInputs
+from jointfusion_ros.core.geometry import Rays, rays_from_depth, sample_points_vox
+
+_DENSE_TABLE_MAX = 1 << 24
+_SCORE_SCALE = float(1 << 20)
+# Apron directions (dx, dy, dz) != 0 with entries in {0, 1}.
+_APRON_DIRS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1) if dx or dy or dz]
+
+
+def unique_blocks(base_vox: torch.Tensor, block_size: int) -> torch.Tensor:
+    """(..., 3) int64 voxels -> (M, 3) unique block coordinates, sorted by packed key."""
+    blocks = torch.div(base_vox.reshape(-1, 3), block_size, rounding_mode="floor")
+    lo = blocks.amin(dim=0)
+    dims = (blocks.amax(dim=0) - lo + 1).tolist()
+    if dims[0] * dims[1] * dims[2] <= _DENSE_TABLE_MAX:
+        rel = blocks - lo
+        marks = torch.zeros(dims[0] * dims[1] * dims[2], dtype=torch.bool, device=blocks.device)
+        marks[(rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]] = True
+        lin = torch.nonzero(marks, as_tuple=False).squeeze(1)
+        coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo
+        return coords[torch.argsort(pack_block_keys(coords))]
+    return unpack_block_keys(torch.unique(pack_block_keys(blocks)))
+
+
+class PaddedLayout:
+    """Working-set rows (padded blocks) and the lookups between samples, rows and neighbours.
+
+    Args:
+        coords: (R, 3) block coordinates of the working-set rows, sorted by packed key.
+        block_size: B; a padded row holds (B + 1)**3 voxels.
+    """
+
+    def __init__(self, coords: torch.Tensor, block_size: int) -> None:
+        self.coords = coords
+        self.block_size = block_size
+        self.keys = pack_block_keys(coords)
+        self.n_rows = int(coords.shape[0])
+        p = block_size + 1
+        dev = coords.device
+        self.corner_offsets = torch.tensor(
+            [(dx * p + dy) * p + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.int64, device=dev
+        )
+        # neighbours[d][r]: row of block coords[r] + _APRON_DIRS[d], or -1.
+        self.neighbours = [self.rows_of(coords + torch.tensor(d, device=dev)) for d in _APRON_DIRS]
+
+    def rows_of(self, blocks: torch.Tensor) -> torch.Tensor:
+        """(..., 3) block coordinates -> (...) rows, -1 where not in the working set."""
+        keys = pack_block_keys(blocks.reshape(-1, 3))
+        if self.n_rows == 0:
+            return torch.full(blocks.shape[:-1], -1, dtype=torch.int64, device=blocks.device)
+        pos = torch.searchsorted(self.keys, keys).clamp_max(self.n_rows - 1)
+        rows = torch.where(self.keys[pos] == keys, pos, torch.full_like(pos, -1))
+        return rows.reshape(blocks.shape[:-1])
+
+    def sample_stencil(self, points_vox: torch.Tensor, void_row: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Corner flat indices into the padded layout and trilinear weights.
+
+        Args:
+            points_vox: (n, T, 3) sample positions in voxel coordinates.
+            void_row: the row used for samples whose block has no row.
+
+        Returns:
+            flat: (n, T, 8) int64 indices `row * (B+1)**3 + voxel`.
+            weights: (n, T, 8) float32 trilinear weights (sum 1 per sample).
+        """
+        b, p = self.block_size, self.block_size + 1
+        base_f = torch.floor(points_vox)
+        frac = points_vox - base_f
+        base = base_f.to(torch.int64)
+        blocks = torch.div(base, b, rounding_mode="floor")
+        local = base - blocks * b
+        rows = self.rows_of(blocks)
+        rows = torch.where(rows < 0, torch.full_like(rows, void_row), rows)
+        flat0 = rows * (p**3) + (local[..., 0] * p + local[..., 1]) * p + local[..., 2]
+        flat = flat0[..., None] + self.corner_offsets
+        fx, fy, fz = frac[..., 0:1], frac[..., 1:2], frac[..., 2:3]
+        wx = torch.cat([1 - fx, fx], dim=-1)[..., :, None, None]
+        wy = torch.cat([1 - fy, fy], dim=-1)[..., None, :, None]
+        wz = torch.cat([1 - fz, fz], dim=-1)[..., None, None, :]
+        weights = (wx * wy * wz).reshape(points_vox.shape[:-1] + (8,))
+        return flat, weights
+
+    def pad(self, interior: torch.Tensor, fill: float) -> torch.Tensor:
+        """(R + 1, B, B, B, ...) rows (last = void) -> (R + 1, B+1, B+1, B+1, ...) with the apron
+        filled from the neighbour rows (void where none)."""
+        b = self.block_size
+        out_shape = (interior.shape[0], b + 1, b + 1, b + 1) + tuple(interior.shape[4:])
+        out = torch.full(out_shape, fill, dtype=interior.dtype, device=interior.device)
+        out[:, :b, :b, :b] = interior
+        void = interior.shape[0] - 1
+        for d, nb in zip(_APRON_DIRS, self.neighbours):
+            src_rows = torch.where(nb < 0, torch.full_like(nb, void), nb)
+            dst = tuple(slice(b, b + 1) if di else slice(0, b) for di in d)
+            src = tuple(slice(0, 1) if di else slice(0, b) for di in d)
+            out[(slice(0, self.n_rows),) + dst] = interior[(src_rows,) + src]
+        return out
+
+    def fold(self, padded: torch.Tensor) -> torch.Tensor:
+        """Adjoint of `pad` for accumulators: (R + 1, B+1, B+1, B+1, ...) -> (R + 1, B, B, B, ...),
+        apron sums added into the neighbour rows (dropped where there is none)."""
+        b = self.block_size
+        interior = padded[:, :b, :b, :b].clone()
+        for d, nb in zip(_APRON_DIRS, self.neighbours):
+            ok = nb >= 0
+            if not ok.any():
+                continue
+            dst = tuple(slice(0, 1) if di else slice(0, b) for di in d)
+            src = tuple(slice(b, b + 1) if di else slice(0, b) for di in d)
+            contribution = padded[(slice(0, self.n_rows),) + src][ok]
+            view = interior[(slice(None),) + dst]
+            view.index_add_(0, nb[ok], contribution)
+        return interior
+
+
+@dataclass
+class _Accumulators:
+    w: torch.Tensor
+    wv: torch.Tensor
+    wc: torch.Tensor | None
+    cw: torch.Tensor | None
+    sem_key: torch.Tensor | None
+
+
+class Integrator:
+    """Runs extraction, fusion and integration of one frame against a `BlockMap`.
+
+    Args:
+        block_map: the map.
+        config: ray window, depth range and chunking.
+        label_band_vox: samples within this many voxels of the measured depth update labels
+            and colours (the geometry window is wider; labelling free space in front of a
+            surface would overwrite thin objects there).
+    """
+
+    def __init__(self, block_map: BlockMap, config: IntegratorConfig, label_band_vox: float = 2.0) -> None:
+        self.map = block_map
+        self.config = config
+        self.label_band_vox = label_band_vox
+
+    def integrate(self, frame: Frame, fusion: Fusion) -> IntegrationResult:
+        """Fuse one frame into the map (see the module docstring)."""
+        cfg, mcfg = self.config, self.map.config
+        dev = self.map.compute_device
+        t0 = time.perf_counter()
+        rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
+        if rays.n == 0:
+            return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
+        offsets = fusion.offsets_vox.to(dev)
+        points = sample_points_vox(rays, offsets, mcfg.voxel_size_m)
+        t1 = time.perf_counter()
+
+        layout, ws, alloc_new, alloc_evicted = self._prepare_working_set(points, rays)
+        t2 = time.perf_counter()
+
+        inputs = None
+        if fusion.needs_extraction:
+            inputs = self._extract(frame, rays, points, layout, ws)
+        t3 = time.perf_counter()
+        obs = fusion.observations(rays.n, inputs).to(dev)
+        t4 = time.perf_counter()
+
+        n_int = fusion.n_integrate
+        self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws)
+        t5 = time.perf_counter()
+        ms = 1000.0
+        return IntegrationResult(
+            stamp_ns=frame.stamp_ns,
+            n_valid_rays=rays.n,
+            n_blocks_touched=layout.n_rows,
+            n_blocks_new=alloc_new,
+            n_blocks_evicted=alloc_evicted,
+            n_blocks_total=self.map.n_blocks,
+            timings=StageTimings(
+                prepare_ms=(t1 - t0) * ms,
+                allocate_ms=(t2 - t1) * ms,
+                extract_ms=(t3 - t2) * ms,
+                fuse_ms=(t4 - t3) * ms,
+                integrate_ms=(t5 - t4) * ms,
+                total_ms=(t5 - t0) * ms,
+            ),
+        )
+
+    # ------------------------------------------------------------------ stages
+    def _prepare_working_set(self, points: torch.Tensor, rays: Rays) -> tuple[PaddedLayout, WorkingSet, int, int]:
+        """Allocate the blocks of the samples' floor voxels; gather them and their allocated
+        +x/+y/+z neighbours (the apron) as float32 rows, plus a void row at the end."""
+        b = self.map.config.block_size
+        base_blocks = unique_blocks(torch.floor(points).to(torch.int64), b)
+        alloc = self.map.allocate(base_blocks, rays.origin_W)
+        have = base_blocks[alloc.slots >= 0]
+        dev = points.device
+        nbrs = torch.cat([have + torch.tensor(d, device=dev) for d in _APRON_DIRS])
+        nbrs = nbrs[self.map.lookup(nbrs) >= 0]
+        coords = unpack_block_keys(torch.unique(pack_block_keys(torch.cat([have, nbrs]))))
+        layout = PaddedLayout(coords, b)
+        ws = self.map.gather(self.map.lookup(coords))
+        return layout, _with_void_row(ws, self.map.config.truncation_m), alloc.n_new, alloc.n_evicted
+
+    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, layout: PaddedLayout, ws: WorkingSet) -> FusionInputs:
+        dev = points.device
+        b = layout.block_size
+        trunc = self.map.config.truncation_m
+        r1 = ws.values.shape[0]
+        pv = layout.pad(ws.values.reshape(r1, b, b, b), trunc).reshape(-1)
+        pw = layout.pad(ws.weights.reshape(r1, b, b, b), 0.0).reshape(-1)
+        n, t = points.shape[:2]
+        values = torch.empty((n, t), device=dev)
+        weights = torch.empty((n, t), device=dev)
+        for start in range(0, n, self.config.ray_chunk):
+            sl = slice(start, start + self.config.ray_chunk)
+            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)
+            values[sl] = (pv[flat] * w).sum(-1)
+            weights[sl] = (pw[flat] * w).sum(-1)
+        h, wd = frame.height, frame.width
+        img_values = torch.full((h * wd, t), trunc, device=dev)
+        img_weights = torch.zeros((h * wd, t), device=dev)
+        img_values[rays.pixel_index] = values
+        img_weights[rays.pixel_index] = weights
+        valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
+        valid[rays.pixel_index] = True
+        depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))
+        return FusionInputs(
+            depth_m=depth.reshape(h, wd),
+            valid=valid.reshape(h, wd),
+            values=img_values.reshape(h, wd, t),
+            weights=img_weights.reshape(h, wd, t),
+            labels=None if frame.labels is None else frame.labels.to(dev),
+            confidence=None if frame.confidence is None else frame.confidence.to(dev),
+        )
+
+    def _integrate(
+        self,
+        frame: Frame,
+        rays: Rays,
+        points: torch.Tensor,
+        offsets: torch.Tensor,
+        obs: torch.Tensor,
+        layout: PaddedLayout,
+        ws: WorkingSet,
+    ) -> None:
+        dev = points.device
+        b, p = layout.block_size, layout.block_size + 1
+        r1 = ws.values.shape[0]
+        n_pad = r1 * p**3
+        rgb = None if frame.rgb is None else frame.rgb.to(dev).reshape(-1, 3)[rays.pixel_index].to(torch.float32)
+        labels = None if frame.labels is None else frame.labels.to(dev).reshape(-1)[rays.pixel_index]
+        conf = None if frame.confidence is None else frame.confidence.to(dev).reshape(-1)[rays.pixel_index]
+        acc = _Accumulators(
+            w=torch.zeros(n_pad, device=dev),
+            wv=torch.zeros(n_pad, device=dev),
+            wc=None if rgb is None else torch.zeros((n_pad, 3), device=dev),
+            cw=None if rgb is None else torch.zeros(n_pad, device=dev),
+            sem_key=None if labels is None else torch.full((n_pad,), -1, dtype=torch.int64, device=dev),
+        )
+        band = offsets.abs() <= self.label_band_vox  # (T,) samples near the surface
+        for start in range(0, rays.n, self.config.ray_chunk):
+            sl = slice(start, start + self.config.ray_chunk)
+            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)  # (n, T, 8)
+            acc.w.index_add_(0, flat.reshape(-1), w.reshape(-1))
+            acc.wv.index_add_(0, flat.reshape(-1), (w * obs[sl, :, None]).reshape(-1))
+            if rgb is None and labels is None:
+                continue
+            band_flat, band_w = flat[:, band].reshape(-1), w[:, band]
+            if rgb is not None and acc.wc is not None and acc.cw is not None:
+                acc.wc.index_add_(0, band_flat, (band_w[..., None] * rgb[sl, None, None, :]).reshape(-1, 3))
+                acc.cw.index_add_(0, band_flat, band_w.reshape(-1))
+            if labels is not None and conf is not None and acc.sem_key is not None:
+                key = (conf[sl] * _SCORE_SCALE).round().to(torch.int64) * 65536 + (65535 - labels[sl])
+                key = key[:, None, None].expand_as(band_w).reshape(-1)
+                touched = band_w.reshape(-1) > 0
+                acc.sem_key.scatter_reduce_(0, band_flat[touched], key[touched], reduce="amax")
+        folded = self._fold(layout, acc, r1, b)
+        self._apply(ws, folded)
+        self.map.scatter(_without_void_row(ws))
+
+    @staticmethod
+    def _fold(layout: PaddedLayout, acc: _Accumulators, r1: int, b: int) -> _Accumulators:
+        p = b + 1
+
+        def fold(x: torch.Tensor | None) -> torch.Tensor | None:
+            if x is None:
+                return None
+            return layout.fold(x.reshape((r1, p, p, p) + tuple(x.shape[1:]))).reshape((r1 * b**3,) + tuple(x.shape[1:]))
+
+        sem = None
+        if acc.sem_key is not None:
+            # max-combine the apron keys into the neighbours (fold sums, so do it per direction)
+            sem = _fold_max(layout, acc.sem_key.reshape(r1, p, p, p)).reshape(-1)
+        return _Accumulators(w=fold(acc.w), wv=fold(acc.wv), wc=fold(acc.wc), cw=fold(acc.cw), sem_key=sem)
+
+    def _apply(self, ws: WorkingSet, acc: _Accumulators) -> None:
+        max_w = self.map.config.max_weight
+        shape = ws.values.shape
+        W = ws.weights.reshape(-1)
+        V = ws.values.reshape(-1)
+        hit = acc.w > 0
+        new_w = W + acc.w
+        ws.values = torch.where(hit, (W * V + acc.wv) / new_w.clamp_min(1e-12), V).reshape(shape)
+        ws.weights = new_w.clamp_max(max_w).reshape(shape)
+        if acc.wc is not None and acc.cw is not None:
+            C = ws.colors.reshape(-1, 3)
+            C_new = (W[:, None] * C + acc.wc) / (W + acc.cw).clamp_min(1e-12)[:, None]
+            ws.colors = torch.where((acc.cw > 0)[:, None], C_new, C).reshape(shape + (3,))
+        if acc.sem_key is not None:
+            S = ws.scores.reshape(-1)
+            L = ws.labels.reshape(-1)
+            seen = acc.sem_key >= 0
+            frame_score = torch.div(acc.sem_key, 65536, rounding_mode="floor").to(torch.float32) / _SCORE_SCALE
+            frame_label = 65535 - acc.sem_key % 65536
+            wins = seen & (frame_score >= S)
+            ws.labels = torch.where(wins, frame_label, L).reshape(shape)
+            ws.scores = torch.where(seen, torch.maximum(S, frame_score), S).reshape(shape)
+
+
+def _fold_max(layout: PaddedLayout, padded: torch.Tensor) -> torch.Tensor:
+    """Like `PaddedLayout.fold` but combining with max instead of sum (for semantic keys)."""
+    b = layout.block_size
+    interior = padded[:, :b, :b, :b].clone()
+    for d, nb in zip(_APRON_DIRS, layout.neighbours):
+        ok = nb >= 0
+        if not ok.any():
+            continue
+        dst = tuple(slice(0, 1) if di else slice(0, b) for di in d)
+        src = tuple(slice(b, b + 1) if di else slice(0, b) for di in d)
+        contribution = padded[(slice(0, layout.n_rows),) + src][ok]
+        view = interior[(slice(None),) + dst]
+        rows = nb[ok]  # each row has one source per direction: no duplicates
+        view[rows] = torch.maximum(view[rows], contribution)
+    return interior
+
+
+def _with_void_row(ws: WorkingSet, truncation_m: float) -> WorkingSet:
+    """Append one unobserved block (value +truncation, weight 0) for samples without a row."""
+    v = ws.values.shape[1]
+    dev = ws.values.device
+    return WorkingSet(
+        slots=ws.slots,
+        values=torch.cat([ws.values, torch.full((1, v), truncation_m, device=dev)]),
+        weights=torch.cat([ws.weights, torch.zeros((1, v), device=dev)]),
+        labels=torch.cat([ws.labels, torch.zeros((1, v), dtype=torch.int64, device=dev)]),
+        scores=torch.cat([ws.scores, torch.zeros((1, v), device=dev)]),
+        colors=torch.cat([ws.colors, torch.zeros((1, v, 3), device=dev)]),
+    )
+
+
+def _without_void_row(ws: WorkingSet) -> WorkingSet:
+    return WorkingSet(
+        slots=ws.slots,
+        values=ws.values[:-1],
+        weights=ws.weights[:-1],
+        labels=ws.labels[:-1],
+        scores=ws.scores[:-1],
+        colors=ws.colors[:-1],
+    )

@@ -1,0 +1,181 @@
+"""The per-frame mapper: the step API shared by the ROS node and the offline commands."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from jointfusion_ros.core.block_map import BlockMap, pack_block_keys
+from jointfusion_ros.core.config import MapperConfig
+from jointfusion_ros.core.export import atomic_write_bytes
+from jointfusion_ros.core.frame import Frame, IntegrationResult
+from jointfusion_ros.core.fusion import ClassicFusion, Fusion
+from jointfusion_ros.core.integrator import Integrator
+from jointfusion_ros.core.labels import LabelMap
+from jointfusion_ros.core.meshing import ChunkKey, ChunkMesher, Mesh
+
+MAP_FORMAT_VERSION = 1
+
+
+class MapFileError(RuntimeError):
+    """A map file is missing, corrupt or incompatible."""
+
+
+@dataclass(frozen=True)
+class MeshUpdate:
+    """Chunks whose mesh changed since the last update, and chunks that became empty."""
+
+    updated: dict[ChunkKey, Mesh]
+    removed: list[ChunkKey]
+
+
+class Mapper:
+    """Joint geometric and semantic mapping, one frame at a time.
+
+    Args:
+        config: map, integrator and mesh settings.
+        label_map: the label space (colours for meshes in label mode).
+        fusion: the fusion strategy; classic TSDF fusion when None (then
+            `config.integrator.fusion` must be "tsdf").
+    """
+
+    def __init__(self, config: MapperConfig, label_map: LabelMap, fusion: Fusion | None = None) -> None:
+        if fusion is None:
+            if config.integrator.fusion != "tsdf":
+                raise ValueError(
+                    f"fusion {config.integrator.fusion!r} needs a network; pass fusion=NetworkFusion(...)"
+                )
+            icfg, mcfg = config.integrator, config.map
+            fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m)
+        self.config = config
+        self.label_map = label_map
+        self.fusion = fusion
+        self.map = BlockMap(config.map)
+        self.integrator = Integrator(self.map, config.integrator)
+        self.mesher = ChunkMesher(self.map, config.mesh, label_map)
+        self._chunk_meshes: dict[ChunkKey, Mesh] = {}
+        self.n_frames = 0
+
+    # ------------------------------------------------------------------ step API
+    def integrate(self, frame: Frame) -> IntegrationResult:
+        """Fuse one frame (geometry, colour and, when the frame has labels, semantics)."""
+        result = self.integrator.integrate(frame, self.fusion)
+        self.n_frames += 1
+        return result
+
+    def update_mesh(self) -> MeshUpdate:
+        """Re-mesh only the chunks touched since the last call (for incremental publishing)."""
+        dirty_slots = torch.nonzero(self.map.dirty & self.map.active, as_tuple=False).squeeze(1)
+        coords = [self.map.block_coords[dirty_slots]] + self.map.evicted_coords
+        self.map.evicted_coords = []
+        self.map.dirty[:] = False
+        chunks = self.mesher.chunks_of_blocks(torch.cat(coords))
+        meshes = self.mesher.mesh_chunks(chunks)
+        updated: dict[ChunkKey, Mesh] = {}
+        removed: list[ChunkKey] = []
+        for key, mesh in meshes.items():
+            if mesh.n_faces:
+                self._chunk_meshes[key] = mesh
+                updated[key] = mesh
+            elif self._chunk_meshes.pop(key, None) is not None:
+                removed.append(key)
+        return MeshUpdate(updated, removed)
+
+    def chunk_meshes(self) -> dict[ChunkKey, Mesh]:
+        """The current mesh of every non-empty chunk (after bringing it up to date)."""
+        self.update_mesh()
+        return dict(self._chunk_meshes)
+
+    def extract_mesh(self) -> Mesh:
+        """The whole map as one welded mesh, world frame."""
+        chunks = self.chunk_meshes()
+        mesh = Mesh.concatenate([chunks[k] for k in sorted(chunks)])
+        return mesh.welded(1e-3 * self.config.map.voxel_size_m)
+
+    def extract_points(self) -> Mesh:
+        """Surface points (the welded mesh vertices) with colour, label and confidence."""
+        mesh = self.extract_mesh()
+        return Mesh(mesh.vertices, np.zeros((0, 3), np.int32), mesh.colors, mesh.labels, mesh.confidence)
+
+    def reset(self) -> None:
+        """Forget the whole map."""
+        self.map.reset()
+        self._chunk_meshes = {}
+        self.n_frames = 0
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> None:
+        """Write the map to an `.npz` file (no pickle), atomically."""
+        m = self.map
+        slots = m.active_slots()
+        idx = slots.to(m.storage_device)
+        cfg = self.config.map
+        buf = io.BytesIO()
+        np.savez(
+            buf,
+            format_version=np.int64(MAP_FORMAT_VERSION),
+            voxel_size_m=np.float64(cfg.voxel_size_m),
+            truncation_m=np.float64(cfg.truncation_m),
+            block_size=np.int64(cfg.block_size),
+            n_frames=np.int64(self.n_frames),
+            block_coords=m.block_coords[slots].cpu().numpy().astype(np.int32),
+            values=m.values.index_select(0, idx).cpu().numpy(),
+            weights=m.weights.index_select(0, idx).cpu().numpy(),
+            labels=m.labels.index_select(0, idx).cpu().numpy(),
+            scores=m.scores.index_select(0, idx).cpu().numpy(),
+            colors=m.colors.index_select(0, idx).cpu().numpy(),
+        )
+        atomic_write_bytes(path, buf.getvalue())
+
+    def load(self, path: str | Path) -> None:
+        """Replace the map by one saved with `save`; raises `MapFileError` on a bad file."""
+        path = Path(path)
+        if not path.is_file():
+            raise MapFileError(f"map file not found: {path}")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+            raise MapFileError(f"{path}: not a readable map file ({exc})") from None
+        self._restore(path, arrays)
+
+    def _restore(self, path: Path, a: dict[str, np.ndarray]) -> None:
+        cfg = self.config.map
+        required = ("format_version", "voxel_size_m", "truncation_m", "block_size", "block_coords",
+                    "values", "weights", "labels", "scores", "colors")
+        missing = [k for k in required if k not in a]
+        if missing:
+            raise MapFileError(f"{path}: not a map file (missing {', '.join(missing)})")
+        if int(a["format_version"]) != MAP_FORMAT_VERSION:
+            raise MapFileError(f"{path}: map format {int(a['format_version'])}, expected {MAP_FORMAT_VERSION}")
+        for key, ours in (("voxel_size_m", cfg.voxel_size_m), ("truncation_m", cfg.truncation_m),
+                          ("block_size", cfg.block_size)):
+            if not np.isclose(float(a[key]), ours):
+                raise MapFileError(f"{path}: {key} is {float(a[key])}, but the mapper uses {ours}")
+        n, v = a["block_coords"].shape[0], cfg.voxels_per_block
+        shapes = {"block_coords": (n, 3), "values": (n, v), "weights": (n, v), "labels": (n, v),
+                  "scores": (n, v), "colors": (n, v, 3)}
+        for key, shape in shapes.items():
+            if a[key].shape != shape:
+                raise MapFileError(f"{path}: {key} has shape {a[key].shape}, expected {shape}")
+        if n > cfg.max_blocks:
+            raise MapFileError(f"{path}: {n} blocks exceed the memory budget of {cfg.max_blocks}")
+        if not (np.isfinite(a["values"]).all() and np.isfinite(a["weights"]).all()):
+            raise MapFileError(f"{path}: map values are not finite")
+        self.reset()
+        coords = torch.from_numpy(a["block_coords"].astype(np.int64)).to(self.map.compute_device)
+        if torch.unique(pack_block_keys(coords)).shape[0] != n:
+            raise MapFileError(f"{path}: duplicate block coordinates")
+        alloc = self.map.allocate(coords, torch.zeros(3))
+        m, idx = self.map, alloc.slots.to(self.map.storage_device)
+        m.values.index_copy_(0, idx, torch.from_numpy(a["values"]).to(m.values.dtype).to(m.storage_device))
+        m.weights.index_copy_(0, idx, torch.from_numpy(a["weights"]).to(torch.float32).to(m.storage_device))
+        m.labels.index_copy_(0, idx, torch.from_numpy(a["labels"]).to(torch.int16).to(m.storage_device))
+        m.scores.index_copy_(0, idx, torch.from_numpy(a["scores"]).to(m.scores.dtype).to(m.storage_device))
+        m.colors.index_copy_(0, idx, torch.from_numpy(a["colors"]).to(torch.uint8).to(m.storage_device))
+        self.n_frames = int(a.get("n_frames", 0))

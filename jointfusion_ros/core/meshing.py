@@ -1,0 +1,234 @@
+"""Marching cubes over the block map, chunk by chunk, without cracks at seams.
+
+A mesh chunk spans `chunk_blocks**3` blocks and owns the cubes whose lowest corner lies in it;
+it reads one extra voxel layer from its +x/+y/+z neighbours, so neighbouring chunks compute the
+same seam vertices and the welded mesh is watertight where the map is observed. A cube is meshed
+only where all 8 corners are observed with weight >= the outlier threshold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from skimage.measure import marching_cubes
+
+from jointfusion_ros.core.block_map import BlockMap, pack_block_keys, unpack_block_keys
+from jointfusion_ros.core.config import MeshConfig
+from jointfusion_ros.core.labels import LabelMap
+
+ChunkKey = tuple[int, int, int]
+_CHUNK_BATCH = 64
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh in the world frame.
+
+    Attributes:
+        vertices: (V, 3) float32 metres.
+        faces: (F, 3) int32 vertex indices.
+        colors: (V, 3) uint8 RGB.
+        labels: (V,) int64 class ids.
+        confidence: (V,) float32 label confidence.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    labels: np.ndarray
+    confidence: np.ndarray
+
+    @staticmethod
+    def empty() -> "Mesh":
+        return Mesh(
+            np.zeros((0, 3), np.float32),
+            np.zeros((0, 3), np.int32),
+            np.zeros((0, 3), np.uint8),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.float32),
+        )
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @staticmethod
+    def concatenate(meshes: list["Mesh"]) -> "Mesh":
+        """Stack meshes (no welding)."""
+        meshes = [m for m in meshes if m.n_vertices]
+        if not meshes:
+            return Mesh.empty()
+        offsets = np.cumsum([0] + [m.n_vertices for m in meshes[:-1]])
+        return Mesh(
+            np.concatenate([m.vertices for m in meshes]),
+            np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]).astype(np.int32),
+            np.concatenate([m.colors for m in meshes]),
+            np.concatenate([m.labels for m in meshes]),
+            np.concatenate([m.confidence for m in meshes]),
+        )
+
+    def welded(self, quantum_m: float) -> "Mesh":
+        """Merge vertices closer than `quantum_m` (same rounded position); drop degenerate faces."""
+        if self.n_vertices == 0:
+            return self
+        q = np.round(self.vertices.astype(np.float64) / quantum_m).astype(np.int64)
+        _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
+        faces = inverse.reshape(-1)[self.faces]
+        keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+        return Mesh(
+            self.vertices[first],
+            faces[keep].astype(np.int32),
+            self.colors[first],
+            self.labels[first],
+            self.confidence[first],
+        )
+
+
+@dataclass(frozen=True)
+class _ChunkVolume:
+    """Dense (C+1)**3 voxel arrays of one chunk (index [x, y, z])."""
+
+    origin_vox: np.ndarray
+    values: np.ndarray
+    valid: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray
+    colors: np.ndarray
+
+
+class ChunkMesher:
+    """Meshes chunks of a `BlockMap`."""
+
+    def __init__(self, block_map: BlockMap, config: MeshConfig, label_map: LabelMap) -> None:
+        self.map = block_map
+        self.config = config
+        self.label_map = label_map
+        self._palette = label_map.palette()
+
+    @property
+    def chunk_voxels(self) -> int:
+        return self.config.chunk_blocks * self.map.config.block_size
+
+    def chunks_of_blocks(self, block_coords: torch.Tensor) -> list[ChunkKey]:
+        """Chunks whose meshes depend on the given (M, 3) blocks (their own and the -1 side)."""
+        if block_coords.numel() == 0:
+            return []
+        cb = self.config.chunk_blocks
+        shifts = torch.tensor([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)],
+                              dtype=torch.int64, device=block_coords.device)
+        near = (block_coords[:, None, :] - shifts[None]).reshape(-1, 3)
+        keys = torch.unique(pack_block_keys(torch.div(near, cb, rounding_mode="floor")))
+        chunks = unpack_block_keys(keys)
+        return [tuple(int(v) for v in c) for c in chunks.cpu().tolist()]
+
+    def all_chunks(self) -> list[ChunkKey]:
+        slots = self.map.active_slots()
+        return self.chunks_of_blocks(self.map.block_coords[slots])
+
+    def mesh_chunks(self, chunks: list[ChunkKey]) -> dict[ChunkKey, Mesh]:
+        """Mesh each chunk; chunks without surface map to an empty mesh."""
+        out: dict[ChunkKey, Mesh] = {}
+        for start in range(0, len(chunks), _CHUNK_BATCH):
+            batch = chunks[start : start + _CHUNK_BATCH]
+            for key, volume in zip(batch, self._volumes(batch)):
+                out[key] = self._mesh_volume(volume)
+        return out
+
+    # ------------------------------------------------------------------ internals
+    def _volumes(self, chunks: list[ChunkKey]) -> list[_ChunkVolume]:
+        b = self.map.config.block_size
+        cb = self.config.chunk_blocks
+        n = cb + 1
+        dev = self.map.compute_device
+        chunk_t = torch.tensor(chunks, dtype=torch.int64, device=dev)
+        rel = torch.tensor([[x, y, z] for x in range(n) for y in range(n) for z in range(n)],
+                           dtype=torch.int64, device=dev)
+        coords = (chunk_t[:, None, :] * cb + rel[None]).reshape(-1, 3)
+        slots = self.map.lookup(coords)
+        found = slots >= 0
+        idx = slots.clamp_min(0).to(self.map.storage_device)
+        k = len(chunks)
+
+        def take(t: torch.Tensor, fill: float) -> np.ndarray:
+            data = t.index_select(0, idx).to(torch.float32).cpu().numpy()
+            data[~found.cpu().numpy()] = fill
+            shape = (k, n, n, n, b, b, b) + data.shape[2:]
+            data = data.reshape(shape)
+            order = (0, 1, 4, 2, 5, 3, 6) + tuple(range(7, data.ndim))
+            data = data.transpose(order).reshape((k, n * b, n * b, n * b) + data.shape[7:])
+            c = cb * b + 1
+            return data[:, :c, :c, :c]
+
+        trunc = self.map.config.truncation_m
+        values = take(self.map.values, trunc)
+        weights = take(self.map.weights, 0.0)
+        labels = take(self.map.labels, 0.0).astype(np.int64)
+        scores = take(self.map.scores, 0.0)
+        colors = take(self.map.colors, 0.0)
+        valid = (weights > 0) & (weights >= self.config.min_weight)
+        return [
+            _ChunkVolume(np.asarray(chunks[i], np.int64) * cb * b, values[i], valid[i], labels[i], scores[i], colors[i])
+            for i in range(k)
+        ]
+
+    def _mesh_volume(self, vol: _ChunkVolume) -> Mesh:
+        v = vol.valid
+        cube = v[:-1, :-1, :-1] & v[1:, :-1, :-1] & v[:-1, 1:, :-1] & v[:-1, :-1, 1:]
+        cube &= v[1:, 1:, :-1] & v[1:, :-1, 1:] & v[:-1, 1:, 1:] & v[1:, 1:, 1:]
+        if not cube.any():
+            return Mesh.empty()
+        used = np.zeros_like(v)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    used[dx : dx + cube.shape[0], dy : dy + cube.shape[1], dz : dz + cube.shape[2]] |= cube
+        vals_used = vol.values[used]
+        if not ((vals_used < 0).any() and (vals_used > 0).any()):
+            return Mesh.empty()
+        # skimage evaluates the cube [i, i+1] where mask[i+1] is set (checked in the tests)
+        mask = np.zeros_like(v)
+        mask[1:, 1:, 1:] = cube
+        try:
+            verts, faces, _, _ = marching_cubes(vol.values, level=0.0, mask=mask, allow_degenerate=False)
+        except RuntimeError:  # no crossing inside the masked cubes
+            return Mesh.empty()
+        if faces.shape[0] == 0:
+            return Mesh.empty()
+        labels, confidence, rgb = self._vertex_attributes(vol, verts)
+        colors = self._palette[np.clip(labels, 0, len(self._palette) - 1)] if self.config.color_mode == "label" else rgb
+        vs = self.map.config.voxel_size_m
+        world = ((verts.astype(np.float64) + vol.origin_vox) * vs).astype(np.float32)
+        return Mesh(world, faces.astype(np.int32), colors.astype(np.uint8), labels, confidence)
+
+    def _vertex_attributes(self, vol: _ChunkVolume, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per vertex: majority label of the 8 surrounding voxels, its mean score, trilinear RGB."""
+        c = vol.values.shape[0] - 1
+        base = np.clip(np.floor(verts).astype(np.int64), 0, c - 1)
+        frac = np.clip(verts - base, 0.0, 1.0)
+        offs = np.array([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+        idx = base[:, None, :] + offs[None]  # (V, 8, 3)
+        ix, iy, iz = idx[..., 0], idx[..., 1], idx[..., 2]
+        valid = vol.valid[ix, iy, iz]
+        lab = vol.labels[ix, iy, iz]
+        score = vol.scores[ix, iy, iz]
+        voter = valid & (lab > 0)
+        same = (lab[:, :, None] == lab[:, None, :]) & voter[:, None, :]
+        counts = same.sum(axis=2).astype(np.float64)
+        key = np.where(voter, counts + 0.5 * np.clip(score, 0.0, 1.0), -1.0)
+        best = key.argmax(axis=1)
+        rows = np.arange(verts.shape[0])
+        labels = np.where(voter.any(axis=1), lab[rows, best], 0).astype(np.int64)
+        winners = voter & (lab == labels[:, None])
+        confidence = np.where(
+            winners.any(axis=1), (score * winners).sum(axis=1) / np.maximum(winners.sum(axis=1), 1), 0.0
+        ).astype(np.float32)
+        w_axis = np.where(offs[None].astype(bool), frac[:, None, :], 1.0 - frac[:, None, :]).prod(axis=2)
+        w_axis = w_axis * valid
+        rgb = (vol.colors[ix, iy, iz] * w_axis[..., None]).sum(axis=1) / np.maximum(w_axis.sum(axis=1), 1e-9)[:, None]
+        return labels, confidence, np.clip(np.round(rgb), 0, 255).astype(np.uint8)
