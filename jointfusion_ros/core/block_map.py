@@ -270,3 +270,58 @@ class BlockMap:
         put(self.scores, ws.scores)
         put(self.colors, ws.colors.round().clamp(0, 255))
         self.dirty[ws.slots] = True
+
+    # ------------------------------------------------------------------ voxel access
+    def read_voxels(self, voxels: torch.Tensor) -> "VoxelData":
+        """Values at (N, 3) int64 voxel coordinates; unallocated voxels read (+trunc, 0, 0, 0)."""
+        b = self.config.block_size
+        voxels = voxels.to(self.compute_device, torch.int64)
+        blocks = torch.div(voxels, b, rounding_mode="floor")
+        local = voxels - blocks * b
+        lin = (local[:, 0] * b + local[:, 1]) * b + local[:, 2]
+        slots = self.lookup(blocks)
+        found = slots >= 0
+        s = slots.clamp_min(0).to(self.storage_device)
+        li = lin.to(self.storage_device)
+
+        def read(t: torch.Tensor, fill: float) -> torch.Tensor:
+            if t.shape[0] == 0:
+                return torch.full((voxels.shape[0],), fill, device=self.compute_device)
+            v = t[s, li].to(self.compute_device, torch.float32)
+            return torch.where(found, v, torch.full_like(v, fill))
+
+        return VoxelData(
+            coords=voxels,
+            values=read(self.values, self.config.truncation_m),
+            weights=read(self.weights, 0.0),
+            labels=read(self.labels, 0.0).to(torch.int64),
+            scores=read(self.scores, 0.0),
+        )
+
+    def all_voxels(self) -> "VoxelData":
+        """Every voxel of every allocated block (in key order of the blocks)."""
+        b = self.config.block_size
+        slots = self.active_slots()
+        dev = self.compute_device
+        g = torch.arange(b, device=dev)
+        local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
+        coords = (self.block_coords[slots][:, None, :] * b + local[None]).reshape(-1, 3)
+        idx = slots.to(self.storage_device)
+        return VoxelData(
+            coords=coords,
+            values=self.values.index_select(0, idx).to(dev, torch.float32).reshape(-1),
+            weights=self.weights.index_select(0, idx).to(dev, torch.float32).reshape(-1),
+            labels=self.labels.index_select(0, idx).to(dev, torch.int64).reshape(-1),
+            scores=self.scores.index_select(0, idx).to(dev, torch.float32).reshape(-1),
+        )
+
+
+@dataclass(frozen=True)
+class VoxelData:
+    """Voxel coordinates (N, 3) int64 with their value (m), weight, label and score (N,)."""
+
+    coords: torch.Tensor
+    values: torch.Tensor
+    weights: torch.Tensor
+    labels: torch.Tensor
+    scores: torch.Tensor

@@ -83,6 +83,8 @@ class IntegratorConfig:
         n_tail: number of the T samples (from the camera side) that are integrated (learned).
         classic_front_m: classic fusion integrates from this far in front of the surface ...
         classic_back_m: ... to this far behind it (both rounded to whole voxels).
+        classic_distance: "ray" (projective distance along the ray, the paper's TSDF baseline)
+            or "normal" (distance to the tangent plane from depth-image normals).
         min_depth_m: depths below this are invalid.
         max_depth_m: depths above this are invalid (also bounds the per-frame work).
         ray_chunk: rays processed at once (bounds peak memory at large inputs).
@@ -93,6 +95,7 @@ class IntegratorConfig:
     n_tail: int = 7
     classic_front_m: float = 0.1
     classic_back_m: float = 0.04
+    classic_distance: str = "ray"
     min_depth_m: float = 0.05
     max_depth_m: float = 5.0
     ray_chunk: int = 32768
@@ -104,6 +107,8 @@ class IntegratorConfig:
             raise ValueError(f"n_samples must be a positive odd number, got {self.n_samples}")
         if not 1 <= self.n_tail <= self.n_samples:
             raise ValueError(f"n_tail must be in [1, n_samples], got {self.n_tail}")
+        if self.classic_distance not in ("ray", "normal"):
+            raise ValueError(f"classic_distance must be 'ray' or 'normal', got {self.classic_distance!r}")
         if self.classic_front_m < 0 or self.classic_back_m < 0:
             raise ValueError("classic_front_m and classic_back_m must be non-negative")
         if not 0 <= self.min_depth_m < self.max_depth_m:

@@ -49,22 +49,37 @@ class Fusion(Protocol):
     def needs_extraction(self) -> bool:
         """Whether `observations` reads the extracted map values."""
 
-    def observations(self, n_rays: int, inputs: FusionInputs | None) -> torch.Tensor:
+    @property
+    def needs_incidence(self) -> bool:
+        """Whether `observations` needs the per-ray incidence cosines."""
+
+    def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         """(n_rays, n_integrate) TSDF observations in metres, in ray order of `inputs.valid`."""
 
 
 class ClassicFusion:
-    """Classic TSDF fusion: the clamped signed distance along the ray.
+    """Classic TSDF fusion: the clamped signed distance of each sample to the measured point.
 
     The window runs from `front_m` in front of the measured point to `back_m` behind it, one
     voxel apart, so the whole truncation band in front of a surface is carved.
+
+    Args:
+        distance: "ray" measures along the ray (projective TSDF, the paper's baseline); "normal"
+            multiplies by the incidence cosine from depth-image normals, i.e. measures to the
+            local tangent plane, which removes the projective over-estimate at oblique views.
     """
 
-    def __init__(self, voxel_size_m: float, truncation_m: float, front_m: float, back_m: float) -> None:
+    def __init__(self, voxel_size_m: float, truncation_m: float, front_m: float, back_m: float,
+                 distance: str = "ray") -> None:
+        if distance not in ("ray", "normal"):
+            raise ValueError(f"distance must be 'ray' or 'normal', got {distance!r}")
         n_front = int(round(front_m / voxel_size_m))
         n_back = int(round(back_m / voxel_size_m))
         self._offsets = torch.arange(-n_front, n_back + 1, dtype=torch.float32)
-        self._obs = (-self._offsets * voxel_size_m).clamp(-truncation_m, truncation_m)
+        self._along = -self._offsets * voxel_size_m
+        self._truncation_m = truncation_m
+        self._obs = self._along.clamp(-truncation_m, truncation_m)
+        self.distance = distance
 
     @property
     def offsets_vox(self) -> torch.Tensor:
@@ -78,8 +93,17 @@ class ClassicFusion:
     def needs_extraction(self) -> bool:
         return False
 
-    def observations(self, n_rays: int, inputs: FusionInputs | None) -> torch.Tensor:
-        return self._obs[None, :].expand(n_rays, -1)
+    @property
+    def needs_incidence(self) -> bool:
+        return self.distance == "normal"
+
+    def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
+        if self.distance == "ray":
+            return self._obs[None, :].expand(n_rays, -1)
+        if cos_incidence is None:
+            raise ValueError("normal-corrected distances need incidence cosines")
+        along = self._along.to(cos_incidence.device)
+        return (along[None, :] * cos_incidence[:, None]).clamp(-self._truncation_m, self._truncation_m)
 
 
 class NetworkFusion:
@@ -110,7 +134,11 @@ class NetworkFusion:
     def needs_extraction(self) -> bool:
         return True
 
-    def observations(self, n_rays: int, inputs: FusionInputs | None) -> torch.Tensor:
+    @property
+    def needs_incidence(self) -> bool:
+        return False
+
+    def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         if inputs is None:
             raise ValueError("network fusion needs extracted inputs")
         with torch.no_grad():

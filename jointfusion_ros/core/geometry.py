@@ -118,3 +118,45 @@ def trilinear_corners(points_vox: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     corners = base.to(torch.int64)[..., None, :] + offsets
     w_axis = torch.where(offsets.bool(), frac[..., None, :], 1.0 - frac[..., None, :])
     return corners, w_axis.prod(dim=-1)
+
+
+def incidence_cosines(depth_m: torch.Tensor, K: torch.Tensor, rays: Rays, max_rel_jump: float = 0.05,
+                      min_cos: float = 0.15) -> torch.Tensor:
+    """|cos| of the angle between each ray and the surface normal estimated from the depth image.
+
+    Normals come from central differences of the back-projected points; where a neighbour is
+    invalid or the depth jumps by more than `max_rel_jump` (a depth edge), the cosine is 1.
+
+    Args:
+        depth_m: (H, W) z-depth in metres, 0 = invalid.
+        K: (3, 3) intrinsics.
+        rays: the frame's valid rays (their `pixel_index` selects the outputs).
+        max_rel_jump: relative depth difference to a neighbour treated as an edge.
+        min_cos: lower clamp of the cosine.
+
+    Returns:
+        (N,) float32 cosines in [min_cos, 1].
+    """
+    dev = rays.points_W.device
+    z = depth_m.to(dev, torch.float32)
+    h, w = z.shape
+    v, u = torch.meshgrid(torch.arange(h, device=dev, dtype=torch.float32),
+                          torch.arange(w, device=dev, dtype=torch.float32), indexing="ij")
+    Kf = K.to(dev, torch.float32)
+    x = (u - Kf[0, 2]) / Kf[0, 0]
+    y = (v - Kf[1, 2]) / Kf[1, 1]
+    pts = torch.stack([x * z, y * z, z], dim=-1)
+    cos = torch.ones((h, w), device=dev)
+    if h >= 3 and w >= 3:
+        du = pts[1:-1, 2:] - pts[1:-1, :-2]
+        dv = pts[2:, 1:-1] - pts[:-2, 1:-1]
+        n = torch.cross(du, dv, dim=-1)
+        n = n / torch.linalg.norm(n, dim=-1, keepdim=True).clamp_min(1e-12)
+        ray = torch.stack([x, y, torch.ones_like(x)], dim=-1)[1:-1, 1:-1]
+        ray = ray / torch.linalg.norm(ray, dim=-1, keepdim=True)
+        c = (n * ray).sum(-1).abs()
+        zc = z[1:-1, 1:-1]
+        neigh = torch.stack([z[1:-1, 2:], z[1:-1, :-2], z[2:, 1:-1], z[:-2, 1:-1]])
+        smooth = (neigh > 0).all(0) & ((neigh - zc).abs() <= max_rel_jump * zc.clamp_min(1e-6)).all(0) & (zc > 0)
+        cos[1:-1, 1:-1] = torch.where(smooth, c.clamp(min_cos, 1.0), torch.ones_like(c))
+    return cos.reshape(-1)[rays.pixel_index]

@@ -25,27 +25,51 @@ from jointfusion_ros.core.block_map import BlockMap, WorkingSet, pack_block_keys
 from jointfusion_ros.core.config import IntegratorConfig
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
-from jointfusion_ros.core.geometry import Rays, rays_from_depth, sample_points_vox
+from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
 
 _DENSE_TABLE_MAX = 1 << 24
 _SCORE_SCALE = float(1 << 20)
+# A corner takes part in the label update when its trilinear weight exceeds this.
+LABEL_TOUCH_MIN_WEIGHT = 1e-3
 # Apron directions (dx, dy, dz) != 0 with entries in {0, 1}.
 _APRON_DIRS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1) if dx or dy or dz]
 
 
-def unique_blocks(base_vox: torch.Tensor, block_size: int) -> torch.Tensor:
-    """(..., 3) int64 voxels -> (M, 3) unique block coordinates, sorted by packed key."""
-    blocks = torch.div(base_vox.reshape(-1, 3), block_size, rounding_mode="floor")
-    lo = blocks.amin(dim=0)
-    dims = (blocks.amax(dim=0) - lo + 1).tolist()
+def corner_blocks(points_vox: torch.Tensor, block_size: int) -> torch.Tensor:
+    """Unique blocks holding any trilinear corner of the (..., 3) samples, sorted by packed key.
+
+    Returns:
+        (M, 3) int64 block coordinates.
+    """
+    base = torch.floor(points_vox.reshape(-1, 3)).to(torch.int64)
+    lo_blocks = torch.div(base, block_size, rounding_mode="floor")
+    hi_blocks = torch.div(base + 1, block_size, rounding_mode="floor")
+    lo = lo_blocks.amin(dim=0)
+    dims = (hi_blocks.amax(dim=0) - lo + 1).tolist()
     if dims[0] * dims[1] * dims[2] <= _DENSE_TABLE_MAX:
-        rel = blocks - lo
-        marks = torch.zeros(dims[0] * dims[1] * dims[2], dtype=torch.bool, device=blocks.device)
-        marks[(rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]] = True
+        marks = torch.zeros(dims[0] * dims[1] * dims[2], dtype=torch.bool, device=base.device)
+        rel = lo_blocks - lo
+        lin = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+        marks[lin] = True
+        # corners spill into the +x/+y/+z neighbours only from a block's last voxel layer
+        edge = lo_blocks != hi_blocks
+        for d in _APRON_DIRS:
+            sel = torch.ones_like(lin, dtype=torch.bool)
+            for axis in range(3):
+                if d[axis]:
+                    sel &= edge[:, axis]
+            marks[lin[sel] + (d[0] * dims[1] + d[1]) * dims[2] + d[2]] = True
         lin = torch.nonzero(marks, as_tuple=False).squeeze(1)
         coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo
         return coords[torch.argsort(pack_block_keys(coords))]
-    return unpack_block_keys(torch.unique(pack_block_keys(blocks)))
+    blocks = (lo_blocks, hi_blocks)
+    keys = [
+        torch.unique(pack_block_keys(torch.stack([blocks[dx][:, 0], blocks[dy][:, 1], blocks[dz][:, 2]], dim=1)))
+        for dx in (0, 1)
+        for dy in (0, 1)
+        for dz in (0, 1)
+    ]
+    return unpack_block_keys(torch.unique(torch.cat(keys)))
 
 
 class PaddedLayout:
@@ -182,7 +206,8 @@ class Integrator:
         if fusion.needs_extraction:
             inputs = self._extract(frame, rays, points, layout, ws)
         t3 = time.perf_counter()
-        obs = fusion.observations(rays.n, inputs).to(dev)
+        cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
+        obs = fusion.observations(rays.n, inputs, cos).to(dev)
         t4 = time.perf_counter()
 
         n_int = fusion.n_integrate
@@ -208,18 +233,13 @@ class Integrator:
 
     # ------------------------------------------------------------------ stages
     def _prepare_working_set(self, points: torch.Tensor, rays: Rays) -> tuple[PaddedLayout, WorkingSet, int, int]:
-        """Allocate the blocks of the samples' floor voxels; gather them and their allocated
-        +x/+y/+z neighbours (the apron) as float32 rows, plus a void row at the end."""
-        b = self.map.config.block_size
-        base_blocks = unique_blocks(torch.floor(points).to(torch.int64), b)
-        alloc = self.map.allocate(base_blocks, rays.origin_W)
-        have = base_blocks[alloc.slots >= 0]
-        dev = points.device
-        nbrs = torch.cat([have + torch.tensor(d, device=dev) for d in _APRON_DIRS])
-        nbrs = nbrs[self.map.lookup(nbrs) >= 0]
-        coords = unpack_block_keys(torch.unique(pack_block_keys(torch.cat([have, nbrs]))))
-        layout = PaddedLayout(coords, b)
-        ws = self.map.gather(self.map.lookup(coords))
+        """Allocate every block that holds a trilinear corner of a sample and gather them as
+        float32 rows, plus a void row at the end (for blocks the memory budget refused)."""
+        coords = corner_blocks(points, self.map.config.block_size)
+        alloc = self.map.allocate(coords, rays.origin_W)
+        ok = alloc.slots >= 0
+        layout = PaddedLayout(coords[ok], self.map.config.block_size)
+        ws = self.map.gather(alloc.slots[ok])
         return layout, _with_void_row(ws, self.map.config.truncation_m), alloc.n_new, alloc.n_evicted
 
     def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, layout: PaddedLayout, ws: WorkingSet) -> FusionInputs:
@@ -293,7 +313,7 @@ class Integrator:
             if labels is not None and conf is not None and acc.sem_key is not None:
                 key = (conf[sl] * _SCORE_SCALE).round().to(torch.int64) * 65536 + (65535 - labels[sl])
                 key = key[:, None, None].expand_as(band_w).reshape(-1)
-                touched = band_w.reshape(-1) > 0
+                touched = band_w.reshape(-1) > LABEL_TOUCH_MIN_WEIGHT
                 acc.sem_key.scatter_reduce_(0, band_flat[touched], key[touched], reduce="amax")
         folded = self._fold(layout, acc, r1, b)
         self._apply(ws, folded)

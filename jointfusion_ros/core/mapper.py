@@ -51,7 +51,8 @@ class Mapper:
                     f"fusion {config.integrator.fusion!r} needs a network; pass fusion=NetworkFusion(...)"
                 )
             icfg, mcfg = config.integrator, config.map
-            fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m)
+            fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
+                                   icfg.classic_distance)
         self.config = config
         self.label_map = label_map
         self.fusion = fusion

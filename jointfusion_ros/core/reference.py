@@ -1,0 +1,87 @@
+"""Slow, obvious reference implementations of extraction and integration (for tests).
+
+Plain Python loops over samples and corners on a dict-of-voxels map; the fast, vectorised
+code in `integrator.py` must agree with these.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+
+Voxel = tuple[int, int, int]
+
+
+def trilinear_reference(p: tuple[float, float, float]) -> list[tuple[Voxel, float]]:
+    """The 8 (voxel, weight) pairs of the trilinear stencil at `p` (voxel coordinates)."""
+    base = [math.floor(c) for c in p]
+    frac = [c - b for c, b in zip(p, base)]
+    out = []
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = 1.0
+                for d, f in zip((dx, dy, dz), frac):
+                    w *= f if d else 1.0 - f
+                out.append(((base[0] + dx, base[1] + dy, base[2] + dz), w))
+    return out
+
+
+class ReferenceMap:
+    """A dict-of-voxels TSDF map with the same update rules as the fast path."""
+
+    def __init__(self, voxel_size_m: float, truncation_m: float, max_weight: float) -> None:
+        self.voxel_size_m = voxel_size_m
+        self.truncation_m = truncation_m
+        self.max_weight = max_weight
+        self.values: dict[Voxel, float] = {}
+        self.weights: dict[Voxel, float] = {}
+        self.labels: dict[Voxel, int] = {}
+        self.scores: dict[Voxel, float] = {}
+
+    def read(self, p: tuple[float, float, float]) -> tuple[float, float]:
+        """Trilinear (value, weight) at `p`; unobserved voxels read (+truncation, 0)."""
+        value = weight = 0.0
+        for voxel, w in trilinear_reference(p):
+            value += w * self.values.get(voxel, self.truncation_m)
+            weight += w * self.weights.get(voxel, 0.0)
+        return value, weight
+
+    def integrate(
+        self,
+        points_W: np.ndarray,
+        dirs_W: np.ndarray,
+        offsets_vox: np.ndarray,
+        obs: np.ndarray,
+        labels: np.ndarray | None = None,
+        confidence: np.ndarray | None = None,
+        label_band_vox: float = 2.0,
+    ) -> None:
+        """Integrate N rays: points (N, 3), dirs (N, 3), offsets (T,), observations (N, T)."""
+        acc_w: dict[Voxel, float] = defaultdict(float)
+        acc_wv: dict[Voxel, float] = defaultdict(float)
+        best: dict[Voxel, tuple[float, int]] = {}
+        vs = self.voxel_size_m
+        for i in range(points_W.shape[0]):
+            for k, off in enumerate(offsets_vox):
+                p = tuple(float(points_W[i, a] / vs + off * dirs_W[i, a]) for a in range(3))
+                for voxel, w in trilinear_reference(p):
+                    acc_w[voxel] += w
+                    acc_wv[voxel] += w * float(obs[i, k])
+                    if labels is not None and confidence is not None and abs(off) <= label_band_vox and w > 1e-3:
+                        cand = (float(confidence[i]), -int(labels[i]))
+                        if voxel not in best or cand > best[voxel]:
+                            best[voxel] = cand
+        for voxel, sw in acc_w.items():
+            if sw <= 0:
+                continue
+            W = self.weights.get(voxel, 0.0)
+            V = self.values.get(voxel, self.truncation_m)
+            self.values[voxel] = (W * V + acc_wv[voxel]) / (W + sw)
+            self.weights[voxel] = min(W + sw, self.max_weight)
+        for voxel, (score, neg_label) in best.items():
+            if score >= self.scores.get(voxel, 0.0):
+                self.labels[voxel] = -neg_label
+            self.scores[voxel] = max(score, self.scores.get(voxel, 0.0))

@@ -1,0 +1,140 @@
+"""Extraction and integration: adjointness, agreement with the slow reference, weights."""
+
+import numpy as np
+import torch
+
+from jointfusion_ros.core import Frame, MapConfig, Mapper, MapperConfig
+from jointfusion_ros.core.block_map import BlockMap
+from jointfusion_ros.core.fusion import ClassicFusion, NetworkFusion, ProjectiveSdfNet
+from jointfusion_ros.core.geometry import rays_from_depth
+from jointfusion_ros.core.integrator import PaddedLayout, corner_blocks
+from jointfusion_ros.core.reference import ReferenceMap
+from jointfusion_ros.data import analytic
+from jointfusion_ros.resources import load_label_map
+
+LM = load_label_map()
+
+
+def _layout_and_points(seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    # samples around block seams (block size 4) so the apron is exercised
+    points = torch.rand((50, 6, 3), generator=gen) * 11.0 - 3.0
+    coords = corner_blocks(points, 4)
+    return PaddedLayout(coords, 4), points, gen
+
+
+def test_integration_is_the_adjoint_of_extraction():
+    layout, points, gen = _layout_and_points()
+    r1, b = layout.n_rows + 1, 4
+    x = torch.randn((r1, b, b, b), generator=gen, dtype=torch.float64)
+    x[-1] = 0.0  # the void row is not part of the map
+    y = torch.randn(points.shape[:2], generator=gen, dtype=torch.float64)
+    flat, w = layout.sample_stencil(points, void_row=r1 - 1)
+    Ex = (layout.pad(x, 0.0).reshape(-1)[flat] * w.double()).sum(-1)
+    acc = torch.zeros(r1 * (b + 1) ** 3, dtype=torch.float64)
+    acc.index_add_(0, flat.reshape(-1), (w.double() * y[..., None]).reshape(-1))
+    ETy = layout.fold(acc.reshape(r1, b + 1, b + 1, b + 1))
+    ETy[-1] = 0.0
+    lhs, rhs = float((Ex * y).sum()), float((x * ETy).sum())
+    assert abs(lhs - rhs) < 1e-9 * max(1.0, abs(lhs))
+    assert torch.isfinite(Ex).all() and Ex.abs().sum() > 0
+
+
+def test_extraction_reads_a_linear_field_across_block_seams():
+    layout, points, _ = _layout_and_points(1)
+    b = 4
+    r1 = layout.n_rows + 1
+    g = torch.arange(b)
+    local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1)
+    vox = layout.coords[:, None, None, None, :] * b + local
+    a = torch.tensor([0.5, -0.25, 0.125], dtype=torch.float64)
+    x = torch.zeros((r1, b, b, b), dtype=torch.float64)
+    x[:-1] = vox.double() @ a
+    flat, w = layout.sample_stencil(points, void_row=r1 - 1)
+    Ex = (layout.pad(x, 0.0).reshape(-1)[flat] * w.double()).sum(-1)
+    assert torch.allclose(Ex, points.double() @ a, atol=1e-5)
+
+
+def _tiny_frame():
+    scene = analytic.AnalyticScene((analytic.Sphere((0.0, 0.0, 1.0), 0.3, label=5),
+                                    analytic.Plane((0.0, 0.0, 1.6), (0.0, 0.0, -1.0), label=1)))
+    K = analytic.pinhole(9, 7, 60.0)
+    T = np.eye(4)
+    depth, labels = scene.render(K, T, 7, 9)
+    conf = np.linspace(0.2, 1.0, 63).reshape(7, 9).astype(np.float32)
+    return Frame(depth, K, T, labels=labels, confidence=conf)
+
+
+def test_fast_integration_matches_the_reference_implementation():
+    frame = _tiny_frame()
+    vs, trunc = 0.02, 0.08
+    cfg = MapperConfig(map=MapConfig(voxel_size_m=vs, truncation_m=trunc, block_size=4, storage_dtype="float32"))
+    mapper = Mapper(cfg, label_map=LM)
+    for _ in range(2):
+        mapper.integrate(frame)
+    fusion = mapper.fusion
+    rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, 0.05, 5.0)
+    ref = ReferenceMap(vs, trunc, cfg.map.max_weight)
+    obs = fusion.observations(rays.n, None, None).numpy()
+    labels = frame.labels.reshape(-1)[rays.pixel_index].numpy()
+    conf = frame.confidence.reshape(-1)[rays.pixel_index].numpy()
+    for _ in range(2):
+        ref.integrate(rays.points_W.numpy().astype(np.float64), rays.dirs_W.numpy().astype(np.float64),
+                      fusion.offsets_vox.numpy(), obs, labels, conf)
+    # voxels whose reference weight is a float64 rounding residue (< 1e-4) read 0 in float32
+    voxels = torch.tensor([v for v, w in ref.weights.items() if w > 1e-4])
+    got = mapper.map.read_voxels(voxels)
+    assert torch.allclose(got.weights, torch.tensor([ref.weights[tuple(v)] for v in voxels.tolist()]), atol=1e-4)
+    assert torch.allclose(got.values, torch.tensor([ref.values[tuple(v)] for v in voxels.tolist()]), atol=1e-5)
+    lab_voxels = torch.tensor([v for v in ref.labels if ref.weights[v] > 1e-4])
+    got = mapper.map.read_voxels(lab_voxels)
+    assert got.labels.tolist() == [ref.labels[tuple(v)] for v in lab_voxels.tolist()]
+    assert torch.allclose(got.scores, torch.tensor([ref.scores[tuple(v)] for v in lab_voxels.tolist()]), atol=1e-5)
+    assert mapper.map.n_blocks > 1  # the frame spans several blocks, so seams were crossed
+
+
+def test_network_path_with_the_classic_observation_matches_classic_fusion():
+    frame = _tiny_frame()
+    cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=4))
+    classic = Mapper(cfg, LM)
+    classic.fusion = ClassicFusion(0.02, 0.08, 0.08, 0.02)  # the same window as the network (-4..+1)
+    net = ProjectiveSdfNet(9, 0.02, 0.08)
+    learned = Mapper(cfg, LM, fusion=NetworkFusion(net, 9, 6))
+    for _ in range(2):
+        classic.integrate(frame)
+        learned.integrate(frame)
+    # the network path also allocates the blocks of the 3 extracted-only samples (weight 0)
+    seen = learned.map.all_voxels()
+    seen = seen.coords[seen.weights > 0]
+    a, b = classic.map.read_voxels(seen), learned.map.read_voxels(seen)
+    assert seen.shape[0] > 1000
+    assert torch.allclose(a.values, b.values, atol=1e-6) and torch.allclose(a.weights, b.weights, atol=1e-6)
+    c = classic.map.all_voxels()
+    assert int((c.weights > 0).sum()) == seen.shape[0]
+
+
+def test_weights_are_capped_and_keep_growing_past_float16_range():
+    cfg = MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=4, max_weight=1e6)
+    bm = BlockMap(cfg)
+    alloc = bm.allocate(torch.tensor([[0, 0, 0]]), torch.zeros(3))
+    ws = bm.gather(alloc.slots)
+    ws.weights[:] = 3000.0
+    bm.scatter(ws)
+    ws = bm.gather(alloc.slots)
+    ws.weights += 0.3
+    bm.scatter(ws)
+    assert torch.allclose(bm.gather(alloc.slots).weights, torch.full((1, 64), 3000.3), atol=1e-3)
+    frame = _tiny_frame()
+    capped = Mapper(MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, max_weight=1.5)), LM)
+    for _ in range(5):
+        capped.integrate(frame)
+    assert float(capped.map.all_voxels().weights.max()) <= 1.5 + 1e-6
+
+
+def test_empty_and_all_invalid_frames_change_nothing():
+    mapper = Mapper(MapperConfig(), LM)
+    depth = np.full((8, 8), np.nan, np.float32)
+    depth[0, 0] = np.inf
+    depth[1, 1] = -1.0
+    result = mapper.integrate(Frame(depth, analytic.pinhole(8, 8), np.eye(4)))
+    assert result.n_valid_rays == 0 and mapper.map.n_blocks == 0

@@ -1,0 +1,172 @@
+"""Persistence, the memory budget, incremental meshing, frame checks and PLY export."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from conftest import make_mapper, render_frames
+
+from jointfusion_ros.core import Frame
+from jointfusion_ros.core.export import write_ply
+from jointfusion_ros.core.frame import FrameError
+from jointfusion_ros.core.mapper import MapFileError
+from jointfusion_ros.data import analytic
+
+SCENE = analytic.AnalyticScene((
+    analytic.Plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), label=2),
+    analytic.Sphere((0.0, 0.0, 0.2), 0.2, label=5),
+))
+POSES = analytic.orbit_poses(6, np.array([0.0, 0.0]), 0.9, 0.7, 0.1)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return render_frames(SCENE, POSES, 64, 64)
+
+
+def _mesh_key(mesh):
+    order = np.lexsort(mesh.vertices.T)
+    return mesh.vertices[order], mesh.labels[order]
+
+
+def test_save_and_load_round_trip_gives_the_same_mesh(label_map, frames, tmp_path):
+    a = make_mapper(label_map)
+    for f in frames:
+        a.integrate(f)
+    a.save(tmp_path / "map.npz")
+    b = make_mapper(label_map)
+    b.load(tmp_path / "map.npz")
+    assert b.map.n_blocks == a.map.n_blocks and b.n_frames == len(frames)
+    va, la = _mesh_key(a.extract_mesh())
+    vb, lb = _mesh_key(b.extract_mesh())
+    assert np.array_equal(va, vb) and np.array_equal(la, lb)
+    # mapping continues on the loaded map
+    b.integrate(frames[0])
+    assert b.n_frames == len(frames) + 1
+
+
+def test_bad_map_files_give_one_line_errors(label_map, frames, tmp_path):
+    m = make_mapper(label_map)
+    with pytest.raises(MapFileError, match="not found"):
+        m.load(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 definitely not a zip")
+    with pytest.raises(MapFileError, match="not a readable map file") as exc:
+        m.load(tmp_path / "junk.npz")
+    assert "\n" not in str(exc.value)
+    a = make_mapper(label_map)
+    a.integrate(frames[0])
+    a.save(tmp_path / "map.npz")
+    data = (tmp_path / "map.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(MapFileError):
+        m.load(tmp_path / "cut.npz")
+    other = make_mapper(label_map, voxel_size_m=0.03)
+    with pytest.raises(MapFileError, match="voxel_size_m"):
+        other.load(tmp_path / "map.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(MapFileError, match="missing"):
+        m.load(tmp_path / "other.npz")
+    # a failed load leaves the map as it was
+    a.load(tmp_path / "map.npz")
+    n = a.map.n_blocks
+    with pytest.raises(MapFileError):
+        a.load(tmp_path / "junk.npz")
+    assert a.map.n_blocks == n
+
+
+def test_memory_budget_evicts_far_blocks_with_a_warning(label_map, frames, caplog):
+    free = make_mapper(label_map)
+    for f in frames:
+        free.integrate(f)
+    budget = free.map.n_blocks // 2
+    m = make_mapper(label_map, max_blocks=budget)
+    with caplog.at_level(logging.WARNING):
+        results = [m.integrate(f) for f in frames]
+    assert m.map.n_blocks <= budget
+    assert sum(r.n_blocks_evicted for r in results) > 0
+    assert any("memory budget" in r.message for r in caplog.records)
+    mesh = m.extract_mesh()
+    assert mesh.n_faces > 0
+    d = np.abs(SCENE.sdf(mesh.vertices.astype(np.float64)))
+    assert np.percentile(d, 99) < 0.02
+    # a budget smaller than one frame still never crashes
+    tiny = make_mapper(label_map, max_blocks=10)
+    r = tiny.integrate(frames[0])
+    assert tiny.map.n_blocks <= 10 and r.n_valid_rays > 0
+
+
+def test_incremental_meshing_touches_only_changed_chunks(label_map, frames):
+    m = make_mapper(label_map)
+    m.integrate(frames[0])
+    first = m.update_mesh()
+    assert first.updated and not first.removed
+    again = m.update_mesh()
+    assert not again.updated and not again.removed
+    before = set(m.chunk_meshes())
+    far = render_frames(SCENE, [analytic.look_at(np.array([2.0, 2.0, 0.6]), np.array([2.6, 2.6, 0.0]))], 64, 64)[0]
+    m.integrate(far)
+    third = m.update_mesh()
+    assert third.updated
+    assert len(third.updated) < len(m.chunk_meshes())
+    assert not before & set(third.updated)  # the first view's chunks were not re-meshed
+    m.reset()
+    assert m.map.n_blocks == 0 and m.extract_mesh().n_vertices == 0
+
+
+def test_skimage_mask_marks_the_upper_corner_of_a_cube():
+    # ChunkMesher relies on this: the cube [i, i+1] is evaluated where mask[i + 1] is True
+    from skimage.measure import marching_cubes
+
+    v = np.ones((6, 6, 6), np.float32)
+    v[:3] = -1.0
+    mask = np.zeros_like(v, bool)
+    mask[3, 3, 3] = True
+    verts, faces, _, _ = marching_cubes(v, 0.0, mask=mask)
+    assert len(faces) == 2 and np.allclose(verts[:, 0], 2.5)
+    assert verts[:, 1].min() == 2.0 and verts[:, 1].max() == 3.0
+
+
+def test_frame_checks_reject_bad_input_and_mark_bad_depth_invalid():
+    K = analytic.pinhole(4, 3)
+    depth = np.array([[1.0, np.nan, np.inf, -2.0], [0.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]], np.float32)
+    f = Frame(depth, K, np.eye(4))
+    assert f.depth_m[0, 1] == 0 and f.depth_m[0, 2] == 0 and f.depth_m[0, 3] == 0
+    with pytest.raises(FrameError, match="depth_m"):
+        Frame(np.zeros((2, 2, 2)), K, np.eye(4))
+    with pytest.raises(FrameError, match="K"):
+        Frame(depth, np.zeros((3, 3)), np.eye(4))
+    bad_pose = np.eye(4)
+    bad_pose[0, 0] = 2.0
+    with pytest.raises(FrameError, match="orthonormal"):
+        Frame(depth, K, bad_pose)
+    with pytest.raises(FrameError, match="rgb"):
+        Frame(depth, K, np.eye(4), rgb=np.zeros((3, 5, 3), np.uint8))
+    with pytest.raises(FrameError, match="labels"):
+        Frame(depth, K, np.eye(4), labels=np.zeros((2, 4), np.int64))
+    with pytest.raises(FrameError, match="finite"):
+        Frame(depth, K, np.full((4, 4), np.nan))
+
+
+def test_ply_files_are_readable_by_trimesh_with_all_properties(label_map, frames, tmp_path):
+    m = make_mapper(label_map)
+    for f in frames[:3]:
+        m.integrate(f)
+    mesh = m.extract_mesh()
+    write_ply(tmp_path / "mesh.ply", mesh)
+    write_ply(tmp_path / "points.ply", mesh, with_faces=False)
+    tm = trimesh.load(tmp_path / "mesh.ply", process=False)
+    assert len(tm.vertices) == mesh.n_vertices and len(tm.faces) == mesh.n_faces
+    assert np.allclose(tm.vertices, mesh.vertices, atol=1e-6)
+    assert np.array_equal(np.asarray(tm.faces), mesh.faces)
+    raw = tm.metadata["_ply_raw"]["vertex"]["data"]
+    assert np.array_equal(raw["label"], mesh.labels) and np.allclose(raw["confidence"], mesh.confidence)
+    assert np.array_equal(tm.visual.vertex_colors[:, :3], mesh.colors)
+    pts = trimesh.load(tmp_path / "points.ply", process=False)
+    assert len(pts.vertices) == mesh.n_vertices
+    header = (tmp_path / "mesh.ply").read_bytes()[:400].decode("ascii", "replace")
+    assert "binary_little_endian" in header and "property ushort label" in header
+    assert json.loads(json.dumps(label_map.to_dict()))["classes"][1]["name"] == "wall"
+    assert torch.is_tensor(m.map.weights)
