@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import statistics
 import sys
 import time
@@ -38,18 +39,21 @@ def _demo_frames(n_frames: int, width: int, height: int, palette: np.ndarray) ->
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from jointfusion_ros.data.bags import BagFrame, write_bag
+    from jointfusion_ros.ros.replay import detect_topics, replay
 
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     label_map = load_label_map()
     scene, frames = _demo_frames(args.frames, args.size, args.size, label_map.palette())
+    bag = out / "demo_bag"
+    if bag.exists():
+        shutil.rmtree(bag)
+    write_bag(bag, [BagFrame(f.stamp_ns, f.depth_m.numpy(), f.K.numpy(), f.T_W_C.numpy(), f.rgb.numpy(),
+                             f.labels.numpy(), None) for f in frames])
     config = MapperConfig(map=MapConfig(voxel_size_m=args.voxel_size), mesh=MeshConfig(min_weight=1.0))
     mapper = Mapper(config, label_map)
-    stats = RunStats()
-    t0 = time.perf_counter()
-    for frame in tqdm(frames, desc="mapping", unit="frame", disable=not sys.stderr.isatty()):
-        stats.results.append(mapper.integrate(frame))
-    stats.wall_s = time.perf_counter() - t0
+    stats = replay(str(bag), mapper, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
     paths = write_outputs(mapper, out, stats)
     mesh = mapper.extract_mesh()
     err = np.abs(scene.sdf(mesh.vertices.astype(np.float64)))
@@ -58,9 +62,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     report = [
         "# jointfusion demo",
         "",
-        f"Analytic room (walls, floor, table, sphere, cabinet), {len(frames)} frames at {args.size}x{args.size},",
-        f"classic TSDF fusion, {args.voxel_size * 100:.1f} cm voxels, ground-truth labels, on {summary['device']}.",
+        f"Analytic room (walls, floor, table, sphere, cabinet): {len(frames)} frames at {args.size}x{args.size}",
+        f"written to the bag {bag}, replayed with classic TSDF fusion at {args.voxel_size * 100:.1f} cm voxels",
+        f"and ground-truth labels from the bag's semantic topic, on {summary['device']}.",
         "",
+        f"- frames integrated: {summary['frames_processed']}, dropped: {summary['frames_dropped']}",
         f"- mesh: {mesh.n_vertices} vertices, {mesh.n_faces} faces ({paths['mesh']})",
         f"- vertex distance to the true surface: median {np.median(err) * 1000:.2f} mm, "
         f"90th percentile {np.percentile(err, 90) * 1000:.2f} mm",
@@ -76,6 +82,47 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print("\n".join(report))
     print(f"outputs written to {out}/")
     return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from jointfusion_ros.data.bags import BagError
+    from jointfusion_ros.ros.replay import detect_topics, replay
+
+    if not Path(args.bag).exists():
+        raise CliError(f"bag not found: {args.bag}")
+    if args.fusion != "tsdf":
+        raise CliError(f"fusion {args.fusion!r} needs a trained network, which this version does not ship yet")
+    if args.semantics == "net":
+        raise CliError("semantics 'net' needs the segmentation network, which this version does not ship yet")
+    try:
+        topics = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic,
+                               args.semantics)
+        config = MapperConfig(
+            map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
+            integrator=IntegratorConfig(fusion=args.fusion),
+            mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode),
+        )
+        mapper = Mapper(config, load_label_map(args.label_map))
+        stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet)
+    except BagError as exc:
+        raise CliError(str(exc)) from None
+    write_outputs(mapper, args.out, stats)
+    summary = stats.summary(mapper)
+    print(f"{summary['frames_processed']} frames integrated, {summary['frames_dropped']} dropped, "
+          f"{summary['fps_integration']:.2f} frames/s; outputs in {args.out}/")
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from jointfusion_ros.data.bags import BagError
+    from jointfusion_ros.ros.play import main_play
+
+    if not Path(args.bag).exists():
+        raise CliError(f"bag not found: {args.bag}")
+    try:
+        return main_play(args.bag, args.rate, args.loop, args.wait, args.max_loops)
+    except BagError as exc:
+        raise CliError(str(exc)) from None
 
 
 def cmd_bench_integrate(args: argparse.Namespace) -> int:
@@ -119,6 +166,32 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--size", type=int, default=128, help="image width and height in pixels (default: 128)")
     demo.add_argument("--voxel-size", type=float, default=0.02, help="voxel size in metres (default: 0.02)")
     demo.set_defaults(func=cmd_demo)
+
+    rep = sub.add_parser("replay", help="map every frame of a rosbag2 bag (MCAP or sqlite3), deterministically")
+    rep.add_argument("bag", help="bag directory (or .mcap / .db3 file)")
+    rep.add_argument("--out", required=True, help="output directory")
+    rep.add_argument("--fusion", default="tsdf", choices=["tsdf", "v1", "v2", "v3"], help="fusion (default: tsdf)")
+    rep.add_argument("--semantics", default="none", choices=["none", "topic", "net"],
+                     help="labels: none, from the bag's label/confidence topics, or the segmentation net")
+    rep.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
+    rep.add_argument("--truncation", type=float, default=0.1, help="truncation in metres (default: 0.1)")
+    rep.add_argument("--min-weight", type=float, default=2.0, help="outlier filter weight (default: 2.0)")
+    rep.add_argument("--color-mode", default="label", choices=["label", "rgb"], help="mesh colours (default: label)")
+    rep.add_argument("--label-map", default="scannet20", help="label map name or path (default: scannet20)")
+    rep.add_argument("--device", default="cpu", help="compute device (default: cpu)")
+    rep.add_argument("--sync-tolerance", type=float, default=0.02, help="stamp tolerance in seconds (default: 0.02)")
+    for role in ("depth", "rgb", "info", "pose"):
+        rep.add_argument(f"--{role}-topic", default=None, help=f"{role} topic (default: found by type)")
+    rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    rep.set_defaults(func=cmd_replay)
+
+    play = sub.add_parser("play", help="publish a bag over DDS with its original timing")
+    play.add_argument("bag", help="bag directory")
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor (default: 1.0)")
+    play.add_argument("--loop", action="store_true", help="repeat (stamps keep increasing)")
+    play.add_argument("--max-loops", type=int, default=None, help="stop after this many loops")
+    play.add_argument("--wait", type=float, default=2.0, help="seconds to wait for subscribers (default: 2)")
+    play.set_defaults(func=cmd_play)
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

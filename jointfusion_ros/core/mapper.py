@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import zipfile
 from dataclasses import dataclass
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 
 from jointfusion_ros.core.block_map import BlockMap, pack_block_keys
-from jointfusion_ros.core.config import MapperConfig
+from jointfusion_ros.core.config import MapperConfig, MeshConfig
 from jointfusion_ros.core.export import atomic_write_bytes
 from jointfusion_ros.core.frame import Frame, IntegrationResult
 from jointfusion_ros.core.fusion import ClassicFusion, Fusion
@@ -60,6 +61,7 @@ class Mapper:
         self.integrator = Integrator(self.map, config.integrator)
         self.mesher = ChunkMesher(self.map, config.mesh, label_map)
         self._chunk_meshes: dict[ChunkKey, Mesh] = {}
+        self._pending_removed: list[ChunkKey] = []
         self.n_frames = 0
 
     # ------------------------------------------------------------------ step API
@@ -78,14 +80,16 @@ class Mapper:
         chunks = self.mesher.chunks_of_blocks(torch.cat(coords))
         meshes = self.mesher.mesh_chunks(chunks)
         updated: dict[ChunkKey, Mesh] = {}
-        removed: list[ChunkKey] = []
+        removed = set(self._pending_removed)
+        self._pending_removed = []
         for key, mesh in meshes.items():
             if mesh.n_faces:
                 self._chunk_meshes[key] = mesh
                 updated[key] = mesh
+                removed.discard(key)
             elif self._chunk_meshes.pop(key, None) is not None:
-                removed.append(key)
-        return MeshUpdate(updated, removed)
+                removed.add(key)
+        return MeshUpdate(updated, sorted(removed))
 
     def chunk_meshes(self) -> dict[ChunkKey, Mesh]:
         """The current mesh of every non-empty chunk (after bringing it up to date)."""
@@ -103,9 +107,19 @@ class Mapper:
         mesh = self.extract_mesh()
         return Mesh(mesh.vertices, np.zeros((0, 3), np.int32), mesh.colors, mesh.labels, mesh.confidence)
 
+    def set_mesh_config(self, mesh_config: MeshConfig) -> None:
+        """Change the outlier threshold, colour mode or chunk size; the next update re-meshes all."""
+        self.config = dataclasses.replace(self.config, mesh=mesh_config)
+        self.mesher = ChunkMesher(self.map, mesh_config, self.label_map)
+        removed = list(self._chunk_meshes)
+        self._chunk_meshes = {}
+        self._pending_removed.extend(removed)
+        self.map.dirty |= self.map.active
+
     def reset(self) -> None:
         """Forget the whole map."""
         self.map.reset()
+        self._pending_removed.extend(self._chunk_meshes)
         self._chunk_meshes = {}
         self.n_frames = 0
 

@@ -1,0 +1,49 @@
+# jointfusion_ros mapper node parameters: every parameter of jointfusion_ros/ros/params.py,
+# with its default. Use: ros2 run jointfusion_ros mapper --ros-args --params-file config/mapper.yaml
+# [ro] = read-only after start.
+mapper:
+  ros__parameters:
+    voxel_size_m: 0.01  # voxel edge length [m] [ro]
+    truncation_m: 0.1  # TSDF truncation distance [m] [ro]
+    block_size: 8  # voxels per block edge [ro]
+    storage_dtype: "float16"  # storage of TSDF values and label scores: float16 | float32 [ro]
+    storage: "host"  # host (touched blocks move per frame) | device (all on the compute device) [ro]
+    device: "cpu"  # compute device: cpu | cuda | cuda:N [ro]
+    max_blocks: 400000  # memory budget [blocks]; farthest blocks are evicted past it [ro]
+    max_weight: 1000.0  # cap of the accumulated weight per voxel [ro]
+    fusion: "tsdf"  # fusion: tsdf (classic) | v1 | v2 | v3 (learned) [ro]
+    checkpoint: ""  # fusion network checkpoint; empty = the shipped weights [ro]
+    classic_distance: "ray"  # classic fusion distance: ray (projective) | normal (tangent plane) [ro]
+    classic_front_m: 0.1  # classic fusion window in front of the surface [m] [ro]
+    classic_back_m: 0.04  # classic fusion window behind the surface [m] [ro]
+    min_depth_m: 0.05  # depths below are invalid [m] [ro]
+    max_depth_m: 5.0  # depths above are invalid [m] [ro]
+    semantics: "none"  # none | topic (label and confidence images from topics) [ro]
+    label_map: "scannet20"  # label map name (config/labels/NAME.yaml) or path [ro]
+    min_weight: 2.0  # outlier filter: voxels with less accumulated weight are not meshed
+    color_mode: "label"  # mesh and point colours: label (palette) | rgb (fused colour)
+    mesh_chunk_blocks: 2  # blocks per mesh chunk edge (one marker per chunk) [ro]
+    world_frame: "map"  # frame id of the published map
+    mesh_rate_hz: 1.0  # mesh marker publishing rate [Hz]; 0 = off [ro]
+    points_rate_hz: 0.5  # point cloud publishing rate [Hz]; 0 = off [ro]
+    occupancy_rate_hz: 0.5  # occupancy grid publishing rate [Hz]; 0 = off [ro]
+    diagnostics_rate_hz: 1.0  # diagnostics publishing rate [Hz]; 0 = off [ro]
+    occupancy_resolution_m: 0.05  # occupancy grid cell size [m]
+    occupancy_z_min_m: 0.1  # lowest height of the occupancy band [m]
+    occupancy_z_max_m: 1.8  # highest height of the occupancy band [m]
+    depth_topic: "/camera/depth/image_raw"  # depth image (16UC1 mm or 32FC1 m) [ro]
+    color_topic: "/camera/color/image_raw"  # colour image (rgb8, bgr8, rgba8, bgra8); empty = none [ro]
+    info_topic: "/camera/depth/camera_info"  # camera info of the depth image [ro]
+    pose_topic: "/camera/pose"  # pose T_W_C of the optical frame [ro]
+    pose_type: "pose"  # pose message: pose (PoseStamped) | odometry (nav_msgs/Odometry) [ro]
+    label_topic: "/camera/semantic/image_raw"  # label image (mono8 or 16UC1 ids) [ro]
+    confidence_topic: "/camera/semantic/confidence"  # label confidence (32FC1); empty = 1 [ro]
+    input_qos: "sensor"  # input QoS: sensor (best effort, matches both) | reliable [ro]
+    sync_tolerance_s: 0.02  # largest stamp difference of one frame's messages [s]
+    sync_timeout_s: 1.0  # a depth image waits this long for its pose and images [s]
+    queue_policy: "latest"  # latest (drop backlog, live robots) | all (every frame, replay)
+    queue_size: 8  # synchroniser buffer per input [messages] [ro]
+    max_pose_jump_m: 1.0  # frames whose pose jumps farther within 1 s are dropped [m]
+    output_dir: "jointfusion_output"  # where ~/save_map writes mesh.ply, map.npz, ...
+    save_on_shutdown: false  # save the map to output_dir on SIGINT / SIGTERM
+    load_map_path: ""  # map.npz to continue from at start; empty = new map [ro]

@@ -1,0 +1,173 @@
+"""rosbag2 bags (MCAP or sqlite3) of RGB-D sequences, written and read with `rosbags`.
+
+Bags written here carry `metadata.yaml`, so ROS 2 tools open them, and use the topics of
+DESIGN.md §4.3. Messages are the Jazzy definitions from the rosbags type store.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import Reader, Writer
+from rosbags.rosbag2.enums import StoragePlugin
+from rosbags.typesys import Stores, get_typestore
+
+from jointfusion_ros.core.transforms import quaternion_from_matrix
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+IMAGE = "sensor_msgs/msg/Image"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+POSE = "geometry_msgs/msg/PoseStamped"
+ODOMETRY = "nav_msgs/msg/Odometry"
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be opened or read."""
+
+
+@dataclass(frozen=True)
+class BagTopics:
+    depth: str = "/camera/depth/image_raw"
+    color: str = "/camera/color/image_raw"
+    info: str = "/camera/depth/camera_info"
+    pose: str = "/camera/pose"
+    labels: str = "/camera/semantic/image_raw"
+    confidence: str = "/camera/semantic/confidence"
+
+
+@dataclass(frozen=True)
+class BagFrame:
+    """One time step to write: depth (H, W) metres, optional rgb, labels, confidence, pose."""
+
+    stamp_ns: int
+    depth_m: np.ndarray
+    K: np.ndarray
+    T_W_C: np.ndarray
+    rgb: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+
+
+def _header(stamp_ns: int, frame_id: str):  # noqa: ANN202 - rosbags dataclasses
+    Header = TYPESTORE.types["std_msgs/msg/Header"]
+    Time = TYPESTORE.types["builtin_interfaces/msg/Time"]
+    return Header(stamp=Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)),
+                  frame_id=frame_id)
+
+
+def image(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str):  # noqa: ANN201
+    """A rosbags sensor_msgs/Image from an array already in `encoding`'s dtype and channels."""
+    data = np.ascontiguousarray(pixels)
+    if data.dtype.byteorder == ">":
+        data = data.astype(data.dtype.newbyteorder("<"))
+    h, w = data.shape[:2]
+    channels = data.shape[2] if data.ndim == 3 else 1
+    return TYPESTORE.types[IMAGE](
+        header=_header(stamp_ns, frame_id), height=h, width=w, encoding=encoding, is_bigendian=0,
+        step=w * channels * data.itemsize, data=data.view(np.uint8).reshape(-1))
+
+
+def camera_info(K: np.ndarray, width: int, height: int, stamp_ns: int, frame_id: str):  # noqa: ANN201
+    Info = TYPESTORE.types[CAMERA_INFO]
+    ROI = TYPESTORE.types["sensor_msgs/msg/RegionOfInterest"]
+    P = np.zeros((3, 4))
+    P[:3, :3] = K
+    return Info(header=_header(stamp_ns, frame_id), height=height, width=width, distortion_model="plumb_bob",
+                d=np.zeros(5), k=np.asarray(K, np.float64).reshape(-1), r=np.eye(3).reshape(-1), p=P.reshape(-1),
+                binning_x=0, binning_y=0, roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+
+
+def pose_stamped(T_W_C: np.ndarray, stamp_ns: int, frame_id: str):  # noqa: ANN201
+    t = TYPESTORE.types
+    q = quaternion_from_matrix(T_W_C[:3, :3])
+    pose = t["geometry_msgs/msg/Pose"](
+        position=t["geometry_msgs/msg/Point"](x=float(T_W_C[0, 3]), y=float(T_W_C[1, 3]), z=float(T_W_C[2, 3])),
+        orientation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    return t[POSE](header=_header(stamp_ns, frame_id), pose=pose)
+
+
+def write_bag(path: str | Path, frames: Iterable[BagFrame], topics: BagTopics = BagTopics(),
+              depth_encoding: str = "16UC1", storage: str = "mcap", camera_frame: str = "camera_optical",
+              world_frame: str = "map") -> Path:
+    """Write a rosbag2 directory with depth, colour, camera info, pose and semantic topics.
+
+    Args:
+        path: the bag directory to create (must not exist).
+        frames: the time steps.
+        topics: topic names.
+        depth_encoding: "16UC1" (millimetres) or "32FC1" (metres).
+        storage: "mcap" or "sqlite3".
+    """
+    if depth_encoding not in ("16UC1", "32FC1"):
+        raise ValueError(f"depth_encoding must be 16UC1 or 32FC1, got {depth_encoding!r}")
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    path = Path(path)
+    conns: dict[str, object] = {}
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+
+        def put(topic: str, msgtype: str, msg: object, stamp: int) -> None:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            writer.write(conns[topic], stamp, TYPESTORE.serialize_cdr(msg, msgtype))
+
+        for f in frames:
+            h, w = f.depth_m.shape
+            if depth_encoding == "16UC1":
+                depth = np.clip(np.round(np.nan_to_num(f.depth_m, nan=0.0) * 1000.0), 0, 65535).astype(np.uint16)
+            else:
+                depth = f.depth_m.astype(np.float32)
+            put(topics.info, CAMERA_INFO, camera_info(f.K, w, h, f.stamp_ns, camera_frame), f.stamp_ns)
+            put(topics.pose, POSE, pose_stamped(f.T_W_C, f.stamp_ns, world_frame), f.stamp_ns)
+            put(topics.depth, IMAGE, image(depth, depth_encoding, f.stamp_ns, camera_frame), f.stamp_ns)
+            if f.rgb is not None:
+                put(topics.color, IMAGE, image(f.rgb.astype(np.uint8), "rgb8", f.stamp_ns, camera_frame), f.stamp_ns)
+            if f.labels is not None:
+                put(topics.labels, IMAGE, image(f.labels.astype(np.uint16), "16UC1", f.stamp_ns, camera_frame),
+                    f.stamp_ns)
+            if f.confidence is not None:
+                put(topics.confidence, IMAGE, image(f.confidence.astype(np.float32), "32FC1", f.stamp_ns,
+                                                    camera_frame), f.stamp_ns)
+    return path
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    raw: bytes
+
+    def decode(self) -> object:
+        return TYPESTORE.deserialize_cdr(self.raw, self.msgtype)
+
+
+def bag_topics(path: str | Path) -> dict[str, str]:
+    """topic -> message type of a bag."""
+    try:
+        with Reader(Path(path)) as reader:
+            return {c.topic: c.msgtype for c in reader.connections}
+    except Exception as exc:  # rosbags raises several types for unreadable bags
+        raise BagError(f"cannot open bag {path}: {exc}") from None
+
+
+def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Messages in log-time order (raw CDR; `BagMessage.decode` deserialises)."""
+    try:
+        reader = Reader(Path(path))
+        reader.open()
+    except Exception as exc:
+        raise BagError(f"cannot open bag {path}: {exc}") from None
+    try:
+        wanted = set(topics) if topics is not None else None
+        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        try:
+            for conn, stamp, raw in reader.messages(connections=conns):
+                yield BagMessage(conn.topic, conn.msgtype, int(stamp), bytes(raw))
+        except Exception as exc:
+            raise BagError(f"bag {path} is corrupt or truncated: {exc}") from None
+    finally:
+        reader.close()

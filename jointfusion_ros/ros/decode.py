@@ -1,0 +1,115 @@
+"""Message -> numpy conversions, duck-typed so they serve rclpy messages (the node) and rosbags
+messages (offline replay) alike. No ROS import here.
+
+Every function raises `ConversionError` (a `ValueError`) with a one-line reason on bad input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from jointfusion_ros.core.transforms import matrix_from_quaternion
+
+DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
+COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
+LABEL_ENCODINGS = ("mono8", "8UC1", "16UC1", "mono16")
+
+
+class ConversionError(ValueError):
+    """A message that cannot be converted."""
+
+
+def stamp_ns(header: object) -> int:
+    """Header stamp as integer nanoseconds."""
+    stamp = header.stamp  # type: ignore[attr-defined]
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _pixels(msg: object, dtype: np.dtype, channels: int) -> np.ndarray:
+    h, w = int(msg.height), int(msg.width)  # type: ignore[attr-defined]
+    step = int(msg.step)  # type: ignore[attr-defined]
+    if h <= 0 or w <= 0:
+        raise ConversionError(f"empty image ({w}x{h})")
+    itemsize = np.dtype(dtype).itemsize
+    row_bytes = w * channels * itemsize
+    if step < row_bytes:
+        raise ConversionError(f"image step {step} is smaller than a row ({row_bytes} bytes)")
+    buf = np.frombuffer(msg.data, dtype=np.uint8)  # type: ignore[attr-defined]
+    if buf.size < step * (h - 1) + row_bytes:
+        raise ConversionError(f"image data has {buf.size} bytes, expected {step * h} for {w}x{h}")
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(h, row_bytes), strides=(step, 1))
+    big = bool(getattr(msg, "is_bigendian", False))
+    out = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(">" if big else "<"))
+    return out.reshape(h, w, channels).astype(np.dtype(dtype).newbyteorder("="), copy=False)
+
+
+def depth_from_image(msg: object) -> np.ndarray:
+    """16UC1 (millimetres) or 32FC1 (metres) -> (H, W) float32 metres; NaN/inf/0 become 0."""
+    enc = str(msg.encoding)  # type: ignore[attr-defined]
+    if enc in ("16UC1", "mono16"):
+        depth = _pixels(msg, np.uint16, 1)[..., 0].astype(np.float32) / 1000.0
+    elif enc == "32FC1":
+        depth = _pixels(msg, np.float32, 1)[..., 0].copy()
+    else:
+        raise ConversionError(f"unsupported depth encoding {enc!r} (expected one of {', '.join(DEPTH_ENCODINGS)})")
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def rgb_from_image(msg: object) -> np.ndarray:
+    """rgb8 / bgr8 / rgba8 / bgra8 / mono8 -> (H, W, 3) uint8 RGB."""
+    enc = str(msg.encoding)  # type: ignore[attr-defined]
+    if enc == "rgb8":
+        return _pixels(msg, np.uint8, 3).copy()
+    if enc == "bgr8":
+        return _pixels(msg, np.uint8, 3)[..., ::-1].copy()
+    if enc == "rgba8":
+        return _pixels(msg, np.uint8, 4)[..., :3].copy()
+    if enc == "bgra8":
+        return _pixels(msg, np.uint8, 4)[..., 2::-1].copy()
+    if enc == "mono8":
+        return np.repeat(_pixels(msg, np.uint8, 1), 3, axis=2)
+    raise ConversionError(f"unsupported colour encoding {enc!r} (expected one of {', '.join(COLOR_ENCODINGS)})")
+
+
+def labels_from_image(msg: object) -> np.ndarray:
+    """mono8 / 8UC1 / 16UC1 / mono16 class ids -> (H, W) int64."""
+    enc = str(msg.encoding)  # type: ignore[attr-defined]
+    if enc in ("mono8", "8UC1"):
+        return _pixels(msg, np.uint8, 1)[..., 0].astype(np.int64)
+    if enc in ("16UC1", "mono16"):
+        return _pixels(msg, np.uint16, 1)[..., 0].astype(np.int64)
+    raise ConversionError(f"unsupported label encoding {enc!r} (expected one of {', '.join(LABEL_ENCODINGS)})")
+
+
+def confidence_from_image(msg: object) -> np.ndarray:
+    """32FC1 confidence -> (H, W) float32 in [0, 1] (NaN -> 0)."""
+    enc = str(msg.encoding)  # type: ignore[attr-defined]
+    if enc != "32FC1":
+        raise ConversionError(f"unsupported confidence encoding {enc!r} (expected 32FC1)")
+    conf = _pixels(msg, np.float32, 1)[..., 0]
+    return np.clip(np.nan_to_num(conf, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0).astype(np.float32)
+
+
+def intrinsics_from_camera_info(msg: object) -> tuple[np.ndarray, int, int]:
+    """CameraInfo -> (K (3, 3) float64, width, height)."""
+    k = np.asarray(msg.k, dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+    if k.size != 9:
+        raise ConversionError(f"CameraInfo.k has {k.size} entries, expected 9")
+    K = k.reshape(3, 3)
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0:
+        raise ConversionError("CameraInfo.k is not a valid pinhole matrix (fx, fy > 0, k[8] = 1)")
+    return K, int(msg.width), int(msg.height)  # type: ignore[attr-defined]
+
+
+def matrix_from_pose(pose: object) -> np.ndarray:
+    """geometry_msgs/Pose -> (4, 4) float64 T_W_C."""
+    p, q = pose.position, pose.orientation  # type: ignore[attr-defined]
+    t = np.array([p.x, p.y, p.z], dtype=np.float64)
+    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    norm = float(np.linalg.norm(quat))
+    if not (np.isfinite(t).all() and np.isfinite(quat).all()) or not math.isclose(norm, 1.0, abs_tol=1e-2):
+        raise ConversionError(f"pose is not finite or its quaternion is not unit length (|q| = {norm:.3g})")
+    return matrix_from_quaternion(quat / norm, t)

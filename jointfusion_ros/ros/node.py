@@ -1,0 +1,416 @@
+"""The `mapper` ROS 2 node: a thin adapter around `jointfusion_ros.core.Mapper`.
+
+Callbacks convert a message, hand it to the synchroniser and return; a worker thread runs
+`mapper.integrate(frame)`; timers publish what the mapper holds. DESIGN.md §4.3 is the interface.
+"""
+
+from __future__ import annotations
+
+import collections
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import OccupancyGrid, Odometry
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from jointfusion_ros.core.frame import Frame, FrameError
+from jointfusion_ros.core.mapper import Mapper, MapFileError
+from jointfusion_ros.core.occupancy import occupancy_grid
+from jointfusion_ros.outputs import write_outputs
+from jointfusion_ros.resources import load_label_map
+from jointfusion_ros.ros import decode, encode
+from jointfusion_ros.ros.params import PARAMS, help_text, mapper_config_from
+from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter, SyncedInputs
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     history=HistoryPolicy.KEEP_LAST)
+RELIABLE_INPUT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+class StartupError(RuntimeError):
+    """The node cannot start with its parameters (one-line reason)."""
+
+
+class MapperNode(Node):
+    """Subscribes to depth, colour, camera info and pose; publishes the semantic map."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("mapper", **kwargs)
+        for p in PARAMS:
+            self.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description, read_only=p.read_only))
+        self.p = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+        try:
+            config = mapper_config_from(self.p)
+        except ValueError as exc:
+            raise StartupError(f"bad parameter: {exc}") from None
+        if config.integrator.fusion != "tsdf":
+            raise StartupError(f"fusion {config.integrator.fusion!r} needs a trained network, which this version does "
+                               "not ship yet; use fusion:=tsdf")
+        if self.p["semantics"] not in ("none", "topic"):
+            raise StartupError(f"semantics must be none or topic, got {self.p['semantics']!r}")
+        if self.p["queue_policy"] not in ("latest", "all"):
+            raise StartupError(f"queue_policy must be latest or all, got {self.p['queue_policy']!r}")
+        try:
+            label_map = load_label_map(str(self.p["label_map"]))
+            self.mapper = Mapper(config, label_map)
+            if self.p["load_map_path"]:
+                self.mapper.load(self.p["load_map_path"])
+                self.get_logger().info(f"continuing from {self.p['load_map_path']} ({self.mapper.map.n_blocks} blocks)")
+        except (MapFileError, FileNotFoundError, ValueError) as exc:
+            raise StartupError(str(exc)) from None
+
+        self.lock = threading.Lock()  # guards the mapper
+        self.sync_lock = threading.Lock()
+        want = ("color",) if self.p["color_topic"] else ()
+        if self.p["semantics"] == "topic":
+            want += ("labels", "confidence") if self.p["confidence_topic"] else ("labels",)
+        self.sync = FrameSynchronizer(int(self.p["sync_tolerance_s"] * 1e9), int(self.p["sync_timeout_s"] * 1e9),
+                                      int(self.p["queue_size"]), want)
+        self.pose_filter = PoseJumpFilter(float(self.p["max_pose_jump_m"]))
+        self.drops: collections.Counter[str] = collections.Counter()
+        self.received: collections.Counter[str] = collections.Counter()
+        self.started_wall = time.monotonic()
+        self.work: collections.deque[tuple[SyncedInputs, float]] = collections.deque()
+        self.work_cv = threading.Condition()
+        self.stop = threading.Event()
+        self.receipt_wall: dict[int, float] = {}
+        self.integrated = 0
+        self.frame_times: collections.deque[float] = collections.deque(maxlen=50)
+        self.latencies_ms: collections.deque[float] = collections.deque(maxlen=50)
+        self.last_warn: dict[str, float] = {}
+        self.marker_ids = encode.MarkerIds()
+        self.mesh_subscribers = 0
+        self.full_resend = False
+
+        inputs = MutuallyExclusiveCallbackGroup()
+        outputs = MutuallyExclusiveCallbackGroup()
+        services = MutuallyExclusiveCallbackGroup()
+        qos = qos_profile_sensor_data if self.p["input_qos"] == "sensor" else RELIABLE_INPUT
+        self.create_subscription(Image, self.p["depth_topic"], self._on_depth, qos, callback_group=inputs)
+        self.create_subscription(CameraInfo, self.p["info_topic"], self._on_info, qos, callback_group=inputs)
+        if self.p["pose_type"] == "odometry":
+            self.create_subscription(Odometry, self.p["pose_topic"], self._on_odometry, qos, callback_group=inputs)
+        else:
+            self.create_subscription(PoseStamped, self.p["pose_topic"], self._on_pose, qos, callback_group=inputs)
+        if "color" in want:
+            self.create_subscription(Image, self.p["color_topic"], self._image_cb("color", decode.rgb_from_image), qos,
+                                     callback_group=inputs)
+        if "labels" in want:
+            self.create_subscription(Image, self.p["label_topic"], self._image_cb("labels", decode.labels_from_image),
+                                     qos, callback_group=inputs)
+        if "confidence" in want:
+            self.create_subscription(Image, self.p["confidence_topic"],
+                                     self._image_cb("confidence", decode.confidence_from_image), qos,
+                                     callback_group=inputs)
+
+        self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", LATCHED)
+        self.points_pub = self.create_publisher(PointCloud2, "~/points", LATCHED)
+        self.occupancy_pub = self.create_publisher(OccupancyGrid, "~/occupancy", LATCHED)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        for rate, fn in ((self.p["mesh_rate_hz"], self._publish_mesh), (self.p["points_rate_hz"], self._publish_points),
+                         (self.p["occupancy_rate_hz"], self._publish_occupancy),
+                         (self.p["diagnostics_rate_hz"], self._publish_diagnostics)):
+            if rate > 0:
+                self.create_timer(1.0 / rate, fn, callback_group=outputs)
+        self.create_service(Trigger, "~/save_map", self._on_save, callback_group=services)
+        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
+        self.create_service(Trigger, "~/resend_mesh", self._on_resend, callback_group=services)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self.worker = threading.Thread(target=self._work_loop, name="jointfusion-integrate", daemon=True)
+        self.worker.start()
+        self.get_logger().info(
+            f"mapping {self.p['depth_topic']} + {self.p['pose_topic']} at {config.map.voxel_size_m * 100:.1f} cm voxels "
+            f"on {config.map.device} ({self.p['queue_policy']} policy)")
+
+    # ------------------------------------------------------------------ inputs
+    def _warn(self, reason: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self.last_warn.get(reason, -1e9) > 2.0:
+            self.last_warn[reason] = now
+            self.get_logger().warning(f"{text} ({self.drops[reason]} so far)")
+
+    def _drop(self, reason: str, text: str) -> None:
+        self.drops[reason] += 1
+        self._warn(reason, text)
+
+    def _on_depth(self, msg: Image) -> None:
+        self.received["depth"] += 1
+        try:
+            depth = decode.depth_from_image(msg)
+            stamp = decode.stamp_ns(msg.header)
+        except decode.ConversionError as exc:
+            self._drop("bad_depth", f"dropped depth image: {exc}")
+            return
+        self.receipt_wall[stamp] = time.monotonic()
+        if len(self.receipt_wall) > 1000:
+            self.receipt_wall.pop(next(iter(self.receipt_wall)))
+        with self.sync_lock:
+            self.sync.add_depth(stamp, depth)
+            self._enqueue(self.sync.poll())
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        self.received["camera_info"] += 1
+        try:
+            K, w, h = decode.intrinsics_from_camera_info(msg)
+        except decode.ConversionError as exc:
+            self._drop("bad_camera_info", f"ignored camera info: {exc}")
+            return
+        with self.sync_lock:
+            self.sync.add_info(K, w, h)
+            self._enqueue(self.sync.poll())
+
+    def _add_pose(self, stamp: int, pose: Any) -> None:
+        self.received["pose"] += 1
+        try:
+            T = decode.matrix_from_pose(pose)
+        except decode.ConversionError as exc:
+            self._drop("bad_pose", f"ignored pose: {exc}")
+            return
+        with self.sync_lock:
+            self.sync.add("pose", stamp, T)
+            self._enqueue(self.sync.poll())
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        self._add_pose(decode.stamp_ns(msg.header), msg.pose)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        self._add_pose(decode.stamp_ns(msg.header), msg.pose.pose)
+
+    def _image_cb(self, stream: str, convert: Callable[[Any], Any]) -> Callable[[Image], None]:
+        def callback(msg: Image) -> None:
+            self.received[stream] += 1
+            try:
+                pixels = convert(msg)
+            except decode.ConversionError as exc:
+                self._drop(f"bad_{stream}", f"ignored {stream} image: {exc}")
+                return
+            with self.sync_lock:
+                self.sync.add(stream, decode.stamp_ns(msg.header), pixels)
+                self._enqueue(self.sync.poll())
+
+        return callback
+
+    def _enqueue(self, frames: list[SyncedInputs]) -> None:
+        for s in frames:
+            if not self.pose_filter.accept(s.stamp_ns, s.T_W_C):
+                self._drop("pose_jump", f"dropped frame: pose jumped more than {self.p['max_pose_jump_m']} m")
+                continue
+            with self.work_cv:
+                if self.p["queue_policy"] == "latest" and self.work:
+                    self.drops["backlog"] += len(self.work)
+                    self.work.clear()
+                elif len(self.work) >= 10000:
+                    self.work.popleft()
+                    self.drops["backlog"] += 1
+                self.work.append((s, self.receipt_wall.pop(s.stamp_ns, time.monotonic())))
+                self.work_cv.notify()
+
+    # ------------------------------------------------------------------ worker
+    def _work_loop(self) -> None:
+        while not self.stop.is_set():
+            with self.work_cv:
+                while not self.work and not self.stop.is_set():
+                    self.work_cv.wait(timeout=0.2)
+                if self.stop.is_set():
+                    return
+                s, received = self.work.popleft()
+            try:
+                frame = Frame(s.depth_m, s.K, s.T_W_C, stamp_ns=s.stamp_ns, rgb=s.rgb, labels=s.labels,
+                              confidence=s.confidence)
+            except FrameError as exc:
+                self._drop("bad_frame", f"dropped frame: {exc}")
+                continue
+            t0 = time.monotonic()
+            try:
+                with self.lock:
+                    self.mapper.integrate(frame)
+            except Exception as exc:  # never lose the map or the node to one bad frame
+                self._drop("integration_error", f"frame {s.stamp_ns} failed to integrate: {exc}")
+                continue
+            done = time.monotonic()
+            self.integrated += 1
+            self.frame_times.append(done - t0)
+            self.latencies_ms.append((done - received) * 1000.0)
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until the work queue is empty (used at shutdown)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self.work_cv:
+                if not self.work:
+                    return True
+            time.sleep(0.02)
+        return False
+
+    # ------------------------------------------------------------------ outputs
+    def _stamp(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _publish_mesh(self) -> None:
+        subs = self.mesh_pub.get_subscription_count()
+        resend = self.full_resend or subs > self.mesh_subscribers
+        self.mesh_subscribers = subs
+        with self.lock:
+            update = self.mapper.update_mesh()
+            updated = self.mapper.chunk_meshes() if resend else update.updated
+        self.full_resend = False
+        if not updated and not update.removed:
+            return
+        msg = encode.mesh_marker_array(updated, update.removed, self.marker_ids, self._stamp(), self.p["world_frame"])
+        self.mesh_pub.publish(msg)
+
+    def _publish_points(self) -> None:
+        with self.lock:
+            if self.mapper.n_frames == 0:
+                return
+            points = self.mapper.extract_points()
+        self.points_pub.publish(encode.pointcloud2_msg(points, self._stamp(), self.p["world_frame"]))
+
+    def _publish_occupancy(self) -> None:
+        with self.lock:
+            if self.mapper.n_frames == 0:
+                return
+            grid = occupancy_grid(self.mapper.map, self.p["occupancy_resolution_m"], self.p["occupancy_z_min_m"],
+                                  self.p["occupancy_z_max_m"], self.mapper.config.mesh.min_weight)
+        if grid.cells.size:
+            self.occupancy_pub.publish(encode.occupancy_msg(grid, self._stamp(), self.p["world_frame"]))
+
+    def all_drops(self) -> collections.Counter[str]:
+        with self.sync_lock:
+            return self.drops + self.sync.drops
+
+    def _publish_diagnostics(self) -> None:
+        elapsed = max(time.monotonic() - self.started_wall, 1e-6)
+        drops = self.all_drops()
+        fps = 1.0 / statistics.mean(self.frame_times) if self.frame_times else 0.0
+        values = {
+            "frames_integrated": self.integrated,
+            "processing_fps": f"{fps:.2f}",
+            "latency_ms_median": f"{statistics.median(self.latencies_ms):.1f}" if self.latencies_ms else "nan",
+            "frames_dropped": sum(drops.values()),
+            "blocks_allocated": self.mapper.map.n_blocks,
+            "map_bytes": self.mapper.map.storage_bytes,
+            "queue_length": len(self.work),
+        }
+        values.update({f"dropped_{k}": v for k, v in sorted(drops.items())})
+        values.update({f"rate_hz_{k}": f"{v / elapsed:.2f}" for k, v in sorted(self.received.items())})
+        status = DiagnosticStatus(name="jointfusion_ros: mapper", hardware_id=str(self.mapper.map.compute_device),
+                                  level=DiagnosticStatus.WARN if drops else DiagnosticStatus.OK,
+                                  message=f"{self.integrated} frames, {sum(drops.values())} dropped")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+    # ------------------------------------------------------------------ services and parameters
+    def save(self) -> Path:
+        out = Path(self.p["output_dir"])
+        with self.lock:
+            write_outputs(self.mapper, out)
+        return out
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            out = self.save()
+            response.success, response.message = True, f"saved to {out.resolve()}"
+        except OSError as exc:
+            response.success, response.message = False, f"save failed: {exc}"
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        with self.lock:
+            self.mapper.reset()
+        self.pose_filter.reset()
+        response.success, response.message = True, "map cleared"
+        return response
+
+    def _on_resend(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.full_resend = True
+        response.success, response.message = True, "the whole mesh goes out with the next update"
+        return response
+
+    def _on_set_parameters(self, params: list[Any]) -> SetParametersResult:
+        new = dict(self.p)
+        for prm in params:
+            if prm.name in new:
+                new[prm.name] = prm.value
+        try:
+            mesh = mapper_config_from(new).mesh
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if new["queue_policy"] not in ("latest", "all"):
+            return SetParametersResult(successful=False, reason="queue_policy must be latest or all")
+        if mesh != self.mapper.config.mesh:
+            with self.lock:
+                self.mapper.set_mesh_config(mesh)
+        with self.sync_lock:
+            self.sync.tolerance_ns = int(new["sync_tolerance_s"] * 1e9)
+            self.sync.timeout_ns = int(new["sync_timeout_s"] * 1e9)
+        self.pose_filter.max_jump_m = float(new["max_pose_jump_m"])
+        self.p = new
+        return SetParametersResult(successful=True)
+
+    def shutdown(self) -> None:
+        """Finish queued frames, stop the worker, save when asked to."""
+        self.wait_idle(5.0)
+        self.stop.set()
+        with self.work_cv:
+            self.work_cv.notify_all()
+        self.worker.join(timeout=10.0)
+        if self.p["save_on_shutdown"]:
+            out = self.save()
+            print(f"[mapper] map saved to {out.resolve()}", file=sys.stderr)
+
+
+def _wants_help(argv: list[str]) -> bool:
+    user = argv[1:]
+    if "--ros-args" in user:
+        user = user[: user.index("--ros-args")]
+    return "-h" in user or "--help" in user
+
+
+def main(args: list[str] | None = None) -> int:
+    argv = sys.argv if args is None else args
+    if _wants_help(argv):
+        print(help_text())
+        return 0
+    rclpy.init(args=argv)
+    node: MapperNode | None = None
+    code = 0
+    try:
+        node = MapperNode()
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except StartupError as exc:
+        print(f"mapper: error: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+__all__ = ["MapperNode", "main"]

@@ -1,0 +1,122 @@
+"""The node's one parameter table (name, default, description, read-only), mirrored by
+`config/mapper.yaml` (a test keeps the two equal).
+
+This module imports nothing from ROS, so `mapper --help` and the tests can read it anywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: Any
+    description: str
+    read_only: bool = False
+
+
+PARAMS: tuple[Param, ...] = (
+    # map (structural: fixed at start)
+    Param("voxel_size_m", 0.01, "voxel edge length [m]", True),
+    Param("truncation_m", 0.1, "TSDF truncation distance [m]", True),
+    Param("block_size", 8, "voxels per block edge", True),
+    Param("storage_dtype", "float16", "storage of TSDF values and label scores: float16 | float32", True),
+    Param("storage", "host", "host (touched blocks move per frame) | device (all on the compute device)", True),
+    Param("device", "cpu", "compute device: cpu | cuda | cuda:N", True),
+    Param("max_blocks", 400000, "memory budget [blocks]; farthest blocks are evicted past it", True),
+    Param("max_weight", 1000.0, "cap of the accumulated weight per voxel", True),
+    # fusion
+    Param("fusion", "tsdf", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True),
+    Param("checkpoint", "", "fusion network checkpoint; empty = the shipped weights", True),
+    Param("classic_distance", "ray", "classic fusion distance: ray (projective) | normal (tangent plane)", True),
+    Param("classic_front_m", 0.1, "classic fusion window in front of the surface [m]", True),
+    Param("classic_back_m", 0.04, "classic fusion window behind the surface [m]", True),
+    Param("min_depth_m", 0.05, "depths below are invalid [m]", True),
+    Param("max_depth_m", 5.0, "depths above are invalid [m]", True),
+    Param("semantics", "none", "none | topic (label and confidence images from topics)", True),
+    Param("label_map", "scannet20", "label map name (config/labels/NAME.yaml) or path", True),
+    # meshing and outputs
+    Param("min_weight", 2.0, "outlier filter: voxels with less accumulated weight are not meshed"),
+    Param("color_mode", "label", "mesh and point colours: label (palette) | rgb (fused colour)"),
+    Param("mesh_chunk_blocks", 2, "blocks per mesh chunk edge (one marker per chunk)", True),
+    Param("world_frame", "map", "frame id of the published map"),
+    Param("mesh_rate_hz", 1.0, "mesh marker publishing rate [Hz]; 0 = off", True),
+    Param("points_rate_hz", 0.5, "point cloud publishing rate [Hz]; 0 = off", True),
+    Param("occupancy_rate_hz", 0.5, "occupancy grid publishing rate [Hz]; 0 = off", True),
+    Param("diagnostics_rate_hz", 1.0, "diagnostics publishing rate [Hz]; 0 = off", True),
+    Param("occupancy_resolution_m", 0.05, "occupancy grid cell size [m]"),
+    Param("occupancy_z_min_m", 0.1, "lowest height of the occupancy band [m]"),
+    Param("occupancy_z_max_m", 1.8, "highest height of the occupancy band [m]"),
+    # inputs
+    Param("depth_topic", "/camera/depth/image_raw", "depth image (16UC1 mm or 32FC1 m)", True),
+    Param("color_topic", "/camera/color/image_raw", "colour image (rgb8, bgr8, rgba8, bgra8); empty = none", True),
+    Param("info_topic", "/camera/depth/camera_info", "camera info of the depth image", True),
+    Param("pose_topic", "/camera/pose", "pose T_W_C of the optical frame", True),
+    Param("pose_type", "pose", "pose message: pose (PoseStamped) | odometry (nav_msgs/Odometry)", True),
+    Param("label_topic", "/camera/semantic/image_raw", "label image (mono8 or 16UC1 ids)", True),
+    Param("confidence_topic", "/camera/semantic/confidence", "label confidence (32FC1); empty = 1", True),
+    Param("input_qos", "sensor", "input QoS: sensor (best effort, matches both) | reliable", True),
+    Param("sync_tolerance_s", 0.02, "largest stamp difference of one frame's messages [s]"),
+    Param("sync_timeout_s", 1.0, "a depth image waits this long for its pose and images [s]"),
+    Param("queue_policy", "latest", "latest (drop backlog, live robots) | all (every frame, replay)"),
+    Param("queue_size", 8, "synchroniser buffer per input [messages]", True),
+    Param("max_pose_jump_m", 1.0, "frames whose pose jumps farther within 1 s are dropped [m]"),
+    # persistence
+    Param("output_dir", "jointfusion_output", "where ~/save_map writes mesh.ply, map.npz, ..."),
+    Param("save_on_shutdown", False, "save the map to output_dir on SIGINT / SIGTERM"),
+    Param("load_map_path", "", "map.npz to continue from at start; empty = new map", True),
+)
+
+PARAM_BY_NAME = {p.name: p for p in PARAMS}
+
+
+def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
+    """Build the core configuration from parameter values (missing ones take defaults)."""
+    v = {p.name: values.get(p.name, p.default) for p in PARAMS}
+    return MapperConfig(
+        map=MapConfig(
+            voxel_size_m=float(v["voxel_size_m"]),
+            truncation_m=float(v["truncation_m"]),
+            block_size=int(v["block_size"]),
+            storage_dtype=str(v["storage_dtype"]),
+            storage=str(v["storage"]),
+            device=str(v["device"]),
+            max_blocks=int(v["max_blocks"]),
+            max_weight=float(v["max_weight"]),
+        ),
+        integrator=IntegratorConfig(
+            fusion=str(v["fusion"]),
+            classic_distance=str(v["classic_distance"]),
+            classic_front_m=float(v["classic_front_m"]),
+            classic_back_m=float(v["classic_back_m"]),
+            min_depth_m=float(v["min_depth_m"]),
+            max_depth_m=float(v["max_depth_m"]),
+        ),
+        mesh=MeshConfig(
+            min_weight=float(v["min_weight"]),
+            color_mode=str(v["color_mode"]),
+            chunk_blocks=int(v["mesh_chunk_blocks"]),
+        ),
+    )
+
+
+def help_text() -> str:
+    """The parameter table as `mapper --help` prints it."""
+    width = max(len(p.name) for p in PARAMS)
+    lines = [
+        "usage: mapper [--ros-args --params-file config/mapper.yaml -p NAME:=VALUE -r FROM:=TO ...]",
+        "",
+        "jointfusion_ros mapper node: depth + colour + pose in, semantic mesh markers, labelled point",
+        "cloud, occupancy grid and diagnostics out. Services: ~/save_map, ~/reset (std_srvs/Trigger).",
+        "",
+        "parameters (name, default, description; [ro] = read-only after start):",
+    ]
+    for p in PARAMS:
+        ro = " [ro]" if p.read_only else ""
+        lines.append(f"  {p.name:<{width}}  {p.default!r:<28} {p.description}{ro}")
+    return "\n".join(lines)

@@ -1,0 +1,85 @@
+"""`jointfusion play`: publish a bag's messages over DDS with their original timing (x rate)."""
+
+from __future__ import annotations
+
+import importlib
+import time
+from typing import Any
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+
+from jointfusion_ros.data.bags import bag_topics, read_bag
+
+
+def message_class(msgtype: str) -> Any:
+    """'sensor_msgs/msg/Image' -> the rclpy message class."""
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, max_loops: int | None = None,
+         topics: list[str] | None = None) -> int:
+    """Publish the bag; returns the number of messages published. Loops re-stamp headers so
+    stamps keep increasing."""
+    if not rate > 0:
+        raise ValueError(f"rate must be positive, got {rate}")
+    types = bag_topics(bag)
+    if topics:
+        missing = [t for t in topics if t not in types]
+        if missing:
+            raise ValueError(f"topics not in the bag: {', '.join(missing)}")
+        types = {t: types[t] for t in topics}
+    node = Node("jointfusion_play")
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+    classes = {t: message_class(ty) for t, ty in types.items()}
+    pubs = {t: node.create_publisher(classes[t], t, qos) for t in types}
+    end = time.monotonic() + wait_s
+    while time.monotonic() < end and not all(p.get_subscription_count() > 0 for p in pubs.values()):
+        time.sleep(0.05)
+    count = 0
+    loop_index = 0
+    offset_ns = 0
+    try:
+        while True:
+            first_log: int | None = None
+            last_log = 0
+            start = time.monotonic()
+            for m in read_bag(bag, list(types)):
+                if first_log is None:
+                    first_log = m.log_time_ns
+                last_log = m.log_time_ns
+                due = start + (m.log_time_ns - first_log) / 1e9 / rate
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                payload: Any = m.raw
+                if loop_index and offset_ns:
+                    msg = deserialize_message(m.raw, classes[m.topic])
+                    if hasattr(msg, "header"):
+                        t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec + offset_ns * loop_index
+                        msg.header.stamp.sec, msg.header.stamp.nanosec = t // 1_000_000_000, t % 1_000_000_000
+                    payload = serialize_message(msg)
+                pubs[m.topic].publish(payload)
+                count += 1
+            loop_index += 1
+            offset_ns = max(last_log - (first_log or 0), 1) + 100_000_000
+            if not loop or (max_loops is not None and loop_index >= max_loops):
+                break
+    finally:
+        node.destroy_node()
+    return count
+
+
+def main_play(bag: str, rate: float, loop: bool, wait_s: float, max_loops: int | None) -> int:
+    rclpy.init()
+    try:
+        n = play(bag, rate, loop, wait_s, max_loops)
+        print(f"published {n} messages from {bag}")
+    except KeyboardInterrupt:
+        pass
+    finally:
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,196 @@
+"""Approximate-time assembly of frames from separately arriving inputs (no message_filters wheel
+exists here). Pure Python, no ROS import: the node and the offline replay share it.
+
+A depth image is the pivot of a frame. It needs the latest camera info and a pose whose stamp is
+within the tolerance; colour, labels and confidence are matched the same way when their streams
+are alive, and left out after the timeout otherwise. Time is stamp time (so replay at any rate
+behaves the same). Every dropped depth image is counted by reason.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+STREAMS = ("pose", "color", "labels", "confidence")
+
+
+@dataclass(frozen=True)
+class SyncedInputs:
+    """Everything one frame needs, matched by stamp."""
+
+    stamp_ns: int
+    depth_m: np.ndarray
+    K: np.ndarray
+    T_W_C: np.ndarray
+    rgb: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+
+
+class _Buffer:
+    """Stamp-sorted bounded buffer of (stamp, payload)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.stamps: list[int] = []
+        self.items: list[Any] = []
+        self.last_seen_ns: int | None = None
+
+    def add(self, stamp: int, payload: Any) -> None:
+        i = bisect.bisect_right(self.stamps, stamp)
+        self.stamps.insert(i, stamp)
+        self.items.insert(i, payload)
+        if len(self.stamps) > self.size:
+            del self.stamps[0], self.items[0]
+        self.last_seen_ns = stamp if self.last_seen_ns is None else max(self.last_seen_ns, stamp)
+
+    def nearest(self, stamp: int) -> tuple[int, Any, bool] | None:
+        """(stamp, payload, final) of the nearest entry; final when an entry at or after `stamp`
+        exists (in-order arrival: nothing closer can come)."""
+        if not self.stamps:
+            return None
+        i = bisect.bisect_left(self.stamps, stamp)
+        cands = [j for j in (i - 1, i) if 0 <= j < len(self.stamps)]
+        j = min(cands, key=lambda k: abs(self.stamps[k] - stamp))
+        return self.stamps[j], self.items[j], self.stamps[-1] >= stamp
+
+
+class FrameSynchronizer:
+    """Matches depth images with camera info, pose and optional images.
+
+    Args:
+        tolerance_ns: largest stamp difference to the depth image.
+        timeout_ns: how long (stamp time) a depth image waits for its matches.
+        queue_size: buffered messages per input (the oldest go first).
+        want: the optional streams to match ("color", "labels", "confidence").
+    """
+
+    def __init__(self, tolerance_ns: int, timeout_ns: int, queue_size: int, want: tuple[str, ...] = ()) -> None:
+        unknown = set(want) - set(STREAMS)
+        if unknown:
+            raise ValueError(f"unknown streams {sorted(unknown)}")
+        self.tolerance_ns = int(tolerance_ns)
+        self.timeout_ns = int(timeout_ns)
+        self.queue_size = int(queue_size)
+        self.want = tuple(want)
+        self.buffers = {name: _Buffer(queue_size) for name in STREAMS}
+        self.info: tuple[np.ndarray, int, int] | None = None
+        self.pending: list[tuple[int, np.ndarray]] = []
+        self.drops: Counter[str] = Counter()
+        self.missing_optional: Counter[str] = Counter()
+        self.last_emitted_ns: int | None = None
+        self.now_ns = 0
+
+    # ------------------------------------------------------------------ inputs
+    def add_info(self, K: np.ndarray, width: int, height: int) -> None:
+        self.info = (K, int(width), int(height))
+
+    def add(self, stream: str, stamp: int, payload: Any) -> None:
+        """Add a pose (4x4), colour, label or confidence image."""
+        self.buffers[stream].add(int(stamp), payload)
+        self.now_ns = max(self.now_ns, int(stamp))
+
+    def add_depth(self, stamp: int, depth_m: np.ndarray) -> None:
+        stamp = int(stamp)
+        if self.last_emitted_ns is not None and stamp <= self.last_emitted_ns:
+            self.drops["out_of_order"] += 1
+            return
+        bisect.insort(self.pending, (stamp, depth_m), key=lambda x: x[0])
+        while len(self.pending) > self.queue_size:
+            self.pending.pop(0)
+            self.drops["sync_overflow"] += 1
+        self.now_ns = max(self.now_ns, stamp)
+
+    # ------------------------------------------------------------------ matching
+    def poll(self, flush: bool = False) -> list[SyncedInputs]:
+        """Frames that are complete (or, with `flush`, everything that can still be matched)."""
+        out: list[SyncedInputs] = []
+        while self.pending:
+            stamp, depth = self.pending[0]
+            expired = flush or self.now_ns - stamp > self.timeout_ns
+            state, frame = self._match(stamp, depth, expired)
+            if state == "wait":
+                break
+            self.pending.pop(0)
+            if state == "drop":
+                continue
+            assert frame is not None
+            if self.last_emitted_ns is not None and stamp <= self.last_emitted_ns:
+                self.drops["out_of_order"] += 1
+                continue
+            self.last_emitted_ns = stamp
+            out.append(frame)
+        return out
+
+    def _match(self, stamp: int, depth: np.ndarray, expired: bool) -> tuple[str, SyncedInputs | None]:
+        if self.info is None:
+            if expired:
+                self.drops["no_camera_info"] += 1
+                return "drop", None
+            return "wait", None
+        K, width, height = self.info
+        if depth.shape != (height, width):
+            self.drops["size_mismatch"] += 1
+            return "drop", None
+        matched: dict[str, Any] = {}
+        for name in ("pose",) + self.want:
+            buf = self.buffers[name]
+            hit = buf.nearest(stamp)
+            ok = hit is not None and abs(hit[0] - stamp) <= self.tolerance_ns
+            if ok and (hit[2] or expired):  # type: ignore[index]
+                matched[name] = hit[1]  # type: ignore[index]
+                continue
+            hopeless = hit is not None and not ok and buf.stamps[-1] > stamp + self.tolerance_ns
+            alive = buf.last_seen_ns is not None and self.now_ns - buf.last_seen_ns <= 2 * self.timeout_ns
+            if name == "pose":
+                if hopeless or expired:
+                    self.drops["no_pose"] += 1
+                    return "drop", None
+                return "wait", None
+            if ok and not expired:
+                return "wait", None
+            if not hopeless and alive and not expired:
+                return "wait", None
+            self.missing_optional[name] += 1
+        for name in ("color", "labels", "confidence"):
+            img = matched.get(name)
+            if img is not None and img.shape[:2] != depth.shape:
+                self.drops["size_mismatch"] += 1
+                return "drop", None
+        if "confidence" in matched and "labels" not in matched:
+            matched.pop("confidence")
+        return "ok", SyncedInputs(
+            stamp_ns=stamp,
+            depth_m=depth,
+            K=K,
+            T_W_C=matched["pose"],
+            rgb=matched.get("color"),
+            labels=matched.get("labels"),
+            confidence=matched.get("confidence"),
+        )
+
+
+class PoseJumpFilter:
+    """Rejects a pose that jumps more than `max_jump_m` from the last accepted one within
+    `window_ns` (a glitch of the pose source), so one bad pose cannot smear the map."""
+
+    def __init__(self, max_jump_m: float, window_ns: int = 1_000_000_000) -> None:
+        self.max_jump_m = float(max_jump_m)
+        self.window_ns = int(window_ns)
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def accept(self, stamp_ns: int, T_W_C: np.ndarray) -> bool:
+        if self._last is not None and self.max_jump_m > 0:
+            last_stamp, last_t = self._last
+            if abs(stamp_ns - last_stamp) <= self.window_ns and np.linalg.norm(T_W_C[:3, 3] - last_t) > self.max_jump_m:
+                return False
+        self._last = (int(stamp_ns), np.asarray(T_W_C[:3, 3], dtype=np.float64).copy())
+        return True
+
+    def reset(self) -> None:
+        self._last = None
