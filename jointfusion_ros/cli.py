@@ -34,7 +34,7 @@ def _demo_frames(n_frames: int, width: int, height: int, palette: np.ndarray) ->
     for i, T in enumerate(poses):
         depth, labels = scene.render(K, T, height, width)
         rgb = scene.render_rgb(K, T, depth, labels, palette)
-        frames.append(Frame(depth, K, T, stamp_ns=i * 33_333_333, rgb=rgb, labels=labels))
+        frames.append(Frame(depth, K, T, stamp_ns=1_700_000_000_000_000_000 + i * 200_000_000, rgb=rgb, labels=labels))
     return scene, frames
 
 
@@ -156,6 +156,45 @@ def cmd_bench_integrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from jointfusion_ros.core.labels import LabelMap
+    from jointfusion_ros.evaluation.io import MeshFileError, read_labelled_ply
+    from jointfusion_ros.evaluation.metrics import geometry_scores, sample_surface, semantic_scores
+
+    try:
+        gt = read_labelled_ply(args.gt)
+        pred = read_labelled_ply(args.mesh)
+    except MeshFileError as exc:
+        raise CliError(str(exc)) from None
+    if gt.n_faces == 0:
+        raise CliError(f"{args.gt}: the ground truth must be a mesh with faces")
+    label_map = load_label_map()
+    if args.labels:
+        try:
+            label_map = LabelMap.from_dict(json.loads(Path(args.labels).read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CliError(f"{args.labels}: not a readable labels.json ({exc})") from None
+    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, args.samples, seed=0)
+    gt_lab = gt.labels[gt.faces[gt_face, 0]]
+    if pred.n_faces:
+        pred_pts, pred_face = sample_surface(pred.vertices, pred.faces, args.samples, seed=1)
+    else:
+        pred_pts = pred.vertices.astype(np.float64)
+    geo = geometry_scores(pred_pts, gt_pts, tuple(args.taus))
+    sem = semantic_scores(gt_pts, gt_lab, pred.vertices.astype(np.float64), pred.labels, label_map.ids)
+    result = {"geometry": geo.to_dict(), "semantics": sem.to_dict(label_map.names),
+              "gt": str(args.gt), "mesh": str(args.mesh), "samples": args.samples}
+    print("| tau (cm) | precision | recall | F-score |")
+    print("|---|---|---|---|")
+    for t, p, r, f in zip(geo.taus_m, geo.precision, geo.recall, geo.fscore):
+        print(f"| {t * 100:g} | {p:.1f} | {r:.1f} | {f:.1f} |")
+    print(f"accuracy {geo.accuracy_m * 100:.2f} cm, completion {geo.completion_m * 100:.2f} cm, "
+          f"mIoU {sem.miou:.1f}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jointfusion", description="Joint 3D reconstruction and semantic mapping.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -192,6 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("--max-loops", type=int, default=None, help="stop after this many loops")
     play.add_argument("--wait", type=float, default=2.0, help="seconds to wait for subscribers (default: 2)")
     play.set_defaults(func=cmd_play)
+
+    ev = sub.add_parser("eval", help="F-score and semantic IoU of a mesh against a ground-truth mesh")
+    ev.add_argument("--gt", required=True, help="ground-truth mesh PLY (vertex property 'label' for semantics)")
+    ev.add_argument("mesh", help="predicted mesh PLY (mesh.ply)")
+    ev.add_argument("--labels", default=None, help="labels.json naming the classes (default: scannet20)")
+    ev.add_argument("--samples", type=int, default=200000, help="surface samples per mesh (default: 200000)")
+    ev.add_argument("--taus", type=float, nargs="+", default=[0.01, 0.02, 0.05], help="thresholds in metres")
+    ev.add_argument("--out", default=None, help="write the scores as JSON here")
+    ev.set_defaults(func=cmd_eval)
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

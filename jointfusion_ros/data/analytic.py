@@ -160,6 +160,25 @@ class AnalyticScene:
         return pts
 
 
+def ground_truth_mesh(scene: AnalyticScene, lo: np.ndarray, hi: np.ndarray, step_m: float, palette: np.ndarray):
+    """The scene surface inside [lo, hi] by marching cubes of the exact SDF, with labels.
+
+    Returns a `jointfusion_ros.core.meshing.Mesh` (vertex labels from the nearest primitive).
+    """
+    from skimage.measure import marching_cubes
+
+    from jointfusion_ros.core.meshing import Mesh
+
+    axes = [np.arange(lo[i], hi[i] + step_m / 2, step_m) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    sdf = scene.sdf(grid.reshape(-1, 3)).reshape(grid.shape[:3]).astype(np.float32)
+    verts, faces, _, _ = marching_cubes(sdf, 0.0, spacing=(step_m,) * 3)
+    verts = verts + np.asarray(lo)
+    labels = scene.label_at(verts.astype(np.float64))
+    return Mesh(verts.astype(np.float32), faces.astype(np.int32), palette[np.clip(labels, 0, len(palette) - 1)],
+                labels.astype(np.int64), np.ones(len(verts), np.float32))
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """T_W_C of an optical-frame camera (x right, y down, z forward) at `eye` looking at `target`."""
     z = np.asarray(target, np.float64) - np.asarray(eye, np.float64)

@@ -82,6 +82,7 @@ class MapperNode(Node):
                                       int(self.p["queue_size"]), want)
         self.pose_filter = PoseJumpFilter(float(self.p["max_pose_jump_m"]))
         self.drops: collections.Counter[str] = collections.Counter()
+        self.errors: collections.Counter[str] = collections.Counter()
         self.received: collections.Counter[str] = collections.Counter()
         self.started_wall = time.monotonic()
         self.work: collections.deque[tuple[SyncedInputs, float]] = collections.deque()
@@ -125,7 +126,7 @@ class MapperNode(Node):
                          (self.p["occupancy_rate_hz"], self._publish_occupancy),
                          (self.p["diagnostics_rate_hz"], self._publish_diagnostics)):
             if rate > 0:
-                self.create_timer(1.0 / rate, fn, callback_group=outputs)
+                self.create_timer(1.0 / rate, self._guarded(fn), callback_group=outputs)
         self.create_service(Trigger, "~/save_map", self._on_save, callback_group=services)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
         self.create_service(Trigger, "~/resend_mesh", self._on_resend, callback_group=services)
@@ -142,7 +143,7 @@ class MapperNode(Node):
         now = time.monotonic()
         if now - self.last_warn.get(reason, -1e9) > 2.0:
             self.last_warn[reason] = now
-            self.get_logger().warning(f"{text} ({self.drops[reason]} so far)")
+            self.get_logger().warning(f"{text} ({self.drops[reason] + self.errors[reason]} so far)")
 
     def _drop(self, reason: str, text: str) -> None:
         self.drops[reason] += 1
@@ -258,6 +259,20 @@ class MapperNode(Node):
         return False
 
     # ------------------------------------------------------------------ outputs
+    def _guarded(self, fn: Callable[[], None]) -> Callable[[], None]:
+        """A timer callback that logs its failures instead of ending the node (and is quiet once
+        the context is shutting down)."""
+
+        def run() -> None:
+            try:
+                fn()
+            except Exception as exc:
+                if self.context.ok():
+                    self.errors[fn.__name__] += 1
+                    self._warn(fn.__name__, f"{fn.__name__} failed: {exc}")
+
+        return run
+
     def _stamp(self) -> int:
         return self.get_clock().now().nanoseconds
 
@@ -308,6 +323,7 @@ class MapperNode(Node):
             "queue_length": len(self.work),
         }
         values.update({f"dropped_{k}": v for k, v in sorted(drops.items())})
+        values.update({f"errors_{k}": v for k, v in sorted(self.errors.items())})
         values.update({f"rate_hz_{k}": f"{v / elapsed:.2f}" for k, v in sorted(self.received.items())})
         status = DiagnosticStatus(name="jointfusion_ros: mapper", hardware_id=str(self.mapper.map.compute_device),
                                   level=DiagnosticStatus.WARN if drops else DiagnosticStatus.OK,
@@ -372,6 +388,9 @@ class MapperNode(Node):
         with self.work_cv:
             self.work_cv.notify_all()
         self.worker.join(timeout=10.0)
+        drops = self.all_drops()
+        print(f"[mapper] {self.integrated} frames integrated, {sum(drops.values())} dropped "
+              f"({', '.join(f'{k}: {v}' for k, v in sorted(drops.items())) or 'none'})", file=sys.stderr)
         if self.p["save_on_shutdown"]:
             out = self.save()
             print(f"[mapper] map saved to {out.resolve()}", file=sys.stderr)
@@ -391,6 +410,7 @@ def main(args: list[str] | None = None) -> int:
         return 0
     rclpy.init(args=argv)
     node: MapperNode | None = None
+    executor: MultiThreadedExecutor | None = None
     code = 0
     try:
         node = MapperNode()
@@ -403,6 +423,8 @@ def main(args: list[str] | None = None) -> int:
         print(f"mapper: error: {exc}", file=sys.stderr)
         code = 1
     finally:
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
         if node is not None:
             node.shutdown()
             node.destroy_node()

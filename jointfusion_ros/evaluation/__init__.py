@@ -1,0 +1,1 @@
+"""Metrics (F-score, semantic IoU) and reports."""
