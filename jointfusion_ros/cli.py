@@ -26,6 +26,12 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+def one_line(exc: BaseException, limit: int = 400) -> str:
+    """An exception's message folded onto one line (and shortened)."""
+    text = " ".join(str(exc).split()) or exc.__class__.__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _demo_frames(n_frames: int, width: int, height: int, palette: np.ndarray) -> tuple[analytic.AnalyticScene, list[Frame]]:
     scene = analytic.demo_room()
     K = analytic.pinhole(width, height, hfov_deg=90.0 if width == height else 75.0)
@@ -159,7 +165,7 @@ def cmd_bench_integrate(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from jointfusion_ros.core.labels import LabelMap
     from jointfusion_ros.evaluation.io import MeshFileError, read_labelled_ply
-    from jointfusion_ros.evaluation.metrics import geometry_scores, sample_surface, semantic_scores
+    from jointfusion_ros.evaluation.metrics import mesh_scores, sample_surface, semantic_scores
 
     try:
         gt = read_labelled_ply(args.gt)
@@ -174,13 +180,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             label_map = LabelMap.from_dict(json.loads(Path(args.labels).read_text()))
         except (OSError, json.JSONDecodeError) as exc:
             raise CliError(f"{args.labels}: not a readable labels.json ({exc})") from None
+    geo = mesh_scores(pred.vertices, pred.faces, gt.vertices, gt.faces, args.samples, tuple(args.taus))
     gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, args.samples, seed=0)
     gt_lab = gt.labels[gt.faces[gt_face, 0]]
-    if pred.n_faces:
-        pred_pts, pred_face = sample_surface(pred.vertices, pred.faces, args.samples, seed=1)
-    else:
-        pred_pts = pred.vertices.astype(np.float64)
-    geo = geometry_scores(pred_pts, gt_pts, tuple(args.taus))
     sem = semantic_scores(gt_pts, gt_lab, pred.vertices.astype(np.float64), pred.labels, label_map.ids)
     result = {"geometry": geo.to_dict(), "semantics": sem.to_dict(label_map.names),
               "gt": str(args.gt), "mesh": str(args.mesh), "samples": args.samples}
@@ -259,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (CliError, MapFileError, FileNotFoundError, ValueError) as exc:
-        print(f"jointfusion {args.command}: error: {exc}", file=sys.stderr)
+        print(f"jointfusion {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"jointfusion {args.command}: interrupted", file=sys.stderr)

@@ -31,6 +31,60 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 
     return np.einsum("nk,nkd->nd", bary, tri[face]), face
 
 
+def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest point to each p (..., 3) on the triangle (a, b, c) (..., 3) (Ericson, RTCD 5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = 1.0 / (va + vb + vc)
+        v_in, w_in = vb * denom, vc * denom
+        out = a + ab * v_in[..., None] + ac * w_in[..., None]  # inside the face
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    # edges (later assignments take precedence in the order of the regions' tests)
+    on_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+    out = np.where(on_bc[..., None], b + (c - b) * np.nan_to_num(t_bc)[..., None], out)
+    on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    out = np.where(on_ac[..., None], a + ac * np.nan_to_num(t_ac)[..., None], out)
+    on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    out = np.where(on_ab[..., None], a + ab * np.nan_to_num(t_ab)[..., None], out)
+    # vertices
+    out = np.where(((d6 >= 0) & (d5 <= d6))[..., None], c, out)
+    out = np.where(((d3 >= 0) & (d4 <= d3))[..., None], b, out)
+    out = np.where(((d1 <= 0) & (d2 <= 0))[..., None], a, out)
+    return out
+
+
+def point_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
+                        chunk: int = 65536) -> np.ndarray:
+    """Distance from each point (N, 3) to a triangle mesh: exact over the k triangles with the
+    nearest centroids (the nearest triangle is among them unless triangles are far larger than
+    the distances of interest)."""
+    if faces.shape[0] == 0:
+        return cKDTree(vertices).query(points)[0] if len(vertices) else np.full(len(points), np.inf)
+    v = vertices.astype(np.float64)
+    tri = v[faces]
+    tree = cKDTree(tri.mean(axis=1))
+    k = min(k, faces.shape[0])
+    out = np.empty(len(points))
+    for start in range(0, len(points), chunk):
+        p = points[start : start + chunk].astype(np.float64)
+        _, idx = tree.query(p, k=k)
+        idx = idx.reshape(len(p), k)
+        t = tri[idx]
+        q = closest_points_on_triangles(p[:, None, :], t[..., 0, :], t[..., 1, :], t[..., 2, :])
+        out[start : start + chunk] = np.linalg.norm(q - p[:, None, :], axis=-1).min(axis=1)
+    return out
+
+
 @dataclass(frozen=True)
 class GeometryScores:
     """Per threshold tau: precision, recall, F (percent); plus mean distances (m)."""
@@ -55,13 +109,16 @@ class GeometryScores:
         }
 
 
-def geometry_scores(pred_points: np.ndarray, gt_points: np.ndarray, taus_m: tuple[float, ...] = DEFAULT_TAUS_M) -> GeometryScores:
-    """Tanks-and-Temples style precision / recall / F at each tau (both point sets on surfaces)."""
-    if len(pred_points) == 0 or len(gt_points) == 0:
+def geometry_scores(d_pred: np.ndarray, d_gt: np.ndarray, taus_m: tuple[float, ...] = DEFAULT_TAUS_M) -> GeometryScores:
+    """Tanks-and-Temples style precision / recall / F at each tau.
+
+    Args:
+        d_pred: (N,) distances of predicted surface samples to the ground-truth surface.
+        d_gt: (M,) distances of ground-truth surface samples to the predicted surface.
+    """
+    if len(d_pred) == 0 or len(d_gt) == 0:
         z = tuple(0.0 for _ in taus_m)
         return GeometryScores(tuple(taus_m), z, z, z, float("inf"), float("inf"), 0.0)
-    d_pred, _ = cKDTree(gt_points).query(pred_points)
-    d_gt, _ = cKDTree(pred_points).query(gt_points)
     prec, rec, f = [], [], []
     for tau in taus_m:
         p = 100.0 * float(np.mean(d_pred < tau))
@@ -71,6 +128,22 @@ def geometry_scores(pred_points: np.ndarray, gt_points: np.ndarray, taus_m: tupl
         f.append(2 * p * r / (p + r) if p + r > 0 else 0.0)
     return GeometryScores(tuple(taus_m), tuple(prec), tuple(rec), tuple(f), float(d_pred.mean()),
                           float(d_gt.mean()), float(np.mean(d_gt < 0.05)))
+
+
+def mesh_scores(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
+                n_samples: int = 200000, taus_m: tuple[float, ...] = DEFAULT_TAUS_M, seed: int = 0) -> GeometryScores:
+    """F-score of a predicted mesh (or point set, without faces) against a ground-truth mesh:
+    uniform surface samples of each, measured to the other's surface."""
+    gt_pts, _ = sample_surface(gt_vertices, gt_faces, n_samples, seed)
+    if pred_faces.shape[0]:
+        pred_pts, _ = sample_surface(pred_vertices, pred_faces, n_samples, seed + 1)
+    else:
+        pred_pts = pred_vertices.astype(np.float64)
+    if len(pred_pts) == 0:
+        return geometry_scores(np.zeros(0), np.zeros(0), taus_m)
+    d_pred = point_mesh_distance(pred_pts, gt_vertices, gt_faces)
+    d_gt = point_mesh_distance(gt_pts, pred_vertices, pred_faces)
+    return geometry_scores(d_pred, d_gt, taus_m)
 
 
 @dataclass(frozen=True)

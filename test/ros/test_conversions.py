@@ -1,0 +1,176 @@
+"""Message conversions and the synchroniser, without DDS."""
+
+import numpy as np
+import pytest
+
+from jointfusion_ros.core.meshing import Mesh
+from jointfusion_ros.core.occupancy import OccupancyGrid2D
+from jointfusion_ros.core.transforms import matrix_from_quaternion, quaternion_from_matrix
+from jointfusion_ros.data import bags
+from jointfusion_ros.ros import decode, encode
+from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
+
+rng = np.random.default_rng(0)
+
+
+@pytest.mark.parametrize("make", ["rclpy", "rosbags"])
+def test_depth_and_colour_images_round_trip(make):
+    depth_m = rng.uniform(0.3, 4.0, (6, 7)).astype(np.float32)
+    depth_m[0, 0] = np.nan
+    rgb = rng.integers(0, 255, (6, 7, 3), dtype=np.uint8)
+    build = encode.image_msg if make == "rclpy" else (lambda a, e, s, f: bags.image(a, e, s, f))
+    mm = np.nan_to_num(np.round(depth_m * 1000), nan=0).astype(np.uint16)
+    d16 = decode.depth_from_image(build(mm, "16UC1", 5, "cam"))
+    assert np.allclose(d16, mm / 1000.0) and d16[0, 0] == 0
+    d32 = decode.depth_from_image(build(depth_m, "32FC1", 5, "cam"))
+    assert d32[0, 0] == 0 and np.allclose(d32[1:], depth_m[1:])
+    for enc, arr in (("rgb8", rgb), ("bgr8", rgb[..., ::-1]), ("rgba8", np.dstack([rgb, np.full((6, 7), 9, np.uint8)])),
+                     ("bgra8", np.dstack([rgb[..., ::-1], np.zeros((6, 7), np.uint8)]))):
+        assert np.array_equal(decode.rgb_from_image(build(np.ascontiguousarray(arr), enc, 5, "cam")), rgb), enc
+    labels = rng.integers(0, 21, (6, 7))
+    assert np.array_equal(decode.labels_from_image(build(labels.astype(np.uint8), "mono8", 5, "c")), labels)
+    assert np.array_equal(decode.labels_from_image(build(labels.astype(np.uint16), "16UC1", 5, "c")), labels)
+
+
+def test_row_padding_big_endian_and_bad_images():
+    msg = encode.image_msg(np.arange(12, dtype=np.uint16).reshape(3, 4), "16UC1", 0, "c")
+    padded = np.zeros((3, 12), np.uint8)
+    padded[:, :8] = np.frombuffer(bytes(msg.data), np.uint8).reshape(3, 8)
+    msg.step, msg.data = 12, padded.tobytes()
+    assert np.allclose(decode.depth_from_image(msg) * 1000, np.arange(12).reshape(3, 4))
+    big = encode.image_msg(np.arange(12, dtype=np.uint16).reshape(3, 4), "16UC1", 0, "c")
+    big.is_bigendian = 1
+    big.data = np.arange(12, dtype=">u2").tobytes()
+    assert np.allclose(decode.depth_from_image(big) * 1000, np.arange(12).reshape(3, 4))
+    with pytest.raises(decode.ConversionError, match="unsupported depth encoding"):
+        decode.depth_from_image(encode.image_msg(np.zeros((2, 2, 3), np.uint8), "rgb8", 0, "c"))
+    short = encode.image_msg(np.zeros((4, 4), np.float32), "32FC1", 0, "c")
+    short.data = bytes(short.data)[:10]
+    with pytest.raises(decode.ConversionError, match="bytes"):
+        decode.depth_from_image(short)
+    with pytest.raises(decode.ConversionError, match="confidence"):
+        decode.confidence_from_image(encode.image_msg(np.zeros((2, 2), np.uint8), "mono8", 0, "c"))
+
+
+def test_camera_info_and_pose_conversions():
+    K = np.array([[100.0, 0, 31.5], [0, 110.0, 23.5], [0, 0, 1]])
+    info = bags.camera_info(K, 64, 48, 0, "cam")
+    K2, w, h = decode.intrinsics_from_camera_info(info)
+    assert np.allclose(K2, K) and (w, h) == (64, 48)
+    info.k = np.zeros(9)
+    with pytest.raises(decode.ConversionError):
+        decode.intrinsics_from_camera_info(info)
+    from scipy.spatial.transform import Rotation
+
+    for i in range(20):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=i).as_matrix()
+        T[:3, 3] = rng.normal(size=3)
+        msg = bags.pose_stamped(T, 0, "map")
+        assert np.allclose(decode.matrix_from_pose(msg.pose), T, atol=1e-9)
+        assert np.allclose(matrix_from_quaternion(quaternion_from_matrix(T[:3, :3]))[:3, :3], T[:3, :3])
+    msg.pose.orientation.w, msg.pose.orientation.x = 0.0, 0.0
+    msg.pose.orientation.y = msg.pose.orientation.z = 0.0
+    with pytest.raises(decode.ConversionError, match="quaternion"):
+        decode.matrix_from_pose(msg.pose)
+
+
+def _mesh():
+    v = rng.normal(size=(30, 3)).astype(np.float32)
+    f = rng.integers(0, 30, (20, 3)).astype(np.int32)
+    return Mesh(v, f, rng.integers(0, 255, (30, 3), dtype=np.uint8), rng.integers(0, 21, 30), rng.random(30).astype(np.float32))
+
+
+def test_pointcloud_markers_and_occupancy_messages():
+    mesh = _mesh()
+    cloud = encode.pointcloud2_msg(mesh, 123, "map")
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb", "confidence", "label"]
+    back = encode.points_from_pointcloud2(cloud)
+    assert np.allclose(back["x"], mesh.vertices[:, 0]) and np.array_equal(back["label"], mesh.labels)
+    rgb = back["rgb"].view(np.uint32)
+    assert np.array_equal(np.stack([(rgb >> 16) & 255, (rgb >> 8) & 255, rgb & 255], 1), mesh.colors)
+    ids = encode.MarkerIds()
+    arr = encode.mesh_marker_array({(0, 0, 0): mesh, (1, 0, 0): mesh}, [(5, 5, 5)], ids, 1, "map")
+    assert [m.action for m in arr.markers] == [0, 0, 2]
+    assert len({m.id for m in arr.markers}) == 3
+    tris = encode.mesh_from_markers({arr.markers[0].id: arr.markers[0]})
+    assert np.allclose(tris, mesh.vertices[mesh.faces], atol=1e-6)
+    assert len(arr.markers[0].colors) == len(arr.markers[0].points) == 3 * mesh.n_faces
+    again = encode.mesh_marker_array({(1, 0, 0): mesh}, [], ids, 2, "map")
+    assert again.markers[0].id == arr.markers[1].id
+    grid = OccupancyGrid2D(np.array([[-1, 0], [100, 0]], np.int8), (1.0, -2.0), 0.05, 0.1, 1.8)
+    occ = encode.occupancy_msg(grid, 5, "map")
+    assert (occ.info.width, occ.info.height) == (2, 2) and list(occ.data) == [-1, 0, 100, 0]
+    assert occ.info.origin.position.x == 1.0 and occ.info.resolution == pytest.approx(0.05)
+
+
+def _sync(**kw):
+    s = FrameSynchronizer(tolerance_ns=10, timeout_ns=1000, queue_size=8, **kw)
+    s.add_info(np.eye(3), 4, 3)
+    return s
+
+
+def test_synchroniser_matches_by_stamp_and_counts_drops():
+    depth = np.ones((3, 4), np.float32)
+    s = _sync()
+    s.add("pose", 95, np.eye(4) * 2)
+    s.add_depth(100, depth)
+    assert s.poll() == []  # the pose at 95 may still be beaten by a later one
+    s.add("pose", 103, np.eye(4) * 3)
+    out = s.poll()
+    assert len(out) == 1 and out[0].T_W_C[0, 0] == 3  # the nearest pose
+    s.add_depth(100, depth)  # same stamp again: out of order
+    s.add_depth(200, np.ones((5, 5), np.float32))  # size mismatch
+    s.add("pose", 300, np.eye(4))
+    s.add_depth(250, depth)  # the next pose is 50 ns away: never matches
+    assert s.poll() == []
+    assert s.drops == {"out_of_order": 1, "size_mismatch": 1, "no_pose": 1}
+    # missing camera info: waits, then drops after the timeout
+    s2 = FrameSynchronizer(10, 1000, 8)
+    s2.add_depth(10, depth)
+    s2.add("pose", 10, np.eye(4))
+    assert s2.poll() == []
+    s2.add("pose", 5000, np.eye(4))
+    assert s2.poll() == [] and s2.drops["no_camera_info"] == 1
+
+
+def test_synchroniser_optional_streams():
+    depth = np.ones((3, 4), np.float32)
+    s = _sync(want=("color",))
+    s.add("pose", 100, np.eye(4))
+    s.add("pose", 110, np.eye(4))
+    s.add_depth(100, depth)
+    s.add("color", 101, np.zeros((3, 4, 3), np.uint8))
+    s.add("color", 120, np.zeros((3, 4, 3), np.uint8))
+    out = s.poll()
+    assert len(out) == 1 and out[0].rgb is not None
+    # a colour image of the wrong size drops the frame
+    s.add("pose", 200, np.eye(4))
+    s.add("pose", 205, np.eye(4))
+    s.add("color", 201, np.zeros((9, 9, 3), np.uint8))
+    s.add("color", 230, np.zeros((3, 4, 3), np.uint8))
+    s.add_depth(200, depth)
+    assert s.poll() == [] and s.drops["size_mismatch"] == 1
+    # a dead colour stream does not hold frames back forever
+    s.add("pose", 5000, np.eye(4))
+    s.add("pose", 5001, np.eye(4))
+    s.add_depth(5000, depth)
+    s.add_depth(7000, depth)
+    s.add("pose", 7000, np.eye(4))
+    s.add("pose", 7001, np.eye(4))
+    out = s.poll()
+    assert len(out) == 2 and all(o.rgb is None for o in out)
+    assert s.poll(flush=True) == []
+
+
+def test_pose_jump_filter():
+    f = PoseJumpFilter(1.0)
+    T = np.eye(4)
+    assert f.accept(0, T)
+    T2 = np.eye(4)
+    T2[0, 3] = 5.0
+    assert not f.accept(100_000_000, T2)
+    T3 = np.eye(4)
+    T3[0, 3] = 0.3
+    assert f.accept(200_000_000, T3)
+    assert f.accept(5_000_000_000, T2)  # long after the last pose: accepted

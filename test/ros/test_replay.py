@@ -1,0 +1,95 @@
+"""`jointfusion replay` on bags written here: determinism, storage formats, topics, bad bags."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from ros_helpers import make_room_bag, room_gt_mesh
+
+from jointfusion_ros.data.bags import bag_topics, read_bag
+from jointfusion_ros.evaluation.io import read_labelled_ply
+
+
+def jf(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bags")
+    return {
+        "mcap": make_room_bag(root / "room_mcap", n=10, size=96),
+        "sqlite3": make_room_bag(root / "room_sqlite", storage="sqlite3", n=10, size=96),
+        "32FC1": make_room_bag(root / "room_f32", depth_encoding="32FC1", n=10, size=96),
+        "gt": room_gt_mesh(root / "gt.ply"),
+    }
+
+
+def test_bags_open_with_rosbags_and_rclpy_and_name_every_topic(bags):
+    import yaml
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Image
+
+    meta = yaml.safe_load((bags["mcap"] / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    names = {t["topic_metadata"]["name"] for t in meta["topics_with_message_count"]}
+    assert names == set(bag_topics(bags["mcap"])) and "/camera/depth/image_raw" in names
+    assert meta["storage_identifier"] == "mcap" and meta["message_count"] == 60
+    m = next(read_bag(bags["mcap"], ["/camera/depth/image_raw"]))
+    img = deserialize_message(m.raw, Image)
+    assert (img.width, img.height, img.encoding) == (96, 96, "16UC1")
+
+
+def test_replay_is_deterministic_and_the_same_for_mcap_sqlite_and_32fc1(bags, tmp_path):
+    outs = {}
+    for key in ("mcap", "sqlite3", "32FC1"):
+        r = jf("replay", bags[key], "--out", tmp_path / key, "--voxel-size", "0.02", "--semantics", "topic",
+               "--min-weight", "0.5", "--quiet")
+        assert r.returncode == 0, r.stderr
+        outs[key] = read_labelled_ply(tmp_path / key / "mesh.ply")
+        metrics = json.loads((tmp_path / key / "metrics.json").read_text())
+        assert metrics["frames_processed"] == 10 and metrics["frames_dropped"] == 0
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "again", "--voxel-size", "0.02", "--semantics", "topic",
+           "--min-weight", "0.5", "--quiet")
+    again = read_labelled_ply(tmp_path / "again" / "mesh.ply")
+    assert np.array_equal(again.vertices, outs["mcap"].vertices) and np.array_equal(again.labels, outs["mcap"].labels)
+    assert np.array_equal(outs["sqlite3"].vertices, outs["mcap"].vertices)
+    # 32FC1 keeps sub-millimetre depth, 16UC1 rounds to millimetres: the meshes agree to ~1 mm
+    # (but for cubes at the rim of the observed region that the weight threshold keeps in one only)
+    from jointfusion_ros.evaluation.metrics import point_mesh_distance
+
+    d = point_mesh_distance(outs["32FC1"].vertices, outs["mcap"].vertices, outs["mcap"].faces)
+    assert np.median(d) < 0.0005 and np.percentile(d, 95) < 0.002
+    ev = jf("eval", "--gt", bags["gt"], tmp_path / "mcap" / "mesh.ply", "--samples", "50000", "--out",
+            tmp_path / "ev.json")
+    assert ev.returncode == 0, ev.stderr
+    scores = json.loads((tmp_path / "ev.json").read_text())
+    assert scores["geometry"]["precision"][0] > 95  # at 1 cm
+    assert scores["geometry"]["recall"][2] > 30  # 10 low-resolution views see a part of the room
+    from jointfusion_ros.data.analytic import demo_room
+
+    mesh = outs["mcap"]
+    assert np.mean(demo_room().label_at(mesh.vertices.astype(np.float64)) == mesh.labels) > 0.95
+
+
+def test_replay_errors_are_one_line(bags, tmp_path):
+    r = jf("replay", tmp_path / "nope", "--out", tmp_path / "o")
+    assert r.returncode == 2 and "bag not found" in r.stderr and r.stderr.count("\n") == 1
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "metadata.yaml").write_text("not: [a, bag")
+    r = jf("replay", broken, "--out", tmp_path / "o")
+    assert r.returncode == 2 and "error" in r.stderr and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "o", "--depth-topic", "/nope")
+    assert r.returncode == 2 and "/camera/depth/image_raw" in r.stderr  # lists the bag's topics
+    # a truncated MCAP file
+    import shutil
+
+    cut = tmp_path / "cut"
+    shutil.copytree(bags["mcap"], cut)
+    mcap = next(cut.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    r = jf("replay", cut, "--out", tmp_path / "o2", "--quiet")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
