@@ -62,6 +62,10 @@ class Mapper:
         self.mesher = ChunkMesher(self.map, config.mesh, label_map)
         self._chunk_meshes: dict[ChunkKey, Mesh] = {}
         self._pending_removed: list[ChunkKey] = []
+        self._mesh_version = 0
+        self._chunk_version: dict[ChunkKey, int] = {}
+        self._removed_version: dict[ChunkKey, int] = {}
+        self._update_version = 0
         self.n_frames = 0
 
     # ------------------------------------------------------------------ step API
@@ -71,29 +75,49 @@ class Mapper:
         self.n_frames += 1
         return result
 
-    def update_mesh(self) -> MeshUpdate:
-        """Re-mesh only the chunks touched since the last call (for incremental publishing)."""
+    def refresh_mesh(self) -> int:
+        """Re-mesh the chunks touched since the last refresh; returns the mesh version."""
         dirty_slots = torch.nonzero(self.map.dirty & self.map.active, as_tuple=False).squeeze(1)
         coords = [self.map.block_coords[dirty_slots]] + self.map.evicted_coords
         self.map.evicted_coords = []
         self.map.dirty[:] = False
         chunks = self.mesher.chunks_of_blocks(torch.cat(coords))
-        meshes = self.mesher.mesh_chunks(chunks)
-        updated: dict[ChunkKey, Mesh] = {}
         removed = set(self._pending_removed)
         self._pending_removed = []
-        for key, mesh in meshes.items():
+        if not chunks and not removed:
+            return self._mesh_version
+        self._mesh_version += 1
+        for key, mesh in self.mesher.mesh_chunks(chunks).items():
             if mesh.n_faces:
                 self._chunk_meshes[key] = mesh
-                updated[key] = mesh
+                self._chunk_version[key] = self._mesh_version
                 removed.discard(key)
             elif self._chunk_meshes.pop(key, None) is not None:
                 removed.add(key)
-        return MeshUpdate(updated, sorted(removed))
+        for key in removed:
+            self._chunk_version.pop(key, None)
+            self._removed_version[key] = self._mesh_version
+        return self._mesh_version
+
+    def mesh_changes_since(self, version: int) -> tuple[MeshUpdate, int]:
+        """Chunks changed or emptied after `version` (0 = everything), and the current version.
+
+        Each consumer (a marker publisher, say) keeps its own version, so several consumers can
+        follow the mesh incrementally without taking updates from each other.
+        """
+        current = self.refresh_mesh()
+        updated = {k: self._chunk_meshes[k] for k, v in self._chunk_version.items() if v > version}
+        removed = sorted(k for k, v in self._removed_version.items() if v > version and k not in self._chunk_meshes)
+        return MeshUpdate(updated, removed if version > 0 else []), current
+
+    def update_mesh(self) -> MeshUpdate:
+        """The chunks changed since the previous `update_mesh` call (incremental publishing)."""
+        update, self._update_version = self.mesh_changes_since(self._update_version)
+        return update
 
     def chunk_meshes(self) -> dict[ChunkKey, Mesh]:
         """The current mesh of every non-empty chunk (after bringing it up to date)."""
-        self.update_mesh()
+        self.refresh_mesh()
         return dict(self._chunk_meshes)
 
     def extract_mesh(self) -> Mesh:

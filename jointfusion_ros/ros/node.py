@@ -7,6 +7,7 @@ Callbacks convert a message, hand it to the synchroniser and return; a worker th
 from __future__ import annotations
 
 import collections
+import dataclasses
 import statistics
 import sys
 import threading
@@ -38,6 +39,10 @@ from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter, SyncedIn
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      history=HistoryPolicy.KEEP_LAST)
+# Mesh increments must not overwrite each other in a subscriber's queue: keep a deeper history
+# (a late subscriber also gets a full resend as soon as the node sees it).
+MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      history=HistoryPolicy.KEEP_LAST)
 RELIABLE_INPUT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
@@ -95,10 +100,11 @@ class MapperNode(Node):
         self.last_warn: dict[str, float] = {}
         self.marker_ids = encode.MarkerIds()
         self.mesh_subscribers = 0
+        self.mesh_version = 0  # the mesh version the marker stream has published
         self.full_resend = False
 
+        # one group per output so a slow mesh update never starves diagnostics or the others
         inputs = MutuallyExclusiveCallbackGroup()
-        outputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
         qos = qos_profile_sensor_data if self.p["input_qos"] == "sensor" else RELIABLE_INPUT
         self.create_subscription(Image, self.p["depth_topic"], self._on_depth, qos, callback_group=inputs)
@@ -118,7 +124,7 @@ class MapperNode(Node):
                                      self._image_cb("confidence", decode.confidence_from_image), qos,
                                      callback_group=inputs)
 
-        self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", LATCHED)
+        self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", MESH_QOS)
         self.points_pub = self.create_publisher(PointCloud2, "~/points", LATCHED)
         self.occupancy_pub = self.create_publisher(OccupancyGrid, "~/occupancy", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -126,7 +132,7 @@ class MapperNode(Node):
                          (self.p["occupancy_rate_hz"], self._publish_occupancy),
                          (self.p["diagnostics_rate_hz"], self._publish_diagnostics)):
             if rate > 0:
-                self.create_timer(1.0 / rate, self._guarded(fn), callback_group=outputs)
+                self.create_timer(1.0 / rate, self._guarded(fn), callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, "~/save_map", self._on_save, callback_group=services)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
         self.create_service(Trigger, "~/resend_mesh", self._on_resend, callback_group=services)
@@ -280,13 +286,17 @@ class MapperNode(Node):
         subs = self.mesh_pub.get_subscription_count()
         resend = self.full_resend or subs > self.mesh_subscribers
         self.mesh_subscribers = subs
-        with self.lock:
-            update = self.mapper.update_mesh()
-            updated = self.mapper.chunk_meshes() if resend else update.updated
         self.full_resend = False
-        if not updated and not update.removed:
+        with self.lock:
+            update, version = self.mapper.mesh_changes_since(0 if resend else self.mesh_version)
+            if resend and self.mesh_version > 0:  # also clear chunks the new subscriber never saw removed
+                removed = self.mapper.mesh_changes_since(self.mesh_version)[0].removed
+                update = dataclasses.replace(update, removed=removed)
+        self.mesh_version = version
+        if not update.updated and not update.removed:
             return
-        msg = encode.mesh_marker_array(updated, update.removed, self.marker_ids, self._stamp(), self.p["world_frame"])
+        msg = encode.mesh_marker_array(update.updated, update.removed, self.marker_ids, self._stamp(),
+                                       self.p["world_frame"])
         self.mesh_pub.publish(msg)
 
     def _publish_points(self) -> None:
@@ -414,7 +424,7 @@ def main(args: list[str] | None = None) -> int:
     code = 0
     try:
         node = MapperNode()
-        executor = MultiThreadedExecutor(num_threads=3)
+        executor = MultiThreadedExecutor(num_threads=6)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

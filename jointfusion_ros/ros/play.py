@@ -36,8 +36,13 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, m
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
     classes = {t: message_class(ty) for t, ty in types.items()}
     pubs = {t: node.create_publisher(classes[t], t, qos) for t in types}
+    # wait (at most wait_s) until every image topic that somebody subscribes to is matched:
+    # first for any subscriber, then a moment for the others to finish discovery
     end = time.monotonic() + wait_s
-    while time.monotonic() < end and not all(p.get_subscription_count() > 0 for p in pubs.values()):
+    while time.monotonic() < end and not any(p.get_subscription_count() > 0 for p in pubs.values()):
+        time.sleep(0.05)
+    settle = min(end, time.monotonic() + 1.0)
+    while time.monotonic() < settle:
         time.sleep(0.05)
     count = 0
     loop_index = 0

@@ -143,7 +143,9 @@ class Listener:
                 if st.name.startswith("jointfusion_ros"):
                     self.diagnostics = {kv.key: kv.value for kv in st.values}
 
-        self.node.create_subscription(MarkerArray, "/mapper/mesh", on_mesh, latched)
+        mesh_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(MarkerArray, "/mapper/mesh", on_mesh, mesh_qos)
         self.node.create_subscription(PointCloud2, "/mapper/points", on_points, latched)
         self.node.create_subscription(OccupancyGrid, "/mapper/occupancy", on_occupancy, latched)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)

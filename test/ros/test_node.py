@@ -1,0 +1,225 @@
+"""The mapper node over real DDS on loopback (random ROS_DOMAIN_ID per test)."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from ros_helpers import Listener, NodeProcess, make_room_bag, play, random_domain, room_gt_mesh
+
+from jointfusion_ros.data.analytic import demo_room
+from jointfusion_ros.evaluation.metrics import mesh_scores, point_mesh_distance
+
+BASE = {"voxel_size_m": 0.02, "min_weight": 0.5, "input_qos": "reliable", "mesh_rate_hz": 2.0,
+        "points_rate_hz": 1.0, "occupancy_rate_hz": 1.0, "diagnostics_rate_hz": 2.0}
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    root = tmp_path_factory.mktemp("room")
+    return {"bag": make_room_bag(root / "bag", n=12, size=96), "gt": room_gt_mesh(root / "gt.ply"), "root": root}
+
+
+def _wait_integrated(listener, n, timeout=90.0):
+    return listener.spin_until(lambda: int(listener.diagnostics.get("frames_integrated", 0)) >= n, timeout)
+
+
+def test_bag_replay_drives_the_node(room, tmp_path):
+    domain = random_domain()
+    params = dict(BASE, queue_policy="all", semantics="topic", output_dir=str(tmp_path / "saved"))
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    with NodeProcess(domain, params, tmp_path / "node.log") as node:
+        r = play(room["bag"], domain, rate=1.0)
+        assert r.returncode == 0, r.stderr
+        assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
+        n_mesh = listener.mesh_msgs
+        assert listener.spin_until(lambda: listener.mesh_msgs > n_mesh and listener.points is not None
+                                   and listener.occupancy is not None, 20)
+        listener.spin_until(lambda: False, 1.5)  # the last increments
+        assert node.alive()
+
+        # the mesh assembled from the markers lies on the scene surface
+        from jointfusion_ros.ros.encode import mesh_from_markers, points_from_pointcloud2
+
+        tris = mesh_from_markers(listener.markers)
+        assert len(tris) > 1000
+        verts = tris.reshape(-1, 3)
+        faces = np.arange(len(verts)).reshape(-1, 3)
+        from jointfusion_ros.evaluation.io import read_labelled_ply
+
+        gt = read_labelled_ply(room["gt"])
+        scores = mesh_scores(verts, faces, gt.vertices, gt.faces, n_samples=40000)
+        assert scores.precision[1] > 95 and scores.fscore[1] > 40, scores  # 2 cm
+
+        # labels in the point cloud match the ground truth
+        cloud = points_from_pointcloud2(listener.points)
+        xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
+        assert len(cloud) > 1000
+        assert np.mean(demo_room().label_at(xyz) == cloud["label"]) > 0.95
+
+        occ = np.array(listener.occupancy.data, dtype=np.int8)
+        assert (occ == 100).sum() > 50 and (occ == 0).sum() > 50
+        assert listener.diagnostics["frames_dropped"] == "0"
+        assert float(listener.diagnostics["processing_fps"]) > 0
+
+        # a late subscriber still receives the whole mesh
+        late = Listener(domain, "late")
+        late.subscribe_outputs()
+        assert late.spin_until(lambda: len(late.markers) >= len(listener.markers) and late.points is not None, 20)
+        late_tris = mesh_from_markers(late.markers)
+        assert len(late_tris) == len(tris)
+        late.close()
+
+        res = listener.trigger("/mapper/save_map")
+        assert res.success, res.message
+        res = listener.trigger("/mapper/reset")
+        assert res.success
+        assert listener.spin_until(lambda: listener.diagnostics.get("blocks_allocated") == "0", 10)
+    listener.close()
+
+    # the saved map scores as the offline replay of the same bag
+    out = tmp_path / "offline"
+    cmd = [sys.executable, "-m", "jointfusion_ros.cli"]
+    r = subprocess.run(cmd + ["replay", str(room["bag"]), "--out", str(out), "--voxel-size", "0.02", "--min-weight",
+                              "0.5", "--semantics", "topic", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    evals = []
+    for mesh in (tmp_path / "saved" / "mesh.ply", out / "mesh.ply"):
+        r = subprocess.run(cmd + ["eval", "--gt", str(room["gt"]), str(mesh), "--samples", "40000", "--out",
+                                  str(mesh.with_suffix(".json"))], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        evals.append(json.loads(mesh.with_suffix(".json").read_text()))
+    assert evals[0]["geometry"]["fscore"] == pytest.approx(evals[1]["geometry"]["fscore"], abs=0.5)
+    assert evals[0]["semantics"]["miou"] == pytest.approx(evals[1]["semantics"]["miou"], abs=0.5)
+
+
+def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
+    domain = random_domain()
+    fast = make_room_bag(tmp_path / "fast", n=24, size=128, period_ns=50_000_000, with_semantics=False)
+    params = dict(BASE, voxel_size_m=0.01, queue_policy="latest", save_on_shutdown=True, output_dir=str(tmp_path / "o"))
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    with NodeProcess(domain, params, tmp_path / "node.log") as node:
+        r = play(fast, domain, rate=4.0)
+        assert r.returncode == 0, r.stderr
+        assert listener.spin_until(lambda: int(listener.diagnostics.get("dropped_backlog", 0)) > 0
+                                   and listener.diagnostics.get("queue_length") == "0", 60), listener.diagnostics
+        assert node.alive()
+        integrated = int(listener.diagnostics["frames_integrated"])
+        assert 0 < integrated < 24
+        log = node.stop()
+    listener.close()
+    assert "frames integrated" in log and (tmp_path / "o" / "map.npz").is_file()  # saved on SIGINT
+
+
+def test_bad_input_is_counted_and_the_map_survives(tmp_path):
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from jointfusion_ros.core.transforms import quaternion_from_matrix
+    from jointfusion_ros.data import analytic
+    from jointfusion_ros.ros.encode import header, image_msg
+
+    domain = random_domain()
+    params = dict(BASE, queue_policy="all", sync_timeout_s=0.3, color_topic="/camera/color/image_raw")
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    n = listener.node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    pub_d = n.create_publisher(Image, "/camera/depth/image_raw", qos)
+    pub_c = n.create_publisher(Image, "/camera/color/image_raw", qos)
+    pub_i = n.create_publisher(CameraInfo, "/camera/depth/camera_info", qos)
+    pub_p = n.create_publisher(PoseStamped, "/camera/pose", qos)
+    scene = demo_room()
+    K = analytic.pinhole(64, 64, 90.0)
+    poses = analytic.orbit_poses(8, np.array([0.0, 0.0]), 1.1, 1.5, 0.6)
+    t0 = 1_700_000_000_000_000_000
+
+    def pose_msg(T, stamp):
+        m = PoseStamped(header=header(stamp, "map"))
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in T[:3, 3])
+        q = quaternion_from_matrix(T[:3, :3])
+        m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = (float(v) for v in q)
+        return m
+
+    def info_msg(stamp):
+        m = CameraInfo(header=header(stamp, "cam"), width=64, height=64)
+        m.k = [float(v) for v in K.reshape(-1)]
+        return m
+
+    with NodeProcess(domain, params, tmp_path / "node.log") as node:
+        end = time.monotonic() + 10
+        while pub_d.get_subscription_count() == 0 and time.monotonic() < end:
+            listener.spin_until(lambda: False, 0.1)
+        # depth before any camera info: dropped after the timeout
+        depth, _ = scene.render(K, poses[0], 64, 64)
+        pub_p.publish(pose_msg(poses[0], t0))
+        pub_d.publish(image_msg(depth, "32FC1", t0, "cam"))
+        listener.spin_until(lambda: False, 0.5)
+        stamp = t0 + 1_000_000_000
+        for i, T in enumerate(poses):
+            stamp += 200_000_000
+            depth, labels = scene.render(K, T, 64, 64)
+            depth = depth.copy()
+            depth[:5, :5] = np.nan  # invalid pixels
+            depth[5:8, :5] = np.inf
+            pub_i.publish(info_msg(stamp))
+            pub_p.publish(pose_msg(T, stamp))
+            pub_c.publish(image_msg(np.zeros((64, 64, 3), np.uint8), "rgb8", stamp, "cam"))
+            pub_d.publish(image_msg(depth, "32FC1", stamp, "cam"))
+            listener.spin_until(lambda: False, 0.15)
+        # wrong encoding, mismatched sizes, out-of-order stamp, a pose far away
+        pub_d.publish(image_msg(np.zeros((64, 64, 3), np.uint8), "rgb8", stamp + 10, "cam"))
+        stamp += 200_000_000
+        pub_p.publish(pose_msg(poses[0], stamp))
+        pub_d.publish(image_msg(np.ones((32, 32), np.float32), "32FC1", stamp, "cam"))
+        pub_d.publish(image_msg(np.ones((64, 64), np.float32), "32FC1", t0 + 1_200_000_000, "cam"))
+        stamp += 200_000_000
+        far = poses[0].copy()
+        far[:3, 3] += [30.0, 0.0, 0.0]
+        pub_p.publish(pose_msg(far, stamp))
+        pub_d.publish(image_msg(np.ones((64, 64), np.float32), "32FC1", stamp, "cam"))
+        stamp += 200_000_000
+        pub_c.publish(image_msg(np.zeros((10, 10, 3), np.uint8), "rgb8", stamp, "cam"))
+        pub_p.publish(pose_msg(poses[1], stamp))
+        pub_d.publish(image_msg(np.ones((64, 64), np.float32), "32FC1", stamp, "cam"))
+        stamp += 200_000_000
+        pub_p.publish(pose_msg(poses[1], stamp))  # pushes time on so pending frames resolve
+
+        def settled():
+            d = listener.diagnostics
+            return all(int(d.get(f"dropped_{k}", 0)) >= 1 for k in
+                       ("bad_depth", "size_mismatch", "out_of_order", "pose_jump", "no_camera_info"))
+
+        assert listener.spin_until(settled, 30), listener.diagnostics
+        assert node.alive()
+        assert int(listener.diagnostics["frames_integrated"]) == 8
+        assert listener.spin_until(lambda: len(listener.markers) > 0, 10)
+        from jointfusion_ros.ros.encode import mesh_from_markers
+
+        verts = mesh_from_markers(listener.markers).reshape(-1, 3).astype(np.float64)
+        assert np.percentile(np.abs(scene.sdf(verts)), 95) < 0.02  # the bad frames left no trace
+        log = node.stop()
+    listener.close()
+    assert "Traceback" not in log and "frames integrated" in log
+
+
+def test_help_and_bad_parameters_exit_cleanly(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.ros.node", "--help"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "voxel_size_m" in r.stdout and "save_map" in r.stdout
+    domain = random_domain()
+    node = NodeProcess(domain, {"voxel_size_m": -1.0}, tmp_path / "bad.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and "mapper: error: bad parameter" in log and "Traceback" not in log
+    node = NodeProcess(domain, {"load_map_path": str(tmp_path / "missing.npz")}, tmp_path / "bad2.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and "map file not found" in log
+    assert point_mesh_distance is not None
