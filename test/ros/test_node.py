@@ -137,7 +137,7 @@ def test_bad_input_is_counted_and_the_map_survives(tmp_path):
     pub_p = n.create_publisher(PoseStamped, "/camera/pose", qos)
     scene = demo_room()
     K = analytic.pinhole(64, 64, 90.0)
-    poses = analytic.orbit_poses(8, np.array([0.0, 0.0]), 1.1, 1.5, 0.6)
+    poses = analytic.orbit_poses(16, np.array([0.0, 0.0]), 1.1, 1.5, 0.6)[:8]  # 0.43 m apart
     t0 = 1_700_000_000_000_000_000
 
     def pose_msg(T, stamp):
@@ -156,11 +156,13 @@ def test_bad_input_is_counted_and_the_map_survives(tmp_path):
         end = time.monotonic() + 10
         while pub_d.get_subscription_count() == 0 and time.monotonic() < end:
             listener.spin_until(lambda: False, 0.1)
-        # depth before any camera info: dropped after the timeout
+        # depth without camera info: dropped once stamp time passes the timeout
         depth, _ = scene.render(K, poses[0], 64, 64)
         pub_p.publish(pose_msg(poses[0], t0))
         pub_d.publish(image_msg(depth, "32FC1", t0, "cam"))
-        listener.spin_until(lambda: False, 0.5)
+        listener.spin_until(lambda: False, 0.3)
+        pub_p.publish(pose_msg(poses[0], t0 + 500_000_000))
+        assert listener.spin_until(lambda: int(listener.diagnostics.get("dropped_no_camera_info", 0)) == 1, 10)
         stamp = t0 + 1_000_000_000
         for i, T in enumerate(poses):
             stamp += 200_000_000
@@ -191,14 +193,19 @@ def test_bad_input_is_counted_and_the_map_survives(tmp_path):
         stamp += 200_000_000
         pub_p.publish(pose_msg(poses[1], stamp))  # pushes time on so pending frames resolve
 
+        expected = {"bad_depth": 1, "size_mismatch": 2, "out_of_order": 1, "pose_jump": 1, "no_camera_info": 1}
+
         def settled():
             d = listener.diagnostics
-            return all(int(d.get(f"dropped_{k}", 0)) >= 1 for k in
-                       ("bad_depth", "size_mismatch", "out_of_order", "pose_jump", "no_camera_info"))
+            return all(int(d.get(f"dropped_{k}", 0)) == v for k, v in expected.items())
 
-        assert listener.spin_until(settled, 30), listener.diagnostics
+        assert listener.spin_until(settled, 30), str({k: v for k, v in listener.diagnostics.items() if "drop" in k or "integr" in k})
         assert node.alive()
-        assert int(listener.diagnostics["frames_integrated"]) == 8
+        assert listener.spin_until(lambda: listener.diagnostics.get("frames_integrated") == "8"
+                                   and listener.diagnostics.get("queue_length") == "0", 30), listener.diagnostics
+        listener.spin_until(lambda: False, 1.0)
+        assert listener.diagnostics["frames_integrated"] == "8"
+        assert int(listener.diagnostics["frames_dropped"]) == sum(expected.values())
         assert listener.spin_until(lambda: len(listener.markers) > 0, 10)
         from jointfusion_ros.ros.encode import mesh_from_markers
 
