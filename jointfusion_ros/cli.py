@@ -62,6 +62,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     stats = replay(str(bag), mapper, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
     paths = write_outputs(mapper, out, stats)
     mesh = mapper.extract_mesh()
+    if mesh.n_vertices == 0:
+        raise CliError(f"the map has no surface yet ({len(frames)} frames at {args.size}x{args.size} leave every "
+                       f"voxel below the outlier threshold); use more frames or a larger --size")
     err = np.abs(scene.sdf(mesh.vertices.astype(np.float64)))
     gt_labels = scene.label_at(mesh.vertices.astype(np.float64))
     summary = json.loads(paths["metrics"].read_text())

@@ -14,10 +14,11 @@ PACKAGE = "jointfusion_ros"
 
 def config_dir() -> Path:
     """The `config/` directory: the source tree's, pip's `share/`, or the ament share directory."""
-    candidates = [
-        Path(__file__).resolve().parent.parent / "config",
-        Path(sys.prefix) / "share" / PACKAGE / "config",
-    ]
+    here = Path(__file__).resolve().parent
+    candidates = [here.parent / "config"]  # the source tree (also an editable install)
+    if len(here.parents) > 3:  # PREFIX/lib/pythonX.Y/site-packages/jointfusion_ros (colcon, pip)
+        candidates.append(here.parents[3] / "share" / PACKAGE / "config")
+    candidates.append(Path(sys.prefix) / "share" / PACKAGE / "config")  # pip install . into this environment
     for c in candidates:
         if (c / "labels").is_dir():
             return c

@@ -17,7 +17,8 @@ def _as_tensor(x: object, dtype: torch.dtype, name: str) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         t = x.detach()
     elif isinstance(x, np.ndarray):
-        t = torch.from_numpy(np.ascontiguousarray(x))
+        arr = np.ascontiguousarray(x)
+        t = torch.from_numpy(arr if arr.flags.writeable else arr.copy())
     else:
         raise FrameError(f"{name} must be a numpy array or torch tensor, got {type(x).__name__}")
     return t.to(dtype)

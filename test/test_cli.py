@@ -1,0 +1,65 @@
+"""The `jointfusion` command line: help, demo outputs readable by other tools, one-line errors."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+
+def jf(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("cmd", [[], ["demo"], ["replay"], ["play"], ["eval"], ["bench", "integrate"]])
+def test_every_command_has_help(cmd):
+    r = jf(*cmd, "--help")
+    assert r.returncode == 0 and "usage: jointfusion" in r.stdout
+
+
+def test_demo_writes_a_mesh_labels_map_metrics_and_report(tmp_path):
+    r = jf("demo", "--out", tmp_path, "--frames", "8", "--size", "96")
+    assert r.returncode == 0, r.stderr
+    mesh = trimesh.load(tmp_path / "mesh.ply", process=False)
+    assert len(mesh.faces) > 1000
+    labels = json.loads((tmp_path / "labels.json").read_text())
+    assert labels["classes"][0] == {"id": 0, "name": "unlabeled", "color": [0, 0, 0]}
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["frames_processed"] == 8 and metrics["frames_dropped"] == 0
+    assert set(metrics["median_stage_ms"]) >= {"extract_ms", "integrate_ms", "total_ms"}
+    with np.load(tmp_path / "map.npz", allow_pickle=False) as data:
+        assert data["values"].shape[0] == metrics["blocks_allocated"]
+    report = (tmp_path / "report.md").read_text()
+    assert "vertex labels equal to the ground truth" in report
+    raw = mesh.metadata["_ply_raw"]["vertex"]["data"]
+    assert set(np.unique(raw["label"])) <= {0, 1, 2, 3, 7, 20}
+    assert (tmp_path / "demo_bag" / "metadata.yaml").is_file()
+    # a second run over the same folder works (idempotent)
+    assert jf("demo", "--out", tmp_path, "--frames", "4", "--size", "96").returncode == 0
+    # too little data for a surface: a clear error, still no traceback
+    r = jf("demo", "--out", tmp_path / "tiny", "--frames", "1", "--size", "8")
+    assert r.returncode == 2 and "no surface" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_bad_input_is_a_one_line_error(tmp_path):
+    cases = [
+        ("eval", "--gt", tmp_path / "nope.ply", tmp_path / "nope2.ply"),
+        ("bench", "integrate", "--sizes", "12by12"),
+        ("play", tmp_path / "nobag"),
+    ]
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    cases.append(("eval", "--gt", tmp_path / "bad.ply", tmp_path / "bad.ply"))
+    for args in cases:
+        r = jf(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr and "error" in r.stderr, r.stderr
+
+
+def test_bench_integrate_prints_a_table():
+    r = jf("bench", "integrate", "--sizes", "32x24", "--frames", "1", "--warmup", "0", "--voxel-size", "0.04")
+    assert r.returncode == 0, r.stderr
+    rows = [line for line in r.stdout.splitlines() if line.startswith("| 32x24")]
+    assert len(rows) == 2 and {"tsdf", "extract+integrate"} == {row.split("|")[2].strip() for row in rows}
