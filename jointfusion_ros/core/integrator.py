@@ -8,10 +8,9 @@ voxel in one frame are summed (`index_add_`), never raced. The semantic update k
 the most confident label: the frame's best (score, label) per voxel wins over the stored one
 when its score is at least the stored score (ties between rays: the smaller id wins).
 
-Speed: the frame's blocks are laid out with a one-voxel apron on their +x/+y/+z sides, so all
-8 corners of a sample lie in the padded block of the sample's floor voxel and their flat indices
-are the floor voxel's plus 8 constants. The apron is filled from the neighbour blocks before
-extraction and folded back into them after integration.
+Speed: all 8 corners of a sample lie in the one-voxel-padded block of its floor voxel, so their
+padded indices are the floor voxel's plus 8 constants; a per-frame table maps padded indices to
+the working set (apron voxels to the neighbour blocks), so each sample needs one block lookup.
 """
 
 from __future__ import annotations
@@ -35,6 +34,13 @@ LABEL_TOUCH_MIN_WEIGHT = 1e-3
 _APRON_DIRS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1) if dx or dy or dz]
 
 
+def floor_div(x: torch.Tensor, d: int) -> torch.Tensor:
+    """Integer floor division (an arithmetic shift when d is a power of two: much faster)."""
+    if d & (d - 1) == 0:
+        return x >> (d.bit_length() - 1)
+    return torch.div(x, d, rounding_mode="floor")
+
+
 def corner_blocks(points_vox: torch.Tensor, block_size: int) -> torch.Tensor:
     """Unique blocks holding any trilinear corner of the (..., 3) samples, sorted by packed key.
 
@@ -42,8 +48,8 @@ def corner_blocks(points_vox: torch.Tensor, block_size: int) -> torch.Tensor:
         (M, 3) int64 block coordinates.
     """
     base = torch.floor(points_vox.reshape(-1, 3)).to(torch.int64)
-    lo_blocks = torch.div(base, block_size, rounding_mode="floor")
-    hi_blocks = torch.div(base + 1, block_size, rounding_mode="floor")
+    lo_blocks = floor_div(base, block_size)
+    hi_blocks = floor_div(base + 1, block_size)
     lo = lo_blocks.amin(dim=0)
     dims = (hi_blocks.amax(dim=0) - lo + 1).tolist()
     if dims[0] * dims[1] * dims[2] <= _DENSE_TABLE_MAX:
@@ -92,6 +98,19 @@ class PaddedLayout:
         )
         # neighbours[d][r]: row of block coords[r] + _APRON_DIRS[d], or -1.
         self.neighbours = [self.rows_of(coords + torch.tensor(d, device=dev)) for d in _APRON_DIRS]
+        # padded voxel (row, i, j, k) -> index into the unpadded (R + 1) * B**3 arrays; apron voxels
+        # map into the neighbour block, or into the void row R where there is none.
+        b = block_size
+        g = torch.arange(p, device=dev)
+        lx, ly, lz = (a.reshape(-1) for a in torch.meshgrid(g, g, g, indexing="ij"))
+        code = (lx // b) * 4 + (ly // b) * 2 + (lz // b)
+        local = ((lx % b) * b + (ly % b)) * b + (lz % b)
+        void = self.n_rows
+        nb = torch.full((self.n_rows + 1, 8), void, dtype=torch.int64, device=dev)
+        nb[: self.n_rows, 0] = torch.arange(self.n_rows, device=dev)
+        for i, rows in enumerate(self.neighbours):
+            nb[: self.n_rows, i + 1] = torch.where(rows < 0, torch.full_like(rows, void), rows)
+        self.padded_to_flat = (nb[:, code] * b**3 + local).reshape(-1)
 
     def rows_of(self, blocks: torch.Tensor) -> torch.Tensor:
         """(..., 3) block coordinates -> (...) rows, -1 where not in the working set."""
@@ -110,56 +129,26 @@ class PaddedLayout:
             void_row: the row used for samples whose block has no row.
 
         Returns:
-            flat: (n, T, 8) int64 indices `row * (B+1)**3 + voxel`.
+            flat: (n, T, 8) int64 indices into the unpadded working set, `row * B**3 + voxel`
+                (corners in blocks without a row point into the void row).
             weights: (n, T, 8) float32 trilinear weights (sum 1 per sample).
         """
         b, p = self.block_size, self.block_size + 1
         base_f = torch.floor(points_vox)
         frac = points_vox - base_f
         base = base_f.to(torch.int64)
-        blocks = torch.div(base, b, rounding_mode="floor")
+        blocks = floor_div(base, b)
         local = base - blocks * b
         rows = self.rows_of(blocks)
         rows = torch.where(rows < 0, torch.full_like(rows, void_row), rows)
         flat0 = rows * (p**3) + (local[..., 0] * p + local[..., 1]) * p + local[..., 2]
-        flat = flat0[..., None] + self.corner_offsets
+        flat = self.padded_to_flat[flat0[..., None] + self.corner_offsets]
         fx, fy, fz = frac[..., 0:1], frac[..., 1:2], frac[..., 2:3]
         wx = torch.cat([1 - fx, fx], dim=-1)[..., :, None, None]
         wy = torch.cat([1 - fy, fy], dim=-1)[..., None, :, None]
         wz = torch.cat([1 - fz, fz], dim=-1)[..., None, None, :]
         weights = (wx * wy * wz).reshape(points_vox.shape[:-1] + (8,))
         return flat, weights
-
-    def pad(self, interior: torch.Tensor, fill: float) -> torch.Tensor:
-        """(R + 1, B, B, B, ...) rows (last = void) -> (R + 1, B+1, B+1, B+1, ...) with the apron
-        filled from the neighbour rows (void where none)."""
-        b = self.block_size
-        out_shape = (interior.shape[0], b + 1, b + 1, b + 1) + tuple(interior.shape[4:])
-        out = torch.full(out_shape, fill, dtype=interior.dtype, device=interior.device)
-        out[:, :b, :b, :b] = interior
-        void = interior.shape[0] - 1
-        for d, nb in zip(_APRON_DIRS, self.neighbours):
-            src_rows = torch.where(nb < 0, torch.full_like(nb, void), nb)
-            dst = tuple(slice(b, b + 1) if di else slice(0, b) for di in d)
-            src = tuple(slice(0, 1) if di else slice(0, b) for di in d)
-            out[(slice(0, self.n_rows),) + dst] = interior[(src_rows,) + src]
-        return out
-
-    def fold(self, padded: torch.Tensor) -> torch.Tensor:
-        """Adjoint of `pad` for accumulators: (R + 1, B+1, B+1, B+1, ...) -> (R + 1, B, B, B, ...),
-        apron sums added into the neighbour rows (dropped where there is none)."""
-        b = self.block_size
-        interior = padded[:, :b, :b, :b].clone()
-        for d, nb in zip(_APRON_DIRS, self.neighbours):
-            ok = nb >= 0
-            if not ok.any():
-                continue
-            dst = tuple(slice(0, 1) if di else slice(0, b) for di in d)
-            src = tuple(slice(b, b + 1) if di else slice(0, b) for di in d)
-            contribution = padded[(slice(0, self.n_rows),) + src][ok]
-            view = interior[(slice(None),) + dst]
-            view.index_add_(0, nb[ok], contribution)
-        return interior
 
 
 @dataclass
@@ -244,11 +233,9 @@ class Integrator:
 
     def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, layout: PaddedLayout, ws: WorkingSet) -> FusionInputs:
         dev = points.device
-        b = layout.block_size
         trunc = self.map.config.truncation_m
         r1 = ws.values.shape[0]
-        pv = layout.pad(ws.values.reshape(r1, b, b, b), trunc).reshape(-1)
-        pw = layout.pad(ws.weights.reshape(r1, b, b, b), 0.0).reshape(-1)
+        pv, pw = ws.values.reshape(-1), ws.weights.reshape(-1)
         n, t = points.shape[:2]
         values = torch.empty((n, t), device=dev)
         weights = torch.empty((n, t), device=dev)
@@ -285,9 +272,8 @@ class Integrator:
         ws: WorkingSet,
     ) -> None:
         dev = points.device
-        b, p = layout.block_size, layout.block_size + 1
         r1 = ws.values.shape[0]
-        n_pad = r1 * p**3
+        n_pad = ws.values.numel()
         rgb = None if frame.rgb is None else frame.rgb.to(dev).reshape(-1, 3)[rays.pixel_index].to(torch.float32)
         labels = None if frame.labels is None else frame.labels.to(dev).reshape(-1)[rays.pixel_index]
         conf = None if frame.confidence is None else frame.confidence.to(dev).reshape(-1)[rays.pixel_index]
@@ -315,64 +301,33 @@ class Integrator:
                 key = key[:, None, None].expand_as(band_w).reshape(-1)
                 touched = band_w.reshape(-1) > LABEL_TOUCH_MIN_WEIGHT
                 acc.sem_key.scatter_reduce_(0, band_flat[touched], key[touched], reduce="amax")
-        folded = self._fold(layout, acc, r1, b)
-        self._apply(ws, folded)
+        self._apply(ws, acc)
         self.map.scatter(_without_void_row(ws))
 
-    @staticmethod
-    def _fold(layout: PaddedLayout, acc: _Accumulators, r1: int, b: int) -> _Accumulators:
-        p = b + 1
-
-        def fold(x: torch.Tensor | None) -> torch.Tensor | None:
-            if x is None:
-                return None
-            return layout.fold(x.reshape((r1, p, p, p) + tuple(x.shape[1:]))).reshape((r1 * b**3,) + tuple(x.shape[1:]))
-
-        sem = None
-        if acc.sem_key is not None:
-            # max-combine the apron keys into the neighbours (fold sums, so do it per direction)
-            sem = _fold_max(layout, acc.sem_key.reshape(r1, p, p, p)).reshape(-1)
-        return _Accumulators(w=fold(acc.w), wv=fold(acc.wv), wc=fold(acc.wc), cw=fold(acc.cw), sem_key=sem)
-
     def _apply(self, ws: WorkingSet, acc: _Accumulators) -> None:
+        """Running averages and the label rule on the voxels this frame touched (in place)."""
         max_w = self.map.config.max_weight
-        shape = ws.values.shape
-        W = ws.weights.reshape(-1)
-        V = ws.values.reshape(-1)
-        hit = acc.w > 0
-        new_w = W + acc.w
-        ws.values = torch.where(hit, (W * V + acc.wv) / new_w.clamp_min(1e-12), V).reshape(shape)
-        ws.weights = new_w.clamp_max(max_w).reshape(shape)
+        W, V = ws.weights.view(-1), ws.values.view(-1)
+        hit = torch.nonzero(acc.w > 0, as_tuple=True)[0]
+        w_old = W[hit]
+        w_new = w_old + acc.w[hit]
         if acc.wc is not None and acc.cw is not None:
-            C = ws.colors.reshape(-1, 3)
-            C_new = (W[:, None] * C + acc.wc) / (W + acc.cw).clamp_min(1e-12)[:, None]
-            ws.colors = torch.where((acc.cw > 0)[:, None], C_new, C).reshape(shape + (3,))
+            C = ws.colors.view(-1, 3)
+            col = torch.nonzero(acc.cw > 0, as_tuple=True)[0]
+            w_c = W[col]
+            C[col] = (w_c[:, None] * C[col] + acc.wc[col]) / (w_c + acc.cw[col])[:, None]
+        V[hit] = (w_old * V[hit] + acc.wv[hit]) / w_new
+        W[hit] = w_new.clamp_max(max_w)
         if acc.sem_key is not None:
-            S = ws.scores.reshape(-1)
-            L = ws.labels.reshape(-1)
-            seen = acc.sem_key >= 0
-            frame_score = torch.div(acc.sem_key, 65536, rounding_mode="floor").to(torch.float32) / _SCORE_SCALE
-            frame_label = 65535 - acc.sem_key % 65536
-            wins = seen & (frame_score >= S)
-            ws.labels = torch.where(wins, frame_label, L).reshape(shape)
-            ws.scores = torch.where(seen, torch.maximum(S, frame_score), S).reshape(shape)
-
-
-def _fold_max(layout: PaddedLayout, padded: torch.Tensor) -> torch.Tensor:
-    """Like `PaddedLayout.fold` but combining with max instead of sum (for semantic keys)."""
-    b = layout.block_size
-    interior = padded[:, :b, :b, :b].clone()
-    for d, nb in zip(_APRON_DIRS, layout.neighbours):
-        ok = nb >= 0
-        if not ok.any():
-            continue
-        dst = tuple(slice(0, 1) if di else slice(0, b) for di in d)
-        src = tuple(slice(b, b + 1) if di else slice(0, b) for di in d)
-        contribution = padded[(slice(0, layout.n_rows),) + src][ok]
-        view = interior[(slice(None),) + dst]
-        rows = nb[ok]  # each row has one source per direction: no duplicates
-        view[rows] = torch.maximum(view[rows], contribution)
-    return interior
+            S, L = ws.scores.view(-1), ws.labels.view(-1)
+            seen = torch.nonzero(acc.sem_key >= 0, as_tuple=True)[0]
+            key = acc.sem_key[seen]
+            frame_score = (key >> 16).to(torch.float32) / _SCORE_SCALE
+            frame_label = 65535 - (key & 0xFFFF)
+            stored = S[seen]
+            wins = frame_score >= stored
+            L[seen] = torch.where(wins, frame_label, L[seen])
+            S[seen] = torch.maximum(stored, frame_score)
 
 
 def _with_void_row(ws: WorkingSet, truncation_m: float) -> WorkingSet:

@@ -26,18 +26,19 @@ def _layout_and_points(seed=0):
 def test_integration_is_the_adjoint_of_extraction():
     layout, points, gen = _layout_and_points()
     r1, b = layout.n_rows + 1, 4
-    x = torch.randn((r1, b, b, b), generator=gen, dtype=torch.float64)
-    x[-1] = 0.0  # the void row is not part of the map
+    x = torch.randn(r1 * b**3, generator=gen, dtype=torch.float64)
+    x[-(b**3):] = 0.0  # the void row is not part of the map
     y = torch.randn(points.shape[:2], generator=gen, dtype=torch.float64)
     flat, w = layout.sample_stencil(points, void_row=r1 - 1)
-    Ex = (layout.pad(x, 0.0).reshape(-1)[flat] * w.double()).sum(-1)
-    acc = torch.zeros(r1 * (b + 1) ** 3, dtype=torch.float64)
-    acc.index_add_(0, flat.reshape(-1), (w.double() * y[..., None]).reshape(-1))
-    ETy = layout.fold(acc.reshape(r1, b + 1, b + 1, b + 1))
-    ETy[-1] = 0.0
+    Ex = (x[flat] * w.double()).sum(-1)
+    ETy = torch.zeros(r1 * b**3, dtype=torch.float64)
+    ETy.index_add_(0, flat.reshape(-1), (w.double() * y[..., None]).reshape(-1))
+    ETy[-(b**3):] = 0.0
     lhs, rhs = float((Ex * y).sum()), float((x * ETy).sum())
     assert abs(lhs - rhs) < 1e-9 * max(1.0, abs(lhs))
     assert torch.isfinite(Ex).all() and Ex.abs().sum() > 0
+    # every corner of every sample has a row (corner_blocks allocated them all)
+    assert int((flat >= layout.n_rows * b**3).sum()) == 0
 
 
 def test_extraction_reads_a_linear_field_across_block_seams():
@@ -51,7 +52,7 @@ def test_extraction_reads_a_linear_field_across_block_seams():
     x = torch.zeros((r1, b, b, b), dtype=torch.float64)
     x[:-1] = vox.double() @ a
     flat, w = layout.sample_stencil(points, void_row=r1 - 1)
-    Ex = (layout.pad(x, 0.0).reshape(-1)[flat] * w.double()).sum(-1)
+    Ex = (x.reshape(-1)[flat] * w.double()).sum(-1)
     assert torch.allclose(Ex, points.double() @ a, atol=1e-5)
 
 
