@@ -28,6 +28,15 @@ class MapFileError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class MeshJob:
+    """Chunk volumes copied for meshing outside a lock (see `Mapper.begin_mesh_refresh`)."""
+
+    generation: int
+    volumes: list
+    removed: list[ChunkKey]
+
+
+@dataclass(frozen=True)
 class MeshUpdate:
     """Chunks whose mesh changed since the last update, and chunks that became empty."""
 
@@ -66,6 +75,7 @@ class Mapper:
         self._chunk_version: dict[ChunkKey, int] = {}
         self._removed_version: dict[ChunkKey, int] = {}
         self._update_version = 0
+        self._generation = 0
         self.n_frames = 0
 
     # ------------------------------------------------------------------ step API
@@ -75,19 +85,30 @@ class Mapper:
         self.n_frames += 1
         return result
 
-    def refresh_mesh(self) -> int:
-        """Re-mesh the chunks touched since the last refresh; returns the mesh version."""
+    def begin_mesh_refresh(self) -> MeshJob:
+        """Take the chunks touched since the last refresh and copy their voxel data.
+
+        With `finish_mesh_refresh` this splits `refresh_mesh` so that a caller holding a lock
+        around the mapper can run the marching cubes (`self.mesher.mesh_volumes(job.volumes)`)
+        without it, while frames keep being integrated.
+        """
         dirty_slots = torch.nonzero(self.map.dirty & self.map.active, as_tuple=False).squeeze(1)
         coords = [self.map.block_coords[dirty_slots]] + self.map.evicted_coords
         self.map.evicted_coords = []
         self.map.dirty[:] = False
         chunks = self.mesher.chunks_of_blocks(torch.cat(coords))
-        removed = set(self._pending_removed)
+        removed = list(self._pending_removed)
         self._pending_removed = []
-        if not chunks and not removed:
+        return MeshJob(self._generation, self.mesher.volumes(chunks), removed)
+
+    def finish_mesh_refresh(self, job: MeshJob, meshes: dict[ChunkKey, Mesh]) -> int:
+        """Install the meshes of a job; returns the mesh version. A job from before a `reset`,
+        `load` or mesh-config change is dropped."""
+        if job.generation != self._generation or (not meshes and not job.removed):
             return self._mesh_version
         self._mesh_version += 1
-        for key, mesh in self.mesher.mesh_chunks(chunks).items():
+        removed = set(job.removed)
+        for key, mesh in meshes.items():
             if mesh.n_faces:
                 self._chunk_meshes[key] = mesh
                 self._chunk_version[key] = self._mesh_version
@@ -99,13 +120,19 @@ class Mapper:
             self._removed_version[key] = self._mesh_version
         return self._mesh_version
 
-    def mesh_changes_since(self, version: int) -> tuple[MeshUpdate, int]:
+    def refresh_mesh(self) -> int:
+        """Re-mesh the chunks touched since the last refresh; returns the mesh version."""
+        job = self.begin_mesh_refresh()
+        return self.finish_mesh_refresh(job, self.mesher.mesh_volumes(job.volumes))
+
+    def mesh_changes_since(self, version: int, refresh: bool = True) -> tuple[MeshUpdate, int]:
         """Chunks changed or emptied after `version` (0 = everything), and the current version.
 
         Each consumer (a marker publisher, say) keeps its own version, so several consumers can
-        follow the mesh incrementally without taking updates from each other.
+        follow the mesh incrementally without taking updates from each other. With
+        `refresh=False` the chunks are not re-meshed first.
         """
-        current = self.refresh_mesh()
+        current = self.refresh_mesh() if refresh else self._mesh_version
         updated = {k: self._chunk_meshes[k] for k, v in self._chunk_version.items() if v > version}
         removed = sorted(k for k, v in self._removed_version.items() if v > version and k not in self._chunk_meshes)
         return MeshUpdate(updated, removed if version > 0 else []), current
@@ -120,21 +147,22 @@ class Mapper:
         self.refresh_mesh()
         return dict(self._chunk_meshes)
 
-    def extract_mesh(self) -> Mesh:
-        """The whole map as one welded mesh, world frame."""
-        chunks = self.chunk_meshes()
+    def extract_mesh(self, refresh: bool = True) -> Mesh:
+        """The whole map as one welded mesh, world frame (without re-meshing: `refresh=False`)."""
+        chunks = self.chunk_meshes() if refresh else dict(self._chunk_meshes)
         mesh = Mesh.concatenate([chunks[k] for k in sorted(chunks)])
         return mesh.welded(1e-3 * self.config.map.voxel_size_m)
 
-    def extract_points(self) -> Mesh:
+    def extract_points(self, refresh: bool = True) -> Mesh:
         """Surface points (the welded mesh vertices) with colour, label and confidence."""
-        mesh = self.extract_mesh()
+        mesh = self.extract_mesh(refresh)
         return Mesh(mesh.vertices, np.zeros((0, 3), np.int32), mesh.colors, mesh.labels, mesh.confidence)
 
     def set_mesh_config(self, mesh_config: MeshConfig) -> None:
         """Change the outlier threshold, colour mode or chunk size; the next update re-meshes all."""
         self.config = dataclasses.replace(self.config, mesh=mesh_config)
         self.mesher = ChunkMesher(self.map, mesh_config, self.label_map)
+        self._generation += 1
         removed = list(self._chunk_meshes)
         self._chunk_meshes = {}
         self._pending_removed.extend(removed)
@@ -143,6 +171,7 @@ class Mapper:
     def reset(self) -> None:
         """Forget the whole map."""
         self.map.reset()
+        self._generation += 1
         self._pending_removed.extend(self._chunk_meshes)
         self._chunk_meshes = {}
         self.n_frames = 0

@@ -133,12 +133,19 @@ class ChunkMesher:
 
     def mesh_chunks(self, chunks: list[ChunkKey]) -> dict[ChunkKey, Mesh]:
         """Mesh each chunk; chunks without surface map to an empty mesh."""
-        out: dict[ChunkKey, Mesh] = {}
+        return self.mesh_volumes(self.volumes(chunks))
+
+    def volumes(self, chunks: list[ChunkKey]) -> list[tuple[ChunkKey, "_ChunkVolume"]]:
+        """Copies of the voxel data the chunks' meshes need (fast; the part that reads the map)."""
+        out = []
         for start in range(0, len(chunks), _CHUNK_BATCH):
             batch = chunks[start : start + _CHUNK_BATCH]
-            for key, volume in zip(batch, self._volumes(batch)):
-                out[key] = self._mesh_volume(volume)
+            out.extend(zip(batch, self._volumes(batch)))
         return out
+
+    def mesh_volumes(self, volumes: list[tuple[ChunkKey, "_ChunkVolume"]]) -> dict[ChunkKey, Mesh]:
+        """Marching cubes over copied chunk volumes (slow; needs no access to the map)."""
+        return {key: self._mesh_volume(volume) for key, volume in volumes}
 
     # ------------------------------------------------------------------ internals
     def _volumes(self, chunks: list[ChunkKey]) -> list[_ChunkVolume]:

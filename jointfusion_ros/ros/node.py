@@ -33,7 +33,7 @@ from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.occupancy import occupancy_grid
 from jointfusion_ros.outputs import write_outputs
 from jointfusion_ros.resources import load_label_map
-from jointfusion_ros.ros import decode, encode
+from jointfusion_ros.ros import cdr, decode, encode
 from jointfusion_ros.ros.params import PARAMS, help_text, mapper_config_from
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter, SyncedInputs
 
@@ -43,7 +43,6 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 # (a late subscriber also gets a full resend as soon as the node sees it).
 MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                       history=HistoryPolicy.KEEP_LAST)
-RELIABLE_INPUT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
 class StartupError(RuntimeError):
@@ -106,7 +105,11 @@ class MapperNode(Node):
         # one group per output so a slow mesh update never starves diagnostics or the others
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
-        qos = qos_profile_sensor_data if self.p["input_qos"] == "sensor" else RELIABLE_INPUT
+        if self.p["input_qos"] == "sensor":
+            qos = qos_profile_sensor_data
+        else:  # lossless replays: the reader keeps as many messages as the synchroniser does
+            qos = QoSProfile(depth=max(10, int(self.p["queue_size"])), reliability=ReliabilityPolicy.RELIABLE,
+                             history=HistoryPolicy.KEEP_LAST)
         self.create_subscription(Image, self.p["depth_topic"], self._on_depth, qos, callback_group=inputs)
         self.create_subscription(CameraInfo, self.p["info_topic"], self._on_info, qos, callback_group=inputs)
         if self.p["pose_type"] == "odometry":
@@ -282,28 +285,40 @@ class MapperNode(Node):
     def _stamp(self) -> int:
         return self.get_clock().now().nanoseconds
 
+    def _refresh_mesh(self) -> None:
+        """Re-mesh touched chunks, holding the mapper lock only to copy and to install."""
+        with self.lock:
+            job = self.mapper.begin_mesh_refresh()
+        meshes = self.mapper.mesher.mesh_volumes(job.volumes)
+        with self.lock:
+            self.mapper.finish_mesh_refresh(job, meshes)
+
     def _publish_mesh(self) -> None:
         subs = self.mesh_pub.get_subscription_count()
         resend = self.full_resend or subs > self.mesh_subscribers
         self.mesh_subscribers = subs
         self.full_resend = False
+        self._refresh_mesh()
         with self.lock:
-            update, version = self.mapper.mesh_changes_since(0 if resend else self.mesh_version)
+            update, version = self.mapper.mesh_changes_since(0 if resend else self.mesh_version, refresh=False)
             if resend and self.mesh_version > 0:  # also clear chunks the new subscriber never saw removed
-                removed = self.mapper.mesh_changes_since(self.mesh_version)[0].removed
+                removed = self.mapper.mesh_changes_since(self.mesh_version, refresh=False)[0].removed
                 update = dataclasses.replace(update, removed=removed)
         self.mesh_version = version
         if not update.updated and not update.removed:
             return
-        msg = encode.mesh_marker_array(update.updated, update.removed, self.marker_ids, self._stamp(),
-                                       self.p["world_frame"])
-        self.mesh_pub.publish(msg)
+        for key in list(update.updated) + list(update.removed):
+            self.marker_ids.get(key)
+        raw = cdr.mesh_marker_array_cdr(update.updated, update.removed, self.marker_ids.known(), self._stamp(),
+                                        self.p["world_frame"])
+        self.mesh_pub.publish(raw)
 
     def _publish_points(self) -> None:
+        if self.mapper.n_frames == 0:
+            return
+        self._refresh_mesh()
         with self.lock:
-            if self.mapper.n_frames == 0:
-                return
-            points = self.mapper.extract_points()
+            points = self.mapper.extract_points(refresh=False)
         self.points_pub.publish(encode.pointcloud2_msg(points, self._stamp(), self.p["world_frame"]))
 
     def _publish_occupancy(self) -> None:

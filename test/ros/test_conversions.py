@@ -174,3 +174,25 @@ def test_pose_jump_filter():
     T3[0, 3] = 0.3
     assert f.accept(200_000_000, T3)
     assert f.accept(5_000_000_000, T2)  # long after the last pose: accepted
+
+
+def test_fast_marker_serialisation_matches_rclpy():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    from jointfusion_ros.ros.cdr import mesh_marker_array_cdr
+
+    mesh = _mesh()
+    small = Mesh(mesh.vertices[:5], mesh.faces[:1] % 5, mesh.colors[:5], mesh.labels[:5], mesh.confidence[:5])
+    updated = {(0, 0, 0): mesh, (2, -1, 3): small}
+    removed = [(9, 9, 9)]
+    ids = encode.MarkerIds()
+    slow = encode.mesh_marker_array(updated, removed, ids, 1_700_000_000_123_456_789, "map")
+    fast = mesh_marker_array_cdr(updated, removed, ids.known(), 1_700_000_000_123_456_789, "map")
+    # byte for byte except the padding, which rclpy leaves uninitialised
+    assert len(fast) == len(serialize_message(slow))
+    back = deserialize_message(fast, MarkerArray)
+    assert back == deserialize_message(serialize_message(slow), MarkerArray)  # (float32 colours)
+    assert len(back.markers) == 3 and back.markers[2].action == 2
+    assert np.allclose([[p.x, p.y, p.z] for p in back.markers[0].points], mesh.vertices[mesh.faces.reshape(-1)])
+    assert deserialize_message(mesh_marker_array_cdr({}, [], {}, 0, "map"), MarkerArray) == MarkerArray()

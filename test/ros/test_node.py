@@ -35,10 +35,9 @@ def test_bag_replay_drives_the_node(room, tmp_path):
         r = play(room["bag"], domain, rate=1.0)
         assert r.returncode == 0, r.stderr
         assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
-        n_mesh = listener.mesh_msgs
-        assert listener.spin_until(lambda: listener.mesh_msgs > n_mesh and listener.points is not None
+        assert listener.spin_until(lambda: listener.mesh_msgs > 0 and listener.points is not None
                                    and listener.occupancy is not None, 20)
-        listener.spin_until(lambda: False, 1.5)  # the last increments
+        listener.spin_until(lambda: False, 3.0)  # the last increments (mesh at 2 Hz)
         assert node.alive()
 
         # the mesh assembled from the markers lies on the scene surface

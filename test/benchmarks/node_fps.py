@@ -1,0 +1,74 @@
+"""Benchmark: the node's end-to-end frames per second on a bag against `jointfusion replay`.
+
+    .venv/bin/python test/benchmarks/node_fps.py [--size 256] [--frames 30] [--voxel-size 0.01]
+
+Plays a synthetic room bag into the node (queue policy `all`, reliable inputs) as fast as the node
+takes it, and times from the first published message to the last frame integrated (reported by
+/diagnostics); then replays the same bag offline. DDS stays on localhost in a random domain.
+Not part of the test suite (timings are no unit tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "ros"))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+from ros_helpers import Listener, NodeProcess, make_room_bag, random_domain, ros_env  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--voxel-size", type=float, default=0.01)
+    ap.add_argument("--rate", type=float, default=20.0, help="play speed factor (bag is 5 Hz)")
+    ap.add_argument("--mesh-rate", type=float, default=1.0, help="node mesh_rate_hz (0 = no meshing)")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="jf_node_fps_"))
+    bag = make_room_bag(tmp / "bag", n=args.frames, size=args.size, with_semantics=False)
+    domain = random_domain()
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    params = {"voxel_size_m": args.voxel_size, "queue_policy": "all", "input_qos": "reliable", "queue_size": 1000,
+              "sync_timeout_s": 1000.0, "diagnostics_rate_hz": 10.0, "mesh_rate_hz": args.mesh_rate, "points_rate_hz": 0.0,
+              "occupancy_rate_hz": 0.0}
+    with NodeProcess(domain, params, tmp / "node.log") as node:
+        listener.spin_until(lambda: bool(listener.diagnostics), 30)
+        t0 = time.monotonic()
+        play = subprocess.Popen([sys.executable, "-m", "jointfusion_ros.cli", "play", str(bag), "--rate",
+                                 str(args.rate), "--wait", "10"], env=ros_env(domain), stdout=subprocess.DEVNULL)
+        ok = listener.spin_until(lambda: int(listener.diagnostics.get("frames_integrated", 0))
+                                 + int(listener.diagnostics.get("frames_dropped", 0)) >= args.frames, 600)
+        t_node = time.monotonic() - t0
+        play.wait(60)
+        diag = dict(listener.diagnostics)
+        node.stop()
+    listener.close()
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "replay", str(bag), "--out", str(tmp / "replay"),
+                        "--voxel-size", str(args.voxel_size), "--quiet"], capture_output=True, text=True)
+    t_replay = time.monotonic() - t0
+    metrics = json.loads((tmp / "replay" / "metrics.json").read_text()) if r.returncode == 0 else {}
+    print(f"bag: {args.frames} frames {args.size}x{args.size}, classic fusion, {args.voxel_size * 100:g} cm voxels, "
+          f"node mesh_rate_hz {args.mesh_rate:g}")
+    print(f"node:   {'ok' if ok else 'TIMEOUT'}; {diag.get('frames_integrated')} frames in {t_node:.1f} s wall "
+          f"(incl. {args.frames / 5 / args.rate:.1f} s of playback) -> {args.frames / t_node:.2f} frames/s end to end; "
+          f"node-reported processing {diag.get('processing_fps')} frames/s, latency median {diag.get('latency_ms_median')} ms, "
+          f"dropped {diag.get('frames_dropped')}")
+    print(f"replay: {metrics.get('frames_processed')} frames in {t_replay:.1f} s wall incl. start-up -> "
+          f"{metrics.get('fps_wall', 0):.2f} frames/s in the loop, {metrics.get('fps_integration', 0):.2f} frames/s "
+          f"integration only")
+    return 0 if ok and r.returncode == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
