@@ -170,3 +170,30 @@ def test_ply_files_are_readable_by_trimesh_with_all_properties(label_map, frames
     assert "binary_little_endian" in header and "property ushort label" in header
     assert json.loads(json.dumps(label_map.to_dict()))["classes"][1]["name"] == "wall"
     assert torch.is_tensor(m.map.weights)
+
+
+def test_device_storage_and_rgb_colours(label_map):
+    from jointfusion_ros.core import IntegratorConfig, MapConfig, Mapper, MapperConfig, MeshConfig
+
+    scene = analytic.AnalyticScene((analytic.Plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), label=2),))
+    K = analytic.pinhole(48, 48, 60.0)
+    T = analytic.look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    depth, labels = scene.render(K, T, 48, 48)
+    rgb = np.zeros((48, 48, 3), np.uint8)
+    rgb[:, :24] = (200, 30, 10)  # left half of the image red, right half blue
+    rgb[:, 24:] = (10, 40, 220)
+    meshes = []
+    for storage in ("host", "device"):
+        cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, storage=storage),
+                           integrator=IntegratorConfig(), mesh=MeshConfig(min_weight=0.5, color_mode="rgb"))
+        m = Mapper(cfg, label_map)
+        for _ in range(3):
+            m.integrate(Frame(depth, K, T, rgb=rgb, labels=labels))
+        meshes.append(m.extract_mesh())
+    assert np.array_equal(meshes[0].vertices, meshes[1].vertices)
+    mesh = meshes[0]
+    # image left (u small) is world -x for this camera (x right, looking down the -z axis from above)
+    cam_x = (mesh.vertices.astype(np.float64) - T[:3, 3]) @ T[:3, 0]
+    left, right = mesh.colors[cam_x < -0.05], mesh.colors[cam_x > 0.05]
+    assert len(left) > 20 and len(right) > 20
+    assert np.abs(left.astype(int) - (200, 30, 10)).max() <= 2 and np.abs(right.astype(int) - (10, 40, 220)).max() <= 2

@@ -1,6 +1,7 @@
 """The mapper node over real DDS on loopback (random ROS_DOMAIN_ID per test)."""
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -109,9 +110,22 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
         assert node.alive()
         integrated = int(listener.diagnostics["frames_integrated"])
         assert 0 < integrated < 24
-        log = node.stop()
+        log = node.stop(sig=signal.SIGTERM)
     listener.close()
-    assert "frames integrated" in log and (tmp_path / "o" / "map.npz").is_file()  # saved on SIGINT
+    assert node.proc.returncode == 0
+    assert "frames integrated" in log and (tmp_path / "o" / "map.npz").is_file()  # saved on SIGTERM
+    # a saved map is loaded at start, and mapping goes on from it
+    with np.load(tmp_path / "o" / "map.npz") as saved:
+        blocks = saved["block_coords"].shape[0]
+    assert blocks > 0
+    domain = random_domain()
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    params = dict(BASE, voxel_size_m=0.01, load_map_path=str(tmp_path / "o" / "map.npz"))
+    with NodeProcess(domain, params, tmp_path / "node2.log"):
+        assert listener.spin_until(lambda: listener.diagnostics.get("blocks_allocated") == str(blocks), 30)
+        assert listener.spin_until(lambda: len(listener.markers) > 0, 30)  # its mesh is published
+    listener.close()
 
 
 def test_bad_input_is_counted_and_the_map_survives(tmp_path):
