@@ -8,7 +8,6 @@ import logging
 import shutil
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.data import analytic
-from jointfusion_ros.outputs import RunStats, stage_table, write_outputs
+from jointfusion_ros.outputs import stage_table, write_outputs
 from jointfusion_ros.resources import load_label_map
 
 
@@ -45,7 +44,8 @@ def _demo_frames(n_frames: int, width: int, height: int, palette: np.ndarray) ->
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from jointfusion_ros.data.bags import BagFrame, write_bag
+    from jointfusion_ros.core.frame import FrameArrays
+    from jointfusion_ros.data.bags import write_bag
     from jointfusion_ros.ros.replay import detect_topics, replay
 
     out = Path(args.out)
@@ -55,7 +55,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     bag = out / "demo_bag"
     if bag.exists():
         shutil.rmtree(bag)
-    write_bag(bag, [BagFrame(f.stamp_ns, f.depth_m.numpy(), f.K.numpy(), f.T_W_C.numpy(), f.rgb.numpy(),
+    write_bag(bag, [FrameArrays(f.stamp_ns, f.depth_m.numpy(), f.K.numpy(), f.T_W_C.numpy(), f.rgb.numpy(),
                              f.labels.numpy(), None) for f in frames])
     config = MapperConfig(map=MapConfig(voxel_size_m=args.voxel_size), mesh=MeshConfig(min_weight=1.0))
     mapper = Mapper(config, label_map)

@@ -118,6 +118,24 @@ class Frame:
 
 
 @dataclass(frozen=True)
+class FrameArrays:
+    """A frame's raw numpy arrays before any check: what a bag holds and what the
+    synchroniser assembles. `to_frame` runs the checks (raising `FrameError`)."""
+
+    stamp_ns: int
+    depth_m: np.ndarray
+    K: np.ndarray
+    T_W_C: np.ndarray
+    rgb: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    confidence: np.ndarray | None = None
+
+    def to_frame(self) -> Frame:
+        return Frame(self.depth_m, self.K, self.T_W_C, stamp_ns=self.stamp_ns, rgb=self.rgb, labels=self.labels,
+                     confidence=self.confidence)
+
+
+@dataclass(frozen=True)
 class StageTimings:
     """Wall-clock time of each stage of one `Mapper.integrate` call, in milliseconds."""
 

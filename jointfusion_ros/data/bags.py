@@ -15,6 +15,7 @@ from rosbags.rosbag2 import Reader, Writer
 from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
+from jointfusion_ros.core.frame import FrameArrays
 from jointfusion_ros.core.transforms import quaternion_from_matrix
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -37,19 +38,6 @@ class BagTopics:
     pose: str = "/camera/pose"
     labels: str = "/camera/semantic/image_raw"
     confidence: str = "/camera/semantic/confidence"
-
-
-@dataclass(frozen=True)
-class BagFrame:
-    """One time step to write: depth (H, W) metres, optional rgb, labels, confidence, pose."""
-
-    stamp_ns: int
-    depth_m: np.ndarray
-    K: np.ndarray
-    T_W_C: np.ndarray
-    rgb: np.ndarray | None = None
-    labels: np.ndarray | None = None
-    confidence: np.ndarray | None = None
 
 
 def _header(stamp_ns: int, frame_id: str):  # noqa: ANN202 - rosbags dataclasses
@@ -90,7 +78,7 @@ def pose_stamped(T_W_C: np.ndarray, stamp_ns: int, frame_id: str):  # noqa: ANN2
     return t[POSE](header=_header(stamp_ns, frame_id), pose=pose)
 
 
-def write_bag(path: str | Path, frames: Iterable[BagFrame], topics: BagTopics = BagTopics(),
+def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics = BagTopics(),
               depth_encoding: str = "16UC1", storage: str = "mcap", camera_frame: str = "camera_optical",
               world_frame: str = "map") -> Path:
     """Write a rosbag2 directory with depth, colour, camera info, pose and semantic topics.

@@ -28,14 +28,14 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from jointfusion_ros.core.frame import Frame, FrameError
+from jointfusion_ros.core.frame import FrameArrays, FrameError
 from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.occupancy import occupancy_grid
 from jointfusion_ros.outputs import write_outputs
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.ros import cdr, decode, encode
 from jointfusion_ros.ros.params import PARAMS, help_text, mapper_config_from
-from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter, SyncedInputs
+from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      history=HistoryPolicy.KEEP_LAST)
@@ -89,7 +89,7 @@ class MapperNode(Node):
         self.errors: collections.Counter[str] = collections.Counter()
         self.received: collections.Counter[str] = collections.Counter()
         self.started_wall = time.monotonic()
-        self.work: collections.deque[tuple[SyncedInputs, float]] = collections.deque()
+        self.work: collections.deque[tuple[FrameArrays, float]] = collections.deque()
         self.work_cv = threading.Condition()
         self.stop = threading.Event()
         self.receipt_wall: dict[int, float] = {}
@@ -215,7 +215,7 @@ class MapperNode(Node):
 
         return callback
 
-    def _enqueue(self, frames: list[SyncedInputs]) -> None:
+    def _enqueue(self, frames: list[FrameArrays]) -> None:
         for s in frames:
             if not self.pose_filter.accept(s.stamp_ns, s.T_W_C):
                 self._drop("pose_jump", f"dropped frame: pose jumped more than {self.p['max_pose_jump_m']} m")
@@ -240,8 +240,7 @@ class MapperNode(Node):
                     return
                 s, received = self.work.popleft()
             try:
-                frame = Frame(s.depth_m, s.K, s.T_W_C, stamp_ns=s.stamp_ns, rgb=s.rgb, labels=s.labels,
-                              confidence=s.confidence)
+                frame = s.to_frame()
             except FrameError as exc:
                 self._drop("bad_frame", f"dropped frame: {exc}")
                 continue

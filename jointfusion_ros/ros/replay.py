@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from jointfusion_ros.core.frame import Frame, FrameError
+from jointfusion_ros.core.frame import FrameError
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.bags import CAMERA_INFO, IMAGE, ODOMETRY, POSE, bag_topics, read_bag
 from jointfusion_ros.outputs import RunStats
@@ -111,8 +111,7 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
                 stats.frames_dropped += 1
                 continue
             try:
-                frame = Frame(s.depth_m, s.K, s.T_W_C, stamp_ns=s.stamp_ns, rgb=s.rgb, labels=s.labels,
-                              confidence=s.confidence)
+                frame = s.to_frame()
             except FrameError:
                 stats.frames_dropped += 1
                 continue

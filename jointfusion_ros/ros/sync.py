@@ -11,25 +11,13 @@ from __future__ import annotations
 
 import bisect
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from jointfusion_ros.core.frame import FrameArrays
+
 STREAMS = ("pose", "color", "labels", "confidence")
-
-
-@dataclass(frozen=True)
-class SyncedInputs:
-    """Everything one frame needs, matched by stamp."""
-
-    stamp_ns: int
-    depth_m: np.ndarray
-    K: np.ndarray
-    T_W_C: np.ndarray
-    rgb: np.ndarray | None = None
-    labels: np.ndarray | None = None
-    confidence: np.ndarray | None = None
 
 
 class _Buffer:
@@ -107,9 +95,9 @@ class FrameSynchronizer:
         self.now_ns = max(self.now_ns, stamp)
 
     # ------------------------------------------------------------------ matching
-    def poll(self, flush: bool = False) -> list[SyncedInputs]:
+    def poll(self, flush: bool = False) -> list[FrameArrays]:
         """Frames that are complete (or, with `flush`, everything that can still be matched)."""
-        out: list[SyncedInputs] = []
+        out: list[FrameArrays] = []
         while self.pending:
             stamp, depth = self.pending[0]
             expired = flush or self.now_ns - stamp > self.timeout_ns
@@ -127,7 +115,7 @@ class FrameSynchronizer:
             out.append(frame)
         return out
 
-    def _match(self, stamp: int, depth: np.ndarray, expired: bool) -> tuple[str, SyncedInputs | None]:
+    def _match(self, stamp: int, depth: np.ndarray, expired: bool) -> tuple[str, FrameArrays | None]:
         if self.info is None:
             if expired:
                 self.drops["no_camera_info"] += 1
@@ -164,7 +152,7 @@ class FrameSynchronizer:
                 return "drop", None
         if "confidence" in matched and "labels" not in matched:
             matched.pop("confidence")
-        return "ok", SyncedInputs(
+        return "ok", FrameArrays(
             stamp_ns=stamp,
             depth_m=depth,
             K=K,

@@ -14,7 +14,8 @@ import numpy as np
 
 from jointfusion_ros.core.export import write_ply
 from jointfusion_ros.data import analytic
-from jointfusion_ros.data.bags import BagFrame, write_bag
+from jointfusion_ros.core.frame import FrameArrays
+from jointfusion_ros.data.bags import write_bag
 from jointfusion_ros.resources import load_label_map
 
 ROOM_LO = np.array([-2.05, -1.55, -0.05])
@@ -30,7 +31,7 @@ def room_frames(n=16, size=96, period_ns=200_000_000, with_semantics=True):
         depth, labels = scene.render(K, T, size, size)
         rgb = scene.render_rgb(K, T, depth, labels, palette)
         conf = np.full(depth.shape, 0.9, np.float32) if with_semantics else None
-        out.append(BagFrame(1_700_000_000_000_000_000 + i * period_ns, depth, K, T, rgb,
+        out.append(FrameArrays(1_700_000_000_000_000_000 + i * period_ns, depth, K, T, rgb,
                             labels if with_semantics else None, conf))
     return out
 
