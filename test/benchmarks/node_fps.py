@@ -42,7 +42,9 @@ def main() -> int:
               "sync_timeout_s": 1000.0, "diagnostics_rate_hz": 10.0, "mesh_rate_hz": args.mesh_rate, "points_rate_hz": 0.0,
               "occupancy_rate_hz": 0.0}
     with NodeProcess(domain, params, tmp / "node.log") as node:
-        listener.spin_until(lambda: bool(listener.diagnostics), 30)
+        if not listener.spin_until(lambda: bool(listener.diagnostics), 30):
+            print("the node was not discovered within 30 s")
+            return 1
         t0 = time.monotonic()
         play = subprocess.Popen([sys.executable, "-m", "jointfusion_ros.cli", "play", str(bag), "--rate",
                                  str(args.rate), "--wait", "10"], env=ros_env(domain), stdout=subprocess.DEVNULL)

@@ -33,6 +33,7 @@ def test_bag_replay_drives_the_node(room, tmp_path):
     listener = Listener(domain)
     listener.subscribe_outputs()
     with NodeProcess(domain, params, tmp_path / "node.log") as node:
+        assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
         r = play(room["bag"], domain, rate=1.0)
         assert r.returncode == 0, r.stderr
         assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
@@ -103,6 +104,7 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
     listener = Listener(domain)
     listener.subscribe_outputs()
     with NodeProcess(domain, params, tmp_path / "node.log") as node:
+        assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
         r = play(fast, domain, rate=4.0)
         assert r.returncode == 0, r.stderr
         assert listener.spin_until(lambda: int(listener.diagnostics.get("dropped_backlog", 0)) > 0
