@@ -93,6 +93,46 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_make_scene(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from jointfusion_ros.core.export import write_ply
+    from jointfusion_ros.core.frame import FrameArrays
+    from jointfusion_ros.data.analytic import pinhole
+    from jointfusion_ros.data.bags import write_bag
+    from jointfusion_ros.data.noise import noise_preset
+    from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+
+    out = Path(args.out)
+    if (out / "bag").exists():
+        raise CliError(f"{out / 'bag'} exists; choose another --out or remove it")
+    model = noise_preset(args.noise)
+    scene = generate_scene(args.seed, n_frames=args.frames)
+    K = pinhole(args.size, args.size, args.hfov)
+    rng = np.random.default_rng(args.seed + 1_000_003)
+    label_map = load_label_map()
+
+    def frames():
+        for i, T in enumerate(tqdm(scene.poses, desc="rendering", unit="frame", disable=not sys.stderr.isatty())):
+            depth, rgb, labels = scene.render(K, T, args.size, args.size)
+            yield FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), model.apply(depth, K, rng), K, T,
+                              rgb, labels, np.ones(depth.shape, np.float32))
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_bag(out / "bag", frames(), depth_encoding=args.depth_encoding, storage=args.storage)
+    mesh = scene_gt_mesh(scene, args.gt_step, label_map.palette())
+    write_ply(out / "gt_mesh.ply", mesh)
+    manifest = {"seed": args.seed, "frames": args.frames, "size": args.size, "hfov_deg": args.hfov,
+                "noise": args.noise, "fps": args.fps, "depth_encoding": args.depth_encoding,
+                "room": [list(map(list, b)) for b in scene.room.boxes], "parts": len(scene.geometry.primitives),
+                "gt_mesh": "gt_mesh.ply (vertex label = class, confidence = 1 on parts thinner than 5 cm)",
+                "gt_step_m": args.gt_step, "K": K.tolist()}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    print(f"scene {args.seed}: {args.frames} frames in {out / 'bag'}, ground truth {out / 'gt_mesh.ply'} "
+          f"({mesh.n_faces} faces)")
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from jointfusion_ros.data.bags import BagError
     from jointfusion_ros.ros.replay import detect_topics, replay
@@ -228,6 +268,19 @@ def build_parser() -> argparse.ArgumentParser:
         rep.add_argument(f"--{role}-topic", default=None, help=f"{role} topic (default: found by type)")
     rep.add_argument("--quiet", action="store_true", help="no progress bar")
     rep.set_defaults(func=cmd_replay)
+
+    ms = sub.add_parser("make-scene", help="a procedural indoor scene: a noisy RGB-D bag and its ground truth")
+    ms.add_argument("out", help="output directory (bag/, gt_mesh.ply, manifest.json)")
+    ms.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
+    ms.add_argument("--frames", type=int, default=100, help="frames (default: 100)")
+    ms.add_argument("--size", type=int, default=256, help="image width and height (default: 256)")
+    ms.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view in degrees (default: 90)")
+    ms.add_argument("--fps", type=float, default=10.0, help="frame rate of the bag (default: 10)")
+    ms.add_argument("--noise", default="harsh", help="noise preset: clean, kinect, tof, routedfusion, harsh")
+    ms.add_argument("--depth-encoding", default="16UC1", choices=["16UC1", "32FC1"], help="depth encoding")
+    ms.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="bag storage (default: mcap)")
+    ms.add_argument("--gt-step", type=float, default=0.02, help="ground-truth mesh step in metres (default: 0.02)")
+    ms.set_defaults(func=cmd_make_scene)
 
     play = sub.add_parser("play", help="publish a bag over DDS with its original timing")
     play.add_argument("bag", help="bag directory")

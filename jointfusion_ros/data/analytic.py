@@ -18,6 +18,7 @@ class Plane:
     point: tuple[float, float, float]
     normal: tuple[float, float, float]
     label: int = 1
+    material: int = 0
 
     def _n(self) -> np.ndarray:
         n = np.asarray(self.normal, np.float64)
@@ -39,6 +40,7 @@ class Sphere:
     centre: tuple[float, float, float]
     radius: float
     label: int = 1
+    material: int = 0
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
         return np.linalg.norm(p - np.asarray(self.centre), axis=-1) - self.radius
@@ -62,6 +64,7 @@ class Box:
     half_extents: tuple[float, float, float]
     label: int = 1
     inside_out: bool = False
+    material: int = 0
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
         q = np.abs(p - np.asarray(self.centre)) - np.asarray(self.half_extents)
@@ -105,8 +108,9 @@ class AnalyticScene:
         labels = np.array([p.label for p in self.primitives])
         return labels[np.argmin(d, axis=0)]
 
-    def render(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-        """Z-depth (H, W) float32 metres (0 = no hit) and labels (H, W) int64 (0 = none)."""
+    def hit(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """Z-depth (H, W) float32 metres (0 = no hit) and the index (H, W) of the primitive hit
+        (-1 = none)."""
         v, u = np.mgrid[0:height, 0:width].astype(np.float64)
         x = (u - K[0, 2]) / K[0, 0]
         y = (v - K[1, 2]) / K[1, 1]
@@ -119,8 +123,14 @@ class AnalyticScene:
         t = ts[best, np.arange(ts.shape[1])]
         hit = np.isfinite(t)
         depth = np.where(hit, t / norm[:, 0], 0.0)
-        labels = np.where(hit, np.array([p.label for p in self.primitives])[best], 0)
-        return depth.reshape(height, width).astype(np.float32), labels.reshape(height, width).astype(np.int64)
+        index = np.where(hit, best, -1)
+        return depth.reshape(height, width).astype(np.float32), index.reshape(height, width)
+
+    def render(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """Z-depth (H, W) float32 metres (0 = no hit) and labels (H, W) int64 (0 = none)."""
+        depth, index = self.hit(K, T_W_C, height, width)
+        labels = np.array([p.label for p in self.primitives] + [0])[index]
+        return depth, labels.astype(np.int64)
 
     def normals(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) unit outward normals (SDF gradient) at points near the surface."""
