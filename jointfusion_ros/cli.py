@@ -208,7 +208,7 @@ def cmd_bench_integrate(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from jointfusion_ros.core.labels import LabelMap
     from jointfusion_ros.evaluation.io import MeshFileError, read_labelled_ply
-    from jointfusion_ros.evaluation.metrics import mesh_scores, sample_surface, semantic_scores
+    from jointfusion_ros.evaluation.metrics import mesh_scores, sample_surface, semantic_scores, thin_recall
 
     try:
         gt = read_labelled_ply(args.gt)
@@ -229,12 +229,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     sem = semantic_scores(gt_pts, gt_lab, pred.vertices.astype(np.float64), pred.labels, label_map.ids)
     result = {"geometry": geo.to_dict(), "semantics": sem.to_dict(label_map.names),
               "gt": str(args.gt), "mesh": str(args.mesh), "samples": args.samples}
+    if args.thin:
+        result["thin_recall_1cm"] = thin_recall(pred.vertices, pred.faces, gt.vertices, gt.faces, gt.confidence >= 0.5,
+                                                0.01, args.samples)
     print("| tau (cm) | precision | recall | F-score |")
     print("|---|---|---|---|")
     for t, p, r, f in zip(geo.taus_m, geo.precision, geo.recall, geo.fscore):
         print(f"| {t * 100:g} | {p:.1f} | {r:.1f} | {f:.1f} |")
     print(f"accuracy {geo.accuracy_m * 100:.2f} cm, completion {geo.completion_m * 100:.2f} cm, "
-          f"mIoU {sem.miou:.1f}")
+          f"mIoU {sem.miou:.1f}" + (f", thin-structure recall at 1 cm {result['thin_recall_1cm']:.1f}"
+                                    if args.thin else ""))
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))
     return 0
@@ -297,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--samples", type=int, default=200000, help="surface samples per mesh (default: 200000)")
     ev.add_argument("--taus", type=float, nargs="+", default=[0.01, 0.02, 0.05], help="thresholds in metres")
     ev.add_argument("--out", default=None, help="write the scores as JSON here")
+    ev.add_argument("--thin", action="store_true",
+                    help="also report recall on thin parts (ground-truth vertices with confidence >= 0.5, as "
+                         "make-scene writes them)")
     ev.set_defaults(func=cmd_eval)
 
     bench = sub.add_parser("bench", help="benchmarks")

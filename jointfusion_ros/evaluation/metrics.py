@@ -130,6 +130,18 @@ def geometry_scores(d_pred: np.ndarray, d_gt: np.ndarray, taus_m: tuple[float, .
                           float(d_gt.mean()), float(np.mean(d_gt < 0.05)))
 
 
+def thin_recall(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
+                gt_thin: np.ndarray, tau_m: float = 0.01, n_samples: int = 200000, seed: int = 0) -> float:
+    """Recall (percent) at `tau_m` restricted to ground-truth surface samples on thin parts
+    (`gt_thin`: (V,) bool per ground-truth vertex; a face is thin when all its vertices are)."""
+    gt_pts, face = sample_surface(gt_vertices, gt_faces, n_samples, seed)
+    thin = gt_thin[gt_faces[face]].all(axis=1)
+    if not thin.any():
+        return float("nan")
+    d = point_mesh_distance(gt_pts[thin], pred_vertices, pred_faces)
+    return 100.0 * float(np.mean(d < tau_m))
+
+
 def mesh_scores(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
                 n_samples: int = 200000, taus_m: tuple[float, ...] = DEFAULT_TAUS_M, seed: int = 0) -> GeometryScores:
     """F-score of a predicted mesh (or point set, without faces) against a ground-truth mesh:

@@ -71,3 +71,16 @@ def test_semantic_iou_toy_labelling():
     # within 5 cm (a miss) -> inter 2, union 4; class 3 absent; the class-0 point is ignored
     assert s.iou[1] == pytest.approx(50.0) and s.iou[2] == pytest.approx(50.0)
     assert s.iou[0] is None and s.iou[3] is None and s.miou == pytest.approx(50.0)
+
+
+def test_thin_structure_recall_counts_only_thin_parts():
+    from jointfusion_ros.evaluation.metrics import thin_recall
+
+    a_v, a_f = _plane(20, size=0.5)
+    b_v, b_f = _plane(20, size=0.5, z=1.0)
+    gt_v = np.concatenate([a_v, b_v])
+    gt_f = np.concatenate([a_f, b_f + len(a_v)])
+    thin = np.concatenate([np.ones(len(a_v), bool), np.zeros(len(b_v), bool)])
+    assert thin_recall(a_v, a_f, gt_v, gt_f, thin, n_samples=5000) == 100.0
+    assert thin_recall(b_v, b_f, gt_v, gt_f, thin, n_samples=5000) == 0.0
+    assert np.isnan(thin_recall(a_v, a_f, gt_v, gt_f, np.zeros(len(gt_v), bool), n_samples=1000))
