@@ -363,7 +363,9 @@ def generate_scene(seed: int, n_frames: int = 100, n_objects: tuple[int, int] = 
     n_mat = 48
     materials = _materials(rng, n_mat)
     mat = lambda: int(rng.integers(1, n_mat))  # noqa: E731
-    parts: list = [room, OrientedBox((lx / 2, ly / 2, -0.05), (lx * 2, ly * 2, 0.05), 0.0, FLOOR, mat())]
+    lo, hi = room.bounds  # the floor slab covers every wing of the room
+    parts: list = [room, OrientedBox(((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, -0.05),
+                                     ((hi[0] - lo[0]) / 2 + 1.0, (hi[1] - lo[1]) / 2 + 1.0, 0.05), 0.0, FLOOR, mat())]
     # wall objects on the long walls of the first box (y = 0 and y = ly): door, windows, pictures, curtain
     placed: list[tuple[float, float, float]] = []  # (x, y, radius) footprints
     for wall_y, sign in ((0.0, 1.0), (ly, -1.0)):

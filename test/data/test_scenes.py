@@ -97,3 +97,12 @@ def test_make_scene_writes_a_bag_that_replays(tmp_path):
     assert metrics["frames_processed"] == 8 and metrics["mesh_faces"] > 100
     r = subprocess.run(cmd + ["make-scene", str(tmp_path / "s")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "exists" in r.stderr
+
+
+def test_the_floor_is_floor_in_every_wing(scenes):
+    for sc in scenes:
+        for lo, hi in sc.room.boxes:
+            xy = np.random.default_rng(0).uniform(np.array(lo[:2]) + 0.05, np.array(hi[:2]) - 0.05, (200, 2))
+            pts = np.concatenate([xy, np.zeros((200, 1))], 1)
+            labels = sc.geometry.label_at(pts)
+            assert np.mean(labels == 2) > 0.7  # floor, but where furniture stands on it
