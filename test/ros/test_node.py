@@ -107,8 +107,10 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
         assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
         r = play(fast, domain, rate=4.0)
         assert r.returncode == 0, r.stderr
+        # (a frame the worker is integrating has left the queue but is not counted yet)
         assert listener.spin_until(lambda: int(listener.diagnostics.get("dropped_backlog", 0)) > 0
-                                   and listener.diagnostics.get("queue_length") == "0", 60), listener.diagnostics
+                                   and listener.diagnostics.get("queue_length") == "0"
+                                   and int(listener.diagnostics.get("frames_integrated", 0)) > 0, 60), listener.diagnostics
         assert node.alive()
         integrated = int(listener.diagnostics["frames_integrated"])
         assert 0 < integrated < 24
