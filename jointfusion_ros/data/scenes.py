@@ -58,6 +58,17 @@ class OrientedBox:
             out[cand] = box.intersect(rot @ (o - np.asarray(self.centre)), d[cand] @ rot.T)
         return out
 
+    def normal(self, p: np.ndarray) -> np.ndarray:
+        """(N, 3) outward unit normals at surface points: the face whose plane is nearest."""
+        q = self._local(p)
+        axis = np.argmax(np.abs(q) - np.asarray(self.half_extents), axis=1)
+        n_local = np.zeros_like(q)
+        rows = np.arange(q.shape[0])
+        n_local[rows, axis] = np.sign(q[rows, axis])
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.stack([c * n_local[:, 0] - s * n_local[:, 1], s * n_local[:, 0] + c * n_local[:, 1],
+                         n_local[:, 2]], axis=1)
+
     @property
     def thickness(self) -> float:
         return 2 * min(self.half_extents)
@@ -106,6 +117,18 @@ class Cylinder:
                 best = np.minimum(best, np.where((t > 0) & inside & np.isfinite(t), t, np.inf))
         return best
 
+    def normal(self, p: np.ndarray) -> np.ndarray:
+        """(N, 3) outward unit normals at surface points (side or cap, whichever is nearer)."""
+        rel = p[:, :2] - np.asarray(self.centre_xy)
+        r = np.linalg.norm(rel, axis=1)
+        dr = np.abs(r - self.radius)
+        dz = np.minimum(np.abs(p[:, 2] - self.z0), np.abs(p[:, 2] - self.z1))
+        side = np.concatenate([rel / np.maximum(r, 1e-12)[:, None], np.zeros((p.shape[0], 1))], axis=1)
+        cap_sign = np.where(np.abs(p[:, 2] - self.z1) < np.abs(p[:, 2] - self.z0), 1.0, -1.0)
+        cap = np.zeros_like(p)
+        cap[:, 2] = cap_sign
+        return np.where((dr <= dz)[:, None], side, cap)
+
     @property
     def thickness(self) -> float:
         return 2 * self.radius
@@ -131,17 +154,24 @@ class Room:
         return -self._box_sdfs(p).min(axis=0)
 
     def intersect(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        # Each box is one interval [t_near, t_far] along every ray; a ray leaves the room where it
+        # leaves the last box it is inside of (at most one hop per box for a union of boxes).
         n = d.shape[0]
+        spans = []
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            for lo, hi in self.boxes:
+                ta, tb = (np.asarray(lo) - o) * inv, (np.asarray(hi) - o) * inv
+                t_near = np.nan_to_num(np.minimum(ta, tb), nan=-np.inf).max(axis=1)
+                t_far = np.nan_to_num(np.maximum(ta, tb), nan=np.inf).min(axis=1)
+                spans.append((t_near, t_far))
         t = np.zeros(n)
         alive = np.ones(n, bool)
         for _ in range(len(self.boxes) + 1):
-            p = o + (t + 1e-6)[:, None] * d
             exits = np.full(n, -np.inf)
-            for lo, hi in self.boxes:
-                inside = np.all((p >= np.asarray(lo) - 1e-9) & (p <= np.asarray(hi) + 1e-9), axis=1)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ta, tb = (np.asarray(lo) - o) / d, (np.asarray(hi) - o) / d
-                t_far = np.nan_to_num(np.maximum(ta, tb), nan=np.inf).min(axis=1)
+            probe = t + 1e-6
+            for t_near, t_far in spans:
+                inside = (probe >= t_near - 1e-9) & (probe <= t_far + 1e-9)
                 exits = np.where(inside & alive, np.maximum(exits, t_far), exits)
             moved = alive & (exits > t + 1e-9)
             t = np.where(moved, exits, t)
@@ -149,6 +179,23 @@ class Room:
             if not alive.any():
                 break
         return np.where(t > 0, t, np.inf)
+
+    def normal(self, p: np.ndarray) -> np.ndarray:
+        """(N, 3) unit normals pointing into the room at points on its walls, floor or ceiling."""
+        best_d = np.full(p.shape[0], np.inf)
+        out = np.zeros_like(p)
+        rows = np.arange(p.shape[0])
+        for lo, hi in self.boxes:
+            c, h = (np.asarray(lo) + hi) / 2, (np.asarray(hi) - lo) / 2
+            q = np.abs(p - c) - h
+            axis = np.argmax(q, axis=1)
+            d = np.abs(q[rows, axis])
+            n = np.zeros_like(p)
+            n[rows, axis] = -np.sign(p[rows, axis] - c[axis])
+            closer = d < best_d
+            out[closer] = n[closer]
+            best_d = np.minimum(best_d, d)
+        return out
 
     @property
     def thickness(self) -> float:
@@ -203,12 +250,20 @@ class IndoorScene:
         for i in np.unique(idx[idx >= 0]):
             sel = idx == i
             p = pts[sel]
-            eps = 1e-4
-            n = np.stack([prims[i].sdf(p + eps * e) - prims[i].sdf(p - eps * e) for e in np.eye(3)], 1)
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            n = _surface_normals(prims[i], p)
             shade = 0.3 + 0.7 * np.abs(np.einsum("ij,ij->i", n, view[sel]))
             rgb[sel] = _texture(self.materials[prims[i].material], p, n) * shade[:, None]
         return depth, np.clip(rgb * 255, 0, 255).astype(np.uint8).reshape(height, width, 3), labels.astype(np.int64)
+
+
+def _surface_normals(prim, p: np.ndarray) -> np.ndarray:  # noqa: ANN001
+    """Unit normals of one primitive at points on its surface: analytic where the primitive
+    knows them, else central differences of its SDF."""
+    if hasattr(prim, "normal"):
+        return prim.normal(p)
+    eps = 1e-4
+    n = np.stack([prim.sdf(p + eps * e) - prim.sdf(p - eps * e) for e in np.eye(3)], 1)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def _texture(m: Material, p: np.ndarray, n: np.ndarray) -> np.ndarray:

@@ -106,3 +106,22 @@ def test_the_floor_is_floor_in_every_wing(scenes):
             pts = np.concatenate([xy, np.zeros((200, 1))], 1)
             labels = sc.geometry.label_at(pts)
             assert np.mean(labels == 2) > 0.7  # floor, but where furniture stands on it
+
+
+def test_analytic_normals_agree_with_the_sdf_gradient(scenes):
+    from jointfusion_ros.data.scenes import _surface_normals
+
+    agree, total = 0, 0
+    for sc in scenes:
+        prims = sc.geometry.primitives
+        for T in sc.poses[::5]:
+            depth, index = sc.geometry.hit(K, T, 96, 96)
+            pts, idx = _backproject(depth, T), index.reshape(-1)
+            for i in np.unique(idx[idx >= 0]):
+                p = pts[idx == i]
+                eps = 1e-4
+                fd = np.stack([prims[i].sdf(p + eps * e) - prims[i].sdf(p - eps * e) for e in np.eye(3)], 1)
+                fd /= np.linalg.norm(fd, axis=1, keepdims=True)
+                agree += int((np.einsum("ij,ij->i", fd, _surface_normals(prims[i], p)) > 0.99).sum())
+                total += p.shape[0]
+    assert agree / total > 0.98  # only pixels on part edges and corners differ
