@@ -21,8 +21,7 @@ from jointfusion_ros.outputs import stage_table, write_outputs
 from jointfusion_ros.resources import load_label_map
 
 
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
+from jointfusion_ros.errors import CliError
 
 
 def one_line(exc: BaseException, limit: int = 400) -> str:
@@ -46,40 +45,58 @@ def _demo_frames(n_frames: int, width: int, height: int, palette: np.ndarray) ->
 def cmd_demo(args: argparse.Namespace) -> int:
     from jointfusion_ros.core.frame import FrameArrays
     from jointfusion_ros.data.bags import write_bag
+    from jointfusion_ros.data.noise import noise_preset
+    from jointfusion_ros.data.scenes import generate_scene
+    from jointfusion_ros.models.checkpoint import CheckpointError
+    from jointfusion_ros.models.factory import make_fusion
     from jointfusion_ros.ros.replay import detect_topics, replay
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     label_map = load_label_map()
-    scene, frames = _demo_frames(args.frames, args.size, args.size, label_map.palette())
+    scene = generate_scene(args.seed, n_frames=args.frames)
+    K = analytic.pinhole(args.size, args.size, 90.0)
+    noise = noise_preset(args.noise)
+    rng = np.random.default_rng(args.seed)
+    arrays = []
+    for i, T in enumerate(scene.poses):
+        depth, rgb, labels = scene.render(K, T, args.size, args.size)
+        arrays.append(FrameArrays(1_700_000_000_000_000_000 + i * 100_000_000, noise.apply(depth, K, rng), K, T, rgb,
+                                  labels, None))
     bag = out / "demo_bag"
     if bag.exists():
         shutil.rmtree(bag)
-    write_bag(bag, [FrameArrays(f.stamp_ns, f.depth_m.numpy(), f.K.numpy(), f.T_W_C.numpy(), f.rgb.numpy(),
-                             f.labels.numpy(), None) for f in frames])
-    config = MapperConfig(map=MapConfig(voxel_size_m=args.voxel_size), mesh=MeshConfig(min_weight=1.0))
-    mapper = Mapper(config, label_map)
+    write_bag(bag, arrays)
+    config = MapperConfig(map=MapConfig(voxel_size_m=args.voxel_size), integrator=IntegratorConfig(fusion=args.fusion),
+                          mesh=MeshConfig(min_weight=args.min_weight))
+    try:
+        mapper = Mapper(config, label_map, fusion=make_fusion(config))
+    except CheckpointError as exc:
+        raise CliError(str(exc)) from None
     stats = replay(str(bag), mapper, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
     paths = write_outputs(mapper, out, stats)
     mesh = mapper.extract_mesh()
     if mesh.n_vertices == 0:
-        raise CliError(f"the map has no surface yet ({len(frames)} frames at {args.size}x{args.size} leave every "
+        raise CliError(f"the map has no surface yet ({args.frames} frames at {args.size}x{args.size} leave every "
                        f"voxel below the outlier threshold); use more frames or a larger --size")
-    err = np.abs(scene.sdf(mesh.vertices.astype(np.float64)))
-    gt_labels = scene.label_at(mesh.vertices.astype(np.float64))
+    verts = mesh.vertices.astype(np.float64)
+    err = np.abs(scene.sdf_clipped(verts, 1.0))
+    gt_labels = scene.geometry.label_at(verts)
     summary = json.loads(paths["metrics"].read_text())
     report = [
         "# jointfusion demo",
         "",
-        f"Analytic room (walls, floor, table, sphere, cabinet): {len(frames)} frames at {args.size}x{args.size}",
-        f"written to the bag {bag}, replayed with classic TSDF fusion at {args.voxel_size * 100:.1f} cm voxels",
+        f"Generated room (seed {args.seed}: {len(scene.room.boxes)}-box room, {len(scene.geometry.primitives)} parts), "
+        f"{args.frames} frames at {args.size}x{args.size} with {args.noise} depth noise,",
+        f"written to the bag {bag}, replayed with {args.fusion} fusion at {args.voxel_size * 100:.1f} cm voxels",
         f"and ground-truth labels from the bag's semantic topic, on {summary['device']}.",
         "",
         f"- frames integrated: {summary['frames_processed']}, dropped: {summary['frames_dropped']}",
         f"- mesh: {mesh.n_vertices} vertices, {mesh.n_faces} faces ({paths['mesh']})",
         f"- vertex distance to the true surface: median {np.median(err) * 1000:.2f} mm, "
         f"90th percentile {np.percentile(err, 90) * 1000:.2f} mm",
-        f"- vertices within 1 cm of the surface: {100 * np.mean(err < 0.01):.1f} %",
+        f"- vertices within 1 cm / 2 cm of the surface: {100 * np.mean(err < 0.01):.1f} % / "
+        f"{100 * np.mean(err < 0.02):.1f} %",
         f"- vertex labels equal to the ground truth: {100 * np.mean(gt_labels == mesh.labels):.1f} %",
         f"- integration: {summary['fps_integration']:.2f} frames/s; map: {summary['blocks_allocated']} blocks, "
         f"{summary['map_storage_bytes'] / 1e6:.1f} MB ({summary['bytes_per_voxel']} B/voxel)",
@@ -99,6 +116,7 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     from jointfusion_ros.core.export import write_ply
     from jointfusion_ros.core.frame import FrameArrays
     from jointfusion_ros.data.analytic import pinhole
+    from jointfusion_ros.data import dataset
     from jointfusion_ros.data.bags import write_bag
     from jointfusion_ros.data.noise import noise_preset
     from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
@@ -112,21 +130,37 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed + 1_000_003)
     label_map = load_label_map()
 
+    tty = sys.stderr.isatty()
+
     def frames():
-        for i, T in enumerate(tqdm(scene.poses, desc="rendering", unit="frame", disable=not sys.stderr.isatty())):
+        for i, T in enumerate(tqdm(scene.poses, desc="rendering", unit="frame", disable=not tty)):
             depth, rgb, labels = scene.render(K, T, args.size, args.size)
-            yield FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), model.apply(depth, K, rng), K, T,
-                              rgb, labels, np.ones(depth.shape, np.float32))
+            f = FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), model.apply(depth, K, rng), K, T,
+                            rgb, labels, np.ones(depth.shape, np.float32))
+            if args.dataset:
+                dataset.write_frame(out, i, depth, f)
+            yield f
 
     out.mkdir(parents=True, exist_ok=True)
     write_bag(out / "bag", frames(), depth_encoding=args.depth_encoding, storage=args.storage)
     mesh = scene_gt_mesh(scene, args.gt_step, label_map.palette())
     write_ply(out / "gt_mesh.ply", mesh)
+    extra = {}
+    if args.dataset:
+        lo, hi = scene.room.bounds
+        n_vox = int(np.prod(np.ceil((hi - lo + 2 * args.truncation) / args.sdf_voxel_size) + 1))
+        with tqdm(total=n_vox, desc="ground-truth SDF", unit="voxel", unit_scale=True, disable=not tty) as bar:
+            origin, sdf, labels_grid = dataset.sdf_grid(scene, args.sdf_voxel_size, args.truncation, progress=bar)
+        dataset.write_sdf_grid(out / "gt_sdf.npz", origin, args.sdf_voxel_size, args.truncation, sdf, labels_grid)
+        extra = {"dataset": {"frames": "frames/NNNNNN.{depth,noisy,rgb,label}.png + .pose.txt (depth PNGs in mm)",
+                             "intrinsics": "intrinsics.txt", "gt_sdf": "gt_sdf.npz",
+                             "sdf_voxel_size_m": args.sdf_voxel_size, "truncation_m": args.truncation,
+                             "sdf_shape": list(sdf.shape)}}
     manifest = {"seed": args.seed, "frames": args.frames, "size": args.size, "hfov_deg": args.hfov,
                 "noise": args.noise, "fps": args.fps, "depth_encoding": args.depth_encoding,
                 "room": [list(map(list, b)) for b in scene.room.boxes], "parts": len(scene.geometry.primitives),
                 "gt_mesh": "gt_mesh.ply (vertex label = class, confidence = 1 on parts thinner than 5 cm)",
-                "gt_step_m": args.gt_step, "K": K.tolist()}
+                "gt_step_m": args.gt_step, "K": K.tolist(), **extra}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     print(f"scene {args.seed}: {args.frames} frames in {out / 'bag'}, ground truth {out / 'gt_mesh.ply'} "
           f"({mesh.n_faces} faces)")
@@ -135,12 +169,12 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from jointfusion_ros.data.bags import BagError
+    from jointfusion_ros.models.checkpoint import CheckpointError
+    from jointfusion_ros.models.factory import make_fusion
     from jointfusion_ros.ros.replay import detect_topics, replay
 
     if not Path(args.bag).exists():
         raise CliError(f"bag not found: {args.bag}")
-    if args.fusion != "tsdf":
-        raise CliError(f"fusion {args.fusion!r} needs a trained network, which this version does not ship yet")
     if args.semantics == "net":
         raise CliError("semantics 'net' needs the segmentation network, which this version does not ship yet")
     try:
@@ -151,9 +185,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
             integrator=IntegratorConfig(fusion=args.fusion),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode),
         )
-        mapper = Mapper(config, load_label_map(args.label_map))
+        mapper = Mapper(config, load_label_map(args.label_map), fusion=make_fusion(config, args.checkpoint))
+        if mapper.fusion_semantics and args.semantics == "none":
+            logging.getLogger("jointfusion").warning(
+                "fusion %s takes a semantic input, but --semantics is none: it will see every pixel as unlabeled",
+                args.fusion)
         stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet)
-    except BagError as exc:
+    except (BagError, CheckpointError) as exc:
         raise CliError(str(exc)) from None
     write_outputs(mapper, args.out, stats)
     summary = stats.summary(mapper)
@@ -205,60 +243,30 @@ def cmd_bench_integrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from jointfusion_ros.core.labels import LabelMap
-    from jointfusion_ros.evaluation.io import MeshFileError, read_labelled_ply
-    from jointfusion_ros.evaluation.metrics import mesh_scores, sample_surface, semantic_scores, thin_recall
-
-    try:
-        gt = read_labelled_ply(args.gt)
-        pred = read_labelled_ply(args.mesh)
-    except MeshFileError as exc:
-        raise CliError(str(exc)) from None
-    if gt.n_faces == 0:
-        raise CliError(f"{args.gt}: the ground truth must be a mesh with faces")
-    label_map = load_label_map()
-    if args.labels:
-        try:
-            label_map = LabelMap.from_dict(json.loads(Path(args.labels).read_text()))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CliError(f"{args.labels}: not a readable labels.json ({exc})") from None
-    geo = mesh_scores(pred.vertices, pred.faces, gt.vertices, gt.faces, args.samples, tuple(args.taus))
-    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, args.samples, seed=0)
-    gt_lab = gt.labels[gt.faces[gt_face, 0]]
-    sem = semantic_scores(gt_pts, gt_lab, pred.vertices.astype(np.float64), pred.labels, label_map.ids)
-    result = {"geometry": geo.to_dict(), "semantics": sem.to_dict(label_map.names),
-              "gt": str(args.gt), "mesh": str(args.mesh), "samples": args.samples}
-    if args.thin:
-        result["thin_recall_1cm"] = thin_recall(pred.vertices, pred.faces, gt.vertices, gt.faces, gt.confidence >= 0.5,
-                                                0.01, args.samples)
-    print("| tau (cm) | precision | recall | F-score |")
-    print("|---|---|---|---|")
-    for t, p, r, f in zip(geo.taus_m, geo.precision, geo.recall, geo.fscore):
-        print(f"| {t * 100:g} | {p:.1f} | {r:.1f} | {f:.1f} |")
-    print(f"accuracy {geo.accuracy_m * 100:.2f} cm, completion {geo.completion_m * 100:.2f} cm, "
-          f"mIoU {sem.miou:.1f}" + (f", thin-structure recall at 1 cm {result['thin_recall_1cm']:.1f}"
-                                    if args.thin else ""))
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
+    from jointfusion_ros.evaluation import commands as evaluation_commands
+
     parser = argparse.ArgumentParser(prog="jointfusion", description="Joint 3D reconstruction and semantic mapping.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     demo = sub.add_parser("demo", help="map a small synthetic scene and write the outputs and a report")
     demo.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
-    demo.add_argument("--frames", type=int, default=24, help="number of frames (default: 24)")
+    demo.add_argument("--frames", type=int, default=40, help="number of frames (default: 40)")
     demo.add_argument("--size", type=int, default=128, help="image width and height in pixels (default: 128)")
     demo.add_argument("--voxel-size", type=float, default=0.02, help="voxel size in metres (default: 0.02)")
+    demo.add_argument("--seed", type=int, default=200, help="scene seed (default: 200, neither a training nor a "
+                      "test scene)")
+    demo.add_argument("--noise", default="kinect", help="depth noise preset (default: kinect)")
+    demo.add_argument("--fusion", default="tsdf", choices=["tsdf", "v1", "v2", "v3"], help="fusion (default: tsdf)")
+    demo.add_argument("--min-weight", type=float, default=1.0, help="outlier threshold (default: 1)")
     demo.set_defaults(func=cmd_demo)
 
     rep = sub.add_parser("replay", help="map every frame of a rosbag2 bag (MCAP or sqlite3), deterministically")
     rep.add_argument("bag", help="bag directory (or .mcap / .db3 file)")
     rep.add_argument("--out", required=True, help="output directory")
     rep.add_argument("--fusion", default="tsdf", choices=["tsdf", "v1", "v2", "v3"], help="fusion (default: tsdf)")
+    rep.add_argument("--checkpoint", default=None,
+                     help="fusion network weights (.safetensors); default: the shipped weights of --fusion")
     rep.add_argument("--semantics", default="none", choices=["none", "topic", "net"],
                      help="labels: none, from the bag's label/confidence topics, or the segmentation net")
     rep.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
@@ -274,7 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=cmd_replay)
 
     ms = sub.add_parser("make-scene", help="a procedural indoor scene: a noisy RGB-D bag and its ground truth")
-    ms.add_argument("out", help="output directory (bag/, gt_mesh.ply, manifest.json)")
+    ms.add_argument("out", help="output directory (bag/, gt_mesh.ply, manifest.json; with --dataset also frames/, "
+                                "intrinsics.txt, gt_sdf.npz)")
     ms.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
     ms.add_argument("--frames", type=int, default=100, help="frames (default: 100)")
     ms.add_argument("--size", type=int, default=256, help="image width and height (default: 256)")
@@ -284,6 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--depth-encoding", default="16UC1", choices=["16UC1", "32FC1"], help="depth encoding")
     ms.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="bag storage (default: mcap)")
     ms.add_argument("--gt-step", type=float, default=0.02, help="ground-truth mesh step in metres (default: 0.02)")
+    ms.add_argument("--dataset", action="store_true",
+                    help="also write the training dataset folder: frames/ PNGs and poses, intrinsics.txt, gt_sdf.npz")
+    ms.add_argument("--sdf-voxel-size", type=float, default=0.02,
+                    help="voxel size of the ground-truth SDF grid in metres (default: 0.02)")
+    ms.add_argument("--truncation", type=float, default=0.1, help="truncation of the SDF grid (default: 0.1)")
     ms.set_defaults(func=cmd_make_scene)
 
     play = sub.add_parser("play", help="publish a bag over DDS with its original timing")
@@ -301,10 +315,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--samples", type=int, default=200000, help="surface samples per mesh (default: 200000)")
     ev.add_argument("--taus", type=float, nargs="+", default=[0.01, 0.02, 0.05], help="thresholds in metres")
     ev.add_argument("--out", default=None, help="write the scores as JSON here")
+    ev.add_argument("--upper-bound", default=None,
+                    help="mesh of the same geometry with ground-truth 2D labels fused (replay --semantics topic of "
+                         "a make-scene bag): its IoU is drawn beside the prediction's")
+    ev.add_argument("--figures", default=None, help="write PNG figures to this directory")
     ev.add_argument("--thin", action="store_true",
                     help="also report recall on thin parts (ground-truth vertices with confidence >= 0.5, as "
                          "make-scene writes them)")
-    ev.set_defaults(func=cmd_eval)
+    ev.set_defaults(func=evaluation_commands.cmd_eval)
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
@@ -315,6 +333,27 @@ def build_parser() -> argparse.ArgumentParser:
     integ.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
     integ.add_argument("--device", default="cpu", help="compute device (default: cpu)")
     integ.set_defaults(func=cmd_bench_integrate)
+    acc = bench_sub.add_parser("accuracy", help="fusion methods on generated test scenes: F-score, thin recall, fps")
+    acc.add_argument("--out", default="out/bench_accuracy", help="output directory (default: out/bench_accuracy)")
+    acc.add_argument("--methods", nargs="+", default=["tsdf", "tsdf+gt", "v1", "v1+gt", "v2", "v3+gt"],
+                     help="NAME[+gt][@WEIGHTS] with NAME tsdf|v1|v2|v3; +gt: ground-truth labels as input")
+    acc.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104], help="test scene seeds")
+    acc.add_argument("--frames", type=int, default=60, help="frames per scene (default: 60)")
+    acc.add_argument("--size", type=int, default=256, help="image size (default: 256)")
+    acc.add_argument("--noise", default="harsh", help="noise preset (default: harsh)")
+    acc.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
+    acc.add_argument("--min-weight", type=float, default=2.0, help="outlier threshold of the table (default: 2)")
+    acc.add_argument("--sweep", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0],
+                     help="outlier thresholds of the sweep")
+    acc.add_argument("--samples", type=int, default=100000, help="surface samples per mesh (default: 100000)")
+    acc.add_argument("--fps-sizes", type=int, nargs="+", default=[128, 256], help="sizes timed for fps")
+    acc.add_argument("--fps-frames", type=int, default=6, help="timed frames per size (default: 6)")
+    acc.add_argument("--device", default="cpu", help="compute device (default: cpu)")
+    acc.set_defaults(func=evaluation_commands.cmd_bench_accuracy)
+
+    from jointfusion_ros.training.commands import add_train_fusion
+
+    add_train_fusion(sub)
     return parser
 
 

@@ -1,6 +1,7 @@
 """The `jointfusion` command line: help, demo outputs readable by other tools, one-line errors."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -14,7 +15,8 @@ def jf(*args, timeout=300):
                           text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("cmd", [[], ["demo"], ["replay"], ["play"], ["eval"], ["bench", "integrate"]])
+@pytest.mark.parametrize("cmd", [[], ["demo"], ["replay"], ["play"], ["eval"], ["bench", "integrate"],
+                                 ["bench", "accuracy"], ["make-scene"], ["train-fusion"]])
 def test_every_command_has_help(cmd):
     r = jf(*cmd, "--help")
     assert r.returncode == 0 and "usage: jointfusion" in r.stdout
@@ -33,9 +35,12 @@ def test_demo_writes_a_mesh_labels_map_metrics_and_report(tmp_path):
     with np.load(tmp_path / "map.npz", allow_pickle=False) as data:
         assert data["values"].shape[0] == metrics["blocks_allocated"]
     report = (tmp_path / "report.md").read_text()
-    assert "vertex labels equal to the ground truth" in report
+    assert "Generated room (seed 200" in report and "kinect depth noise" in report
+    within_1cm = float(re.search(r"within 1 cm / 2 cm of the surface: ([0-9.]+) %", report).group(1))
+    labels_ok = float(re.search(r"labels equal to the ground truth: ([0-9.]+) %", report).group(1))
+    assert within_1cm > 90 and labels_ok > 95  # the first 8 frames see walls and floor from ~1-3 m
     raw = mesh.metadata["_ply_raw"]["vertex"]["data"]
-    assert set(np.unique(raw["label"])) <= {0, 1, 2, 3, 7, 20}
+    assert set(np.unique(raw["label"])) <= set(range(21)) and len(np.unique(raw["label"])) >= 3
     assert (tmp_path / "demo_bag" / "metadata.yaml").is_file()
     # a second run over the same folder works (idempotent)
     assert jf("demo", "--out", tmp_path, "--frames", "4", "--size", "96").returncode == 0

@@ -78,6 +78,13 @@ class Mapper:
         self._generation = 0
         self.n_frames = 0
 
+    @property
+    def fusion_semantics(self) -> bool:
+        """Whether the fusion network takes the frame's labels as an input."""
+        net = getattr(self.fusion, "net", None)
+        cfg = getattr(net, "config", None)
+        return getattr(cfg, "semantics", "none") != "none"
+
     # ------------------------------------------------------------------ step API
     def integrate(self, frame: Frame) -> IntegrationResult:
         """Fuse one frame (geometry, colour and, when the frame has labels, semantics)."""

@@ -157,7 +157,10 @@ class NoiseModel:
         theta = incidence_angles(depth, K)
         if self.kinect_lateral:
             t = np.clip(np.nan_to_num(theta, nan=0.0), 0.0, np.radians(89.0))
-            depth = add_lateral(depth, 0.8 + 0.035 * t / (np.pi / 2 - t), rng)
+            # Nguyen's lateral sigma is in sensor pixels; an image rendered at another focal
+            # length sees it scaled by fx / focal_px
+            px_scale = 1.0 if self.focal_px is None else float(K[0, 0]) / self.focal_px
+            depth = add_lateral(depth, px_scale * (0.8 + 0.035 * t / (np.pi / 2 - t)), rng)
         if self.multipath_strength > 0:
             depth = multipath_bias(depth, self.multipath_strength, self.multipath_radius_px)
         if self.kinect_axial:
@@ -185,8 +188,10 @@ def noise_preset(name: str) -> NoiseModel:
     """clean | kinect | tof | routedfusion | harsh (harsh enough that classic TSDF fusion suffers)."""
     presets = {
         "clean": NoiseModel(),
-        "kinect": NoiseModel(kinect_axial=True, kinect_lateral=True, disparity_step_px=0.125, grazing_max_deg=80.0,
-                             flying_probability=0.3),
+        # disparity is quantised at the sensor's native focal length (Kinect v1 IR camera: 580 px),
+        # whatever the resolution the image is rendered at
+        "kinect": NoiseModel(kinect_axial=True, kinect_lateral=True, disparity_step_px=0.125, focal_px=580.0,
+                             grazing_max_deg=80.0, flying_probability=0.3),
         "tof": NoiseModel(tof_sigma_m=0.002, tof_sigma_per_m2=0.0015, multipath_strength=1.0, grazing_max_deg=82.0,
                           flying_probability=0.5),
         "routedfusion": NoiseModel(multiplicative_sigma=0.005, outlier_fraction=0.01, outlier_scale_m=0.01),

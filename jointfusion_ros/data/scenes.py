@@ -234,6 +234,23 @@ class IndoorScene:
         thick = np.array([getattr(p, "thickness", math.inf) for p in self.geometry.primitives])
         return thick[np.argmin(d, axis=0)] < THIN_M
 
+    def sdf_clipped(self, points: np.ndarray, margin_m: float) -> np.ndarray:
+        """(N, 3) points -> (N,) signed distance clipped to [-margin_m, margin_m] (a TSDF).
+
+        Exact within the margin; parts are evaluated only for points near their bounding
+        spheres, which makes this much faster than `geometry.sdf` on large point sets.
+        """
+        sdf = np.clip(self.room.sdf(points), -margin_m, margin_m)
+        for p in self.geometry.primitives[1:]:
+            c, r = _bounding_sphere(p)
+            if c is None:
+                sdf = np.minimum(sdf, p.sdf(points))
+                continue
+            near = np.nonzero(np.einsum("ij,ij->i", points - c, points - c) <= (r + margin_m) ** 2)[0]
+            if near.size:
+                sdf[near] = np.minimum(sdf[near], p.sdf(points[near]))
+        return np.clip(sdf, -margin_m, margin_m)
+
     def render(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth (H, W) float32 m, RGB (H, W, 3) uint8, labels (H, W) int64."""
         depth, index = self.geometry.hit(K, T_W_C, height, width)
@@ -254,6 +271,17 @@ class IndoorScene:
             shade = 0.3 + 0.7 * np.abs(np.einsum("ij,ij->i", n, view[sel]))
             rgb[sel] = _texture(self.materials[prims[i].material], p, n) * shade[:, None]
         return depth, np.clip(rgb * 255, 0, 255).astype(np.uint8).reshape(height, width, 3), labels.astype(np.int64)
+
+
+def _bounding_sphere(p) -> tuple[np.ndarray | None, float]:  # noqa: ANN001
+    """Centre and radius of a sphere holding a finite part (None for unbounded parts)."""
+    if isinstance(p, OrientedBox):
+        return np.asarray(p.centre), float(np.linalg.norm(p.half_extents))
+    if isinstance(p, Cylinder):
+        return np.array([*p.centre_xy, (p.z0 + p.z1) / 2]), math.hypot(p.radius, (p.z1 - p.z0) / 2)
+    if isinstance(p, Sphere):
+        return np.asarray(p.centre), p.radius
+    return None, math.inf
 
 
 def _surface_normals(prim, p: np.ndarray) -> np.ndarray:  # noqa: ANN001
@@ -298,21 +326,7 @@ def scene_gt_mesh(scene: IndoorScene, step_m: float, palette: np.ndarray):  # no
     lo, hi = lo - 2 * step_m, hi + 2 * step_m
     axes = [np.arange(lo[i], hi[i] + step_m / 2, step_m) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    margin = 3 * step_m
-    sdf = np.clip(scene.room.sdf(grid), -margin, margin)
-    for p in scene.geometry.primitives[1:]:
-        if isinstance(p, OrientedBox):
-            c, r = np.asarray(p.centre), float(np.linalg.norm(p.half_extents))
-        elif isinstance(p, Cylinder):
-            c = np.array([*p.centre_xy, (p.z0 + p.z1) / 2])
-            r = math.hypot(p.radius, (p.z1 - p.z0) / 2)
-        elif isinstance(p, Sphere):
-            c, r = np.asarray(p.centre), p.radius
-        else:
-            sdf = np.minimum(sdf, p.sdf(grid))
-            continue
-        near = np.nonzero(np.linalg.norm(grid - c, axis=1) <= r + margin)[0]
-        sdf[near] = np.minimum(sdf[near], p.sdf(grid[near]))
+    sdf = scene.sdf_clipped(grid, 3 * step_m)
     vol = sdf.reshape(len(axes[0]), len(axes[1]), len(axes[2])).astype(np.float32)
     verts, faces, _, _ = marching_cubes(vol, 0.0, spacing=(step_m,) * 3)
     verts = verts + lo

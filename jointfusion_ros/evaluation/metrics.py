@@ -142,20 +142,39 @@ def thin_recall(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: 
     return 100.0 * float(np.mean(d < tau_m))
 
 
-def mesh_scores(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
-                n_samples: int = 200000, taus_m: tuple[float, ...] = DEFAULT_TAUS_M, seed: int = 0) -> GeometryScores:
-    """F-score of a predicted mesh (or point set, without faces) against a ground-truth mesh:
-    uniform surface samples of each, measured to the other's surface."""
+@dataclass(frozen=True)
+class MeshDistances:
+    """Surface samples of both meshes and their distances to the other mesh (metres)."""
+
+    pred_points: np.ndarray
+    pred_faces: np.ndarray  # (N,) the predicted triangle of each sample (-1 for point sets)
+    d_pred: np.ndarray
+    gt_points: np.ndarray
+    d_gt: np.ndarray
+
+
+def mesh_distances(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
+                   n_samples: int = 200000, seed: int = 0) -> MeshDistances:
+    """Uniform surface samples of each mesh (the predicted one may be a point set without
+    faces), measured to the other's surface."""
     gt_pts, _ = sample_surface(gt_vertices, gt_faces, n_samples, seed)
     if pred_faces.shape[0]:
-        pred_pts, _ = sample_surface(pred_vertices, pred_faces, n_samples, seed + 1)
+        pred_pts, pred_face = sample_surface(pred_vertices, pred_faces, n_samples, seed + 1)
     else:
-        pred_pts = pred_vertices.astype(np.float64)
+        pred_pts, pred_face = pred_vertices.astype(np.float64), np.full(len(pred_vertices), -1)
     if len(pred_pts) == 0:
+        return MeshDistances(pred_pts, pred_face, np.zeros(0), gt_pts, np.full(len(gt_pts), np.inf))
+    return MeshDistances(pred_pts, pred_face, point_mesh_distance(pred_pts, gt_vertices, gt_faces), gt_pts,
+                         point_mesh_distance(gt_pts, pred_vertices, pred_faces))
+
+
+def mesh_scores(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
+                n_samples: int = 200000, taus_m: tuple[float, ...] = DEFAULT_TAUS_M, seed: int = 0) -> GeometryScores:
+    """F-score of a predicted mesh (or point set, without faces) against a ground-truth mesh."""
+    d = mesh_distances(pred_vertices, pred_faces, gt_vertices, gt_faces, n_samples, seed)
+    if len(d.d_pred) == 0:
         return geometry_scores(np.zeros(0), np.zeros(0), taus_m)
-    d_pred = point_mesh_distance(pred_pts, gt_vertices, gt_faces)
-    d_gt = point_mesh_distance(gt_pts, pred_vertices, pred_faces)
-    return geometry_scores(d_pred, d_gt, taus_m)
+    return geometry_scores(d.d_pred, d.d_gt, taus_m)
 
 
 @dataclass(frozen=True)

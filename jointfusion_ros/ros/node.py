@@ -31,6 +31,8 @@ from visualization_msgs.msg import MarkerArray
 from jointfusion_ros.core.frame import FrameArrays, FrameError
 from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.occupancy import occupancy_grid
+from jointfusion_ros.models.checkpoint import CheckpointError
+from jointfusion_ros.models.factory import make_fusion
 from jointfusion_ros.outputs import write_outputs
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.ros import cdr, decode, encode
@@ -61,20 +63,21 @@ class MapperNode(Node):
             config = mapper_config_from(self.p)
         except ValueError as exc:
             raise StartupError(f"bad parameter: {exc}") from None
-        if config.integrator.fusion != "tsdf":
-            raise StartupError(f"fusion {config.integrator.fusion!r} needs a trained network, which this version does "
-                               "not ship yet; use fusion:=tsdf")
         if self.p["semantics"] not in ("none", "topic"):
             raise StartupError(f"semantics must be none or topic, got {self.p['semantics']!r}")
         if self.p["queue_policy"] not in ("latest", "all"):
             raise StartupError(f"queue_policy must be latest or all, got {self.p['queue_policy']!r}")
         try:
             label_map = load_label_map(str(self.p["label_map"]))
-            self.mapper = Mapper(config, label_map)
+            fusion = make_fusion(config, str(self.p["checkpoint"]) or None)
+            self.mapper = Mapper(config, label_map, fusion=fusion)
+            if self.mapper.fusion_semantics and self.p["semantics"] == "none":
+                self.get_logger().warning(f"fusion {config.integrator.fusion} takes a semantic input, but semantics is "
+                                          "none: it sees every pixel as unlabeled")
             if self.p["load_map_path"]:
                 self.mapper.load(self.p["load_map_path"])
                 self.get_logger().info(f"continuing from {self.p['load_map_path']} ({self.mapper.map.n_blocks} blocks)")
-        except (MapFileError, FileNotFoundError, ValueError) as exc:
+        except (MapFileError, CheckpointError, FileNotFoundError, ValueError) as exc:
             raise StartupError(str(exc)) from None
 
         self.lock = threading.Lock()  # guards the mapper

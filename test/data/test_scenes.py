@@ -125,3 +125,11 @@ def test_analytic_normals_agree_with_the_sdf_gradient(scenes):
                 agree += int((np.einsum("ij,ij->i", fd, _surface_normals(prims[i], p)) > 0.99).sum())
                 total += p.shape[0]
     assert agree / total > 0.98  # only pixels on part edges and corners differ
+
+
+def test_clipped_sdf_equals_the_exact_sdf_clipped(scenes):
+    rng = np.random.default_rng(1)
+    for sc in scenes:
+        lo, hi = sc.room.bounds
+        p = rng.uniform(lo - 0.1, hi + 0.1, (20000, 3))
+        assert np.abs(sc.sdf_clipped(p, 0.1) - np.clip(sc.geometry.sdf(p), -0.1, 0.1)).max() < 1e-12

@@ -246,4 +246,9 @@ def test_help_and_bad_parameters_exit_cleanly(tmp_path):
     node.proc.wait(60)
     log = node.stop()
     assert node.proc.returncode == 1 and "map file not found" in log
+    node = NodeProcess(domain, {"fusion": "v2", "checkpoint": str(tmp_path / "missing.safetensors")},
+                       tmp_path / "bad3.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and "fusion weights not found" in log and "Traceback" not in log
     assert point_mesh_distance is not None

@@ -93,3 +93,27 @@ def test_replay_errors_are_one_line(bags, tmp_path):
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     r = jf("replay", cut, "--out", tmp_path / "o2", "--quiet")
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_replay_with_learned_fusion_uses_the_shipped_weights_and_rejects_bad_ones(bags, tmp_path):
+    out = tmp_path / "v1"
+    r = jf("replay", bags["mcap"], "--out", out, "--fusion", "v1", "--semantics", "topic", "--voxel-size", "0.02",
+           "--min-weight", "0.5", "--quiet")
+    assert r.returncode == 0, r.stderr
+    mesh = read_labelled_ply(out / "mesh.ply")
+    assert mesh.n_faces > 1000
+    # the analytic room: learned fusion keeps the surface within 2 cm
+    from jointfusion_ros.data.analytic import demo_room
+
+    assert np.median(np.abs(demo_room().sdf(mesh.vertices.astype(np.float64)))) < 0.01
+    # a checkpoint of another variant, a missing and a corrupt one: one-line errors
+    from jointfusion_ros.models.checkpoint import shipped_weights
+
+    bad = tmp_path / "corrupt.safetensors"
+    bad.write_bytes(b"garbage" * 10)
+    for ckpt, msg in ((shipped_weights("v2"), "holds fusion v2, not v1"), (tmp_path / "none.safetensors", "not found"),
+                      (bad, "not a safetensors file")):
+        r = jf("replay", bags["mcap"], "--out", tmp_path / "o3", "--fusion", "v1", "--checkpoint", ckpt, "--quiet")
+        assert r.returncode == 2 and msg in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "o4", "--checkpoint", shipped_weights("v1"), "--quiet")
+    assert r.returncode == 2 and "fusion is tsdf" in r.stderr

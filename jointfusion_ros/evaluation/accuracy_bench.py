@@ -1,0 +1,214 @@
+"""The accuracy benchmark (`jointfusion bench accuracy`): fusion methods on generated test scenes.
+
+Each test scene (seeds 100+, never used for training) is rendered once with a noise preset; every
+method maps the same noisy frames; the mesh is scored against the exact scene mesh (DESIGN.md
+§4.4: precision, recall, F at 1/2/5 cm, thin-structure recall, 3D mIoU) and re-meshed at several
+outlier thresholds for the threshold sweep. Methods are written `NAME[+gt][@WEIGHTS]`:
+`tsdf` (classic), `v1`/`v2`/`v3` (shipped weights, or WEIGHTS), `+gt` = frames carry the
+ground-truth label image (semantic input of the network and label fusion).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.frame import Frame
+from jointfusion_ros.core.mapper import Mapper
+from jointfusion_ros.data.analytic import pinhole
+from jointfusion_ros.data.noise import noise_preset
+from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+from jointfusion_ros.evaluation.metrics import mesh_scores, sample_surface, semantic_scores, thin_recall
+from jointfusion_ros.models.factory import make_fusion
+from jointfusion_ros.models.fusion_nets import count_parameters
+from jointfusion_ros.resources import load_label_map
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the table."""
+
+    fusion: str
+    gt_semantics: bool = False
+    checkpoint: str | None = None
+
+    @staticmethod
+    def parse(text: str) -> "Method":
+        name, _, ckpt = text.partition("@")
+        fusion, _, sem = name.partition("+")
+        if fusion not in ("tsdf", "v1", "v2", "v3") or sem not in ("", "gt"):
+            raise ValueError(f"bad method {text!r}: use NAME[+gt][@WEIGHTS], NAME one of tsdf, v1, v2, v3")
+        return Method(fusion, sem == "gt", ckpt or None)
+
+    @property
+    def label(self) -> str:
+        s = self.fusion + (" + GT semantics" if self.gt_semantics else "")
+        return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
+
+
+@dataclass
+class SceneResult:
+    seed: int
+    method: str
+    precision: list[float]
+    recall: list[float]
+    fscore: list[float]
+    thin_recall: float
+    miou: float | None
+    frame_ms: float
+    sweep: dict[str, list[float]]  # min_weight -> [P, R, F] at 1 cm
+
+
+def _frames(seed: int, n_frames: int, size: int, noise: str) -> tuple[object, list[Frame]]:
+    scene = generate_scene(seed, n_frames=n_frames)
+    K = pinhole(size, size, 90.0)
+    model = noise_preset(noise)
+    rng = np.random.default_rng(seed + 1_000_003)  # as make-scene
+    frames = []
+    for i, T in enumerate(scene.poses):
+        depth, rgb, labels = scene.render(K, T, size, size)
+        frames.append(Frame(model.apply(depth, K, rng), K, T, stamp_ns=i * 100_000_000, rgb=rgb, labels=labels))
+    return scene, frames
+
+
+def _mapper(method: Method, voxel_size_m: float, min_weight: float, device: str, label_map) -> Mapper:  # noqa: ANN001
+    config = MapperConfig(map=MapConfig(voxel_size_m=voxel_size_m, device=device),
+                          integrator=IntegratorConfig(fusion=method.fusion), mesh=MeshConfig(min_weight=min_weight))
+    return Mapper(config, label_map, fusion=make_fusion(config, method.checkpoint))
+
+
+def _strip_labels(f: Frame) -> Frame:
+    return dataclasses.replace(f, labels=None, confidence=None)
+
+
+def method_parameters(method: Method, device: str = "cpu") -> int:
+    """Trainable parameters of the method's network (0 for classic fusion)."""
+    mapper = _mapper(method, 0.01, 2.0, device, load_label_map())
+    net = getattr(mapper.fusion, "net", None)
+    return count_parameters(net) if net is not None else 0
+
+
+def time_method(method: Method, size: int, n_frames: int = 8, warmup: int = 2, seed: int = 100,
+                voxel_size_m: float = 0.01, device: str = "cpu") -> float:
+    """Median milliseconds per frame (fusion and integration) at `size` x `size`."""
+    _, frames = _frames(seed, n_frames + warmup, size, "harsh")
+    mapper = _mapper(method, voxel_size_m, 2.0, device, load_label_map())
+    times = []
+    for f in frames:
+        t0 = time.perf_counter()
+        mapper.integrate(f if method.gt_semantics else _strip_labels(f))
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        times.append(1000 * (time.perf_counter() - t0))
+    return statistics.median(times[warmup:])
+
+
+def run_scene(seed: int, methods: list[Method], n_frames: int, size: int, noise: str, voxel_size_m: float,
+              min_weight: float, sweep: tuple[float, ...], samples: int, device: str = "cpu",
+              progress=None) -> list[SceneResult]:  # noqa: ANN001
+    """Every method on one scene."""
+    label_map = load_label_map()
+    scene, frames = _frames(seed, n_frames, size, noise)
+    gt = scene_gt_mesh(scene, 0.02, label_map.palette())
+    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, samples, seed=0)
+    gt_lab = gt.labels[gt.faces[gt_face, 0]]
+    results = []
+    for method in methods:
+        mapper = _mapper(method, voxel_size_m, min_weight, device, label_map)
+        times = []
+        for f in frames:
+            t0 = time.perf_counter()
+            mapper.integrate(f if method.gt_semantics else _strip_labels(f))
+            times.append(1000 * (time.perf_counter() - t0))
+            if progress is not None:
+                progress.update(1)
+        mesh = mapper.extract_mesh()
+        geo = mesh_scores(mesh.vertices, mesh.faces, gt.vertices, gt.faces, samples)
+        thin = thin_recall(mesh.vertices, mesh.faces, gt.vertices, gt.faces, gt.confidence >= 0.5, 0.01, samples)
+        miou = None
+        if method.gt_semantics or method.fusion == "tsdf":
+            miou = semantic_scores(gt_pts, gt_lab, mesh.vertices.astype(np.float64), mesh.labels, label_map.ids).miou
+        sweep_rows = {}
+        for w in sweep:
+            mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
+            m = mapper.extract_mesh()
+            s = mesh_scores(m.vertices, m.faces, gt.vertices, gt.faces, samples // 2, (0.01,))
+            sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]]
+        results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin,
+                                   miou, statistics.median(times[2:] or times), sweep_rows))
+    return results
+
+
+def summarise(results: list[SceneResult], methods: list[Method], params: dict[str, int],
+              fps: dict[str, dict[int, float]]) -> list[dict]:
+    """Mean over scenes per method."""
+    rows = []
+    for m in methods:
+        rs = [r for r in results if r.method == m.label]
+        mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
+        miou = [r.miou for r in rs if r.miou is not None]
+        sweep = {w: [mean([r.sweep[w][i] for r in rs]) for i in range(3)] for w in (rs[0].sweep if rs else {})}
+        rows.append({"method": m.label, "parameters": params.get(m.label, 0),
+                     "precision_1cm": mean([r.precision[0] for r in rs]), "recall_1cm": mean([r.recall[0] for r in rs]),
+                     "fscore_1cm": mean([r.fscore[0] for r in rs]), "fscore_2cm": mean([r.fscore[1] for r in rs]),
+                     "fscore_5cm": mean([r.fscore[2] for r in rs]),
+                     "thin_recall_1cm": mean([r.thin_recall for r in rs]), "miou": mean(miou) if miou else None,
+                     "fps": {str(k): v for k, v in fps.get(m.label, {}).items()}, "sweep": sweep,
+                     "scenes": [r.seed for r in rs]})
+    return rows
+
+
+def markdown_table(rows: list[dict]) -> str:
+    sizes = sorted({int(k) for r in rows for k in r["fps"]})
+    head = "| method | params | P@1cm | R@1cm | F@1cm | F@2cm | thin R@1cm | 3D mIoU | " + \
+        " | ".join(f"fps {s}²" for s in sizes) + " |"
+    lines = [head, "|" + "---|" * (8 + len(sizes))]
+    for r in rows:
+        miou = "-" if r["miou"] is None else f"{r['miou']:.1f}"
+        fps = " | ".join(f"{r['fps'].get(str(s), float('nan')):.2f}" for s in sizes)
+        lines.append(f"| {r['method']} | {r['parameters'] / 1000:.0f}k | {r['precision_1cm']:.1f} | "
+                     f"{r['recall_1cm']:.1f} | {r['fscore_1cm']:.1f} | {r['fscore_2cm']:.1f} | "
+                     f"{r['thin_recall_1cm']:.1f} | {miou} | {fps} |")
+    return "\n".join(lines)
+
+
+def plot_sweep(rows: list[dict], path: Path) -> None:
+    """Precision, recall and F at 1 cm against the outlier threshold, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharex=True)
+    for r in rows:
+        ws = sorted(r["sweep"], key=float)
+        x = [float(w) for w in ws]
+        for i, (ax, name) in enumerate(zip(axes, ("precision", "recall", "F-score"))):
+            ax.plot(x, [r["sweep"][w][i] for w in ws], marker="o", label=r["method"])
+            ax.set_title(f"{name} at 1 cm")
+            ax.set_xscale("log")
+            ax.set_xlabel("outlier threshold (min weight)")
+            ax.grid(alpha=0.3)
+    axes[0].set_ylabel("percent")
+    axes[2].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_report(out: Path, rows: list[dict], results: list[SceneResult], settings: dict) -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    table = markdown_table(rows)
+    (out / "accuracy.json").write_text(json.dumps({"settings": settings, "summary": rows,
+                                                   "scenes": [dataclasses.asdict(r) for r in results]}, indent=1))
+    (out / "accuracy.md").write_text(table + "\n")
+    plot_sweep(rows, out / "outlier_sweep.png")
+    return table

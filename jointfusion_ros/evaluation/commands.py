@@ -1,0 +1,113 @@
+"""`jointfusion eval` and `jointfusion bench accuracy`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from jointfusion_ros.errors import CliError
+from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface, semantic_scores, \
+    thin_recall
+from jointfusion_ros.resources import load_label_map
+
+
+def _read(path: str):  # noqa: ANN202
+    from jointfusion_ros.evaluation.io import MeshFileError, read_labelled_ply
+
+    try:
+        return read_labelled_ply(path)
+    except MeshFileError as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from jointfusion_ros.core.labels import LabelMap
+
+    gt, pred = _read(args.gt), _read(args.mesh)
+    if gt.n_faces == 0:
+        raise CliError(f"{args.gt}: the ground truth must be a mesh with faces")
+    label_map = load_label_map()
+    if args.labels:
+        try:
+            label_map = LabelMap.from_dict(json.loads(Path(args.labels).read_text()))
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise CliError(f"{args.labels}: not a readable labels.json ({exc})") from None
+    dist = mesh_distances(pred.vertices, pred.faces, gt.vertices, gt.faces, args.samples)
+    geo = geometry_scores(dist.d_pred, dist.d_gt, tuple(args.taus))
+    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, args.samples, seed=0)
+    gt_lab = gt.labels[gt.faces[gt_face, 0]]
+    sem = semantic_scores(gt_pts, gt_lab, pred.vertices.astype(np.float64), pred.labels, label_map.ids)
+    result = {"geometry": geo.to_dict(), "semantics": sem.to_dict(label_map.names),
+              "gt": str(args.gt), "mesh": str(args.mesh), "samples": args.samples}
+    upper = None
+    if args.upper_bound:
+        ub = _read(args.upper_bound)
+        upper = semantic_scores(gt_pts, gt_lab, ub.vertices.astype(np.float64), ub.labels, label_map.ids)
+        result["upper_bound"] = {"mesh": str(args.upper_bound), "semantics": upper.to_dict(label_map.names)}
+    if args.thin:
+        result["thin_recall_1cm"] = thin_recall(pred.vertices, pred.faces, gt.vertices, gt.faces, gt.confidence >= 0.5,
+                                                0.01, args.samples)
+    print("| tau (cm) | precision | recall | F-score |")
+    print("|---|---|---|---|")
+    for t, p, r, f in zip(geo.taus_m, geo.precision, geo.recall, geo.fscore):
+        print(f"| {t * 100:g} | {p:.1f} | {r:.1f} | {f:.1f} |")
+    print(f"accuracy {geo.accuracy_m * 100:.2f} cm, completion {geo.completion_m * 100:.2f} cm, "
+          f"mIoU {sem.miou:.1f}" + ("" if upper is None else f" (upper bound {upper.miou:.1f})")
+          + (f", thin-structure recall at 1 cm {result['thin_recall_1cm']:.1f}" if args.thin else ""))
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    if args.figures:
+        from jointfusion_ros.evaluation import figures
+
+        fig_dir = Path(args.figures)
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        figures.plot_iou_bars(label_map.names, sem.iou, fig_dir / "iou_per_class.png",
+                              None if upper is None else upper.iou, label_map.palette())
+        figures.plot_precision_recall(dist, fig_dir / "precision_recall.png")
+        face_labels = pred.labels[pred.faces[np.maximum(dist.pred_faces, 0), 0]] if pred.n_faces else pred.labels
+        figures.plot_topdown(dist.pred_points, dist.d_pred, face_labels, label_map.palette(),
+                             fig_dir / "topdown.png")
+        print(f"figures in {fig_dir}/ (iou_per_class.png, precision_recall.png, topdown.png)")
+    return 0
+
+
+def cmd_bench_accuracy(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from jointfusion_ros.evaluation import accuracy_bench as ab
+    from jointfusion_ros.models.checkpoint import CheckpointError
+
+    try:
+        methods = [ab.Method.parse(m) for m in args.methods]
+        params = {m.label: ab.method_parameters(m, args.device) for m in methods}
+    except CheckpointError as exc:
+        raise CliError(str(exc)) from None
+    if any(s >= 100 for s in args.seeds) is False:
+        logging.getLogger("jointfusion").warning("seeds below 100 are training scenes")
+    fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
+    for size in args.fps_sizes:
+        for m in methods:
+            fps[m.label][size] = 1000.0 / ab.time_method(m, size, args.fps_frames, device=args.device,
+                                                         voxel_size_m=args.voxel_size)
+    results = []
+    bar = tqdm(total=len(args.seeds) * len(methods) * args.frames, desc="bench accuracy", unit="frame",
+               disable=not sys.stderr.isatty())
+    for seed in args.seeds:
+        results += ab.run_scene(seed, methods, args.frames, args.size, args.noise, args.voxel_size, args.min_weight,
+                                tuple(args.sweep), args.samples, args.device, bar)
+    bar.close()
+    rows = ab.summarise(results, methods, params, fps)
+    settings = {k: v for k, v in vars(args).items() if k != "func"}
+    table = ab.write_report(Path(args.out), rows, results, settings)
+    print(f"seeds {args.seeds}, {args.frames} frames {args.size}x{args.size}, {args.noise} noise, "
+          f"{args.voxel_size * 100:g} cm voxels, outlier threshold {args.min_weight}, device {args.device}")
+    print(table)
+    print(f"written to {args.out}/ (accuracy.json, accuracy.md, outlier_sweep.png)")
+    return 0
+
+

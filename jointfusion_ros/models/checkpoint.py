@@ -1,0 +1,103 @@
+"""Fusion-network weights: safetensors files with the architecture in their metadata.
+
+The shipped weights live in `jointfusion_ros/models/weights/fusion_<variant>.safetensors` and are
+produced by `jointfusion train-fusion` (see the README for the recipe). Loading never unpickles:
+safetensors holds only tensors and a JSON header.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from jointfusion_ros.models.fusion_nets import VARIANTS, FusionNet, FusionNetConfig
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+FORMAT = "jointfusion-fusion-net/1"
+
+
+class CheckpointError(RuntimeError):
+    """A weights file is missing, unreadable or does not fit the network asked for."""
+
+
+def shipped_weights(variant: str) -> Path:
+    """Path of the shipped weights of a variant."""
+    if variant not in VARIANTS:
+        raise CheckpointError(f"no shipped weights for fusion {variant!r} (one of {', '.join(VARIANTS)})")
+    return WEIGHTS_DIR / f"fusion_{variant}.safetensors"
+
+
+def save_fusion_net(path: str | Path, net: FusionNet, info: dict | None = None) -> None:
+    """Write a network's weights and config (plus free-form `info`, e.g. how it was trained)."""
+    from safetensors.torch import save_file
+
+    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    meta = {"format": FORMAT, "config": json.dumps(net.config.to_dict()), "info": json.dumps(info or {})}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    save_file(state, str(tmp), metadata=meta)
+    os.chmod(tmp, 0o666 & ~_umask())
+    tmp.replace(path)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
+    """The config and training info stored in a weights file."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"fusion weights not found: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except Exception as exc:  # safetensors raises its own error types for corrupt headers
+        raise CheckpointError(f"{path}: not a safetensors file ({' '.join(str(exc).split())})") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a jointfusion fusion-network file (format {meta.get('format')!r})")
+    try:
+        config = FusionNetConfig(**json.loads(meta["config"]))
+        info = json.loads(meta.get("info", "{}"))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad network config in the metadata ({exc})") from None
+    return config, info
+
+
+def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", variant: str | None = None,
+                    truncation_m: float | None = None) -> FusionNet:
+    """A network in eval mode from a weights file, or from the shipped weights of a variant name.
+
+    Args:
+        source: "v1", "v2", "v3" (the shipped weights) or a path to a `.safetensors` file.
+        device: where to put the network.
+        variant: when given, the file must hold this variant.
+        truncation_m: when given, the network must have been trained for this truncation.
+
+    Raises:
+        CheckpointError: missing or corrupt file, or a network that does not fit.
+    """
+    from safetensors.torch import load_file
+
+    path = shipped_weights(str(source)) if str(source) in VARIANTS else Path(source)
+    config, _ = read_metadata(path)
+    if variant is not None and config.variant != variant:
+        raise CheckpointError(f"{path}: holds fusion {config.variant}, not {variant}")
+    if truncation_m is not None and abs(config.truncation_m - truncation_m) > 1e-9:
+        raise CheckpointError(f"{path}: trained for truncation {config.truncation_m} m, the map uses {truncation_m} m")
+    net = FusionNet(config)
+    try:
+        state = load_file(str(path))
+        net.load_state_dict(state, strict=True)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit fusion {config.variant} ({' '.join(str(exc).split())[:200]})") \
+            from None
+    return net.to(device).eval()

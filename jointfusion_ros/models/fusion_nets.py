@@ -1,0 +1,168 @@
+"""Learned depth-fusion networks v1, v2 and v3 (RoutedFusion-style fusion without routing).
+
+Every variant maps per-pixel image channels - the depth, the T extracted TSDF values and weights
+along the ray and, optionally, the semantic frame - to T new TSDF observations per ray,
+`truncation * tanh(.)`. Input normalisation (`FusionNetConfig`):
+
+- values are divided by the truncation, so they lie in [-1, 1] (unobserved = +1);
+- weights are squashed to `w / (w + weight_half)` in [0, 1): they grow without bound (up to the
+  map's `max_weight`), and what the network needs is "unseen / seen a few times / well
+  observed", which this saturating map keeps distinct while bounding the input;
+- depth is divided by `depth_scale_m` (0 = no measurement at that pixel);
+- semantics: "scalar" is the published `(1 + id) / n_ids`, "embedding" a learned 4-vector per
+  class, "onehot" one channel per class, "none" no semantic input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from jointfusion_ros.core.fusion import FusionInputs
+from jointfusion_ros.models.blocks import DenseEncoder, PointwiseDecoder, VortexPooling
+
+VARIANTS = ("v1", "v2", "v3")
+SEMANTIC_ENCODINGS = ("none", "scalar", "embedding", "onehot")
+EMBEDDING_DIM = 4
+
+
+@dataclass(frozen=True)
+class FusionNetConfig:
+    """Architecture and input normalisation of a fusion network.
+
+    Attributes:
+        variant: "v1", "v2" or "v3".
+        n_samples: T, samples per ray (odd).
+        truncation_m: output scale and value normalisation.
+        semantics: semantic input encoding (see the module docstring).
+        n_ids: number of label ids including 0 = unlabeled (21 for ScanNet-20).
+        weight_half: weight normalisation `w / (w + weight_half)`.
+        depth_scale_m: depth normalisation.
+        dropout: Dropout2d probability in the encoder blocks (off in eval mode).
+    """
+
+    variant: str = "v2"
+    n_samples: int = 9
+    truncation_m: float = 0.1
+    semantics: str = "none"
+    n_ids: int = 21
+    weight_half: float = 4.0
+    depth_scale_m: float = 3.0
+    dropout: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.semantics not in SEMANTIC_ENCODINGS:
+            raise ValueError(f"semantics must be one of {SEMANTIC_ENCODINGS}, got {self.semantics!r}")
+        if self.n_samples < 1 or self.n_samples % 2 == 0:
+            raise ValueError(f"n_samples must be a positive odd number, got {self.n_samples}")
+        if self.truncation_m <= 0 or self.weight_half <= 0 or self.depth_scale_m <= 0:
+            raise ValueError("truncation_m, weight_half and depth_scale_m must be positive")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def semantic_channels(self) -> int:
+        return {"none": 0, "scalar": 1, "embedding": EMBEDDING_DIM, "onehot": self.n_ids}[self.semantics]
+
+
+class FusionNet(nn.Module):
+    """One of the three fusion variants (see `FusionNetConfig.variant`).
+
+    v1: a 4-block dense encoder (growth 24) and a 1x1 decoder (~80 k parameters with scalar
+    semantics). v2: a 5-block dense encoder and two vortex pooling blocks (~400 k). v3: two
+    encoder heads, `[depth, values, weights]` and `[semantics, values, weights]`, each a dense
+    encoder and a vortex block, concatenated and fused by a third vortex block (~570 k).
+    """
+
+    def __init__(self, config: FusionNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        t, cs = config.n_samples, config.semantic_channels
+        self.embedding = nn.Embedding(config.n_ids, EMBEDDING_DIM) if config.semantics == "embedding" else None
+        growth, drop = 24, config.dropout
+        if config.variant == "v1":
+            self.encoder = DenseEncoder(1 + 2 * t + cs, 4, growth, drop)
+            body_out = self.encoder.c_out
+            self.decoder = PointwiseDecoder(body_out, (64, 32), t, config.truncation_m)
+        elif config.variant == "v2":
+            self.encoder = DenseEncoder(1 + 2 * t + cs, 5, growth, drop)
+            self.vortex = nn.Sequential(VortexPooling(self.encoder.c_out, 64, 48), VortexPooling(64, 64, 48))
+            self.decoder = PointwiseDecoder(64, (64, 32), t, config.truncation_m)
+        else:
+            self.encoder = DenseEncoder(1 + 2 * t, 4, growth, drop)  # depth head
+            self.sem_encoder = DenseEncoder(cs + 2 * t, 4, growth, drop)
+            self.vortex_depth = VortexPooling(self.encoder.c_out, 64, 48)
+            self.vortex_sem = VortexPooling(self.sem_encoder.c_out, 64, 48)
+            self.vortex_joint = VortexPooling(128, 64, 48)
+            self.decoder = PointwiseDecoder(64, (64, 32), t, config.truncation_m)
+
+    # ------------------------------------------------------------------ inputs
+    def encode(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
+               labels: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Normalised input channels.
+
+        Args:
+            depth_m: (B, H, W) depth, 0 = invalid.
+            values: (B, T, H, W) extracted TSDF values, metres.
+            weights: (B, T, H, W) extracted weights.
+            labels: (B, H, W) int64 ids, or None (treated as 0 = unlabeled).
+
+        Returns:
+            depth (B, 1, H, W), map channels (B, 2T, H, W), semantics (B, Cs, H, W) or None.
+        """
+        cfg = self.config
+        b, t, h, w = values.shape
+        if t != cfg.n_samples or depth_m.shape != (b, h, w) or weights.shape != values.shape:
+            raise ValueError(f"fusion inputs: depth {tuple(depth_m.shape)}, values {tuple(values.shape)}, weights "
+                             f"{tuple(weights.shape)} do not match (B, H, W) / (B, {cfg.n_samples}, H, W)")
+        valid = (depth_m > 0).unsqueeze(1)
+        d = (depth_m / cfg.depth_scale_m).unsqueeze(1)
+        m = torch.cat([values / cfg.truncation_m, weights / (weights + cfg.weight_half)], dim=1)
+        if cfg.semantics == "none":
+            return d, m, None
+        ids = torch.zeros((b, h, w), dtype=torch.int64, device=depth_m.device) if labels is None else labels
+        ids = ids.clamp(0, cfg.n_ids - 1)
+        if cfg.semantics == "scalar":
+            s = ((1 + ids).to(d.dtype) / cfg.n_ids).unsqueeze(1)
+        elif cfg.semantics == "onehot":
+            s = nn.functional.one_hot(ids, cfg.n_ids).permute(0, 3, 1, 2).to(d.dtype)
+        else:
+            assert self.embedding is not None
+            s = self.embedding(ids).permute(0, 3, 1, 2)
+        return d, m, s * valid
+
+    def forward_channels(self, depth: torch.Tensor, maps: torch.Tensor, sem: torch.Tensor | None) -> torch.Tensor:
+        """Normalised channels (from `encode`) -> (B, T, H, W) observations in metres."""
+        v = self.config.variant
+        if v == "v3":
+            s_in = maps if sem is None else torch.cat([sem, maps], dim=1)
+            fd = self.vortex_depth(self.encoder(torch.cat([depth, maps], dim=1)))
+            fs = self.vortex_sem(self.sem_encoder(s_in))
+            return self.decoder(self.vortex_joint(torch.cat([fd, fs], dim=1)))
+        x = torch.cat([depth, maps] + ([] if sem is None else [sem]), dim=1)
+        feats = self.encoder(x)
+        if v == "v2":
+            feats = self.vortex(feats)
+        return self.decoder(feats)
+
+    def forward_batch(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
+                      labels: torch.Tensor | None = None) -> torch.Tensor:
+        """Batched forward: (B, H, W), (B, T, H, W) x2, (B, H, W) -> (B, T, H, W) metres."""
+        return self.forward_channels(*self.encode(depth_m, values, weights, labels))
+
+    def forward(self, inputs: FusionInputs) -> torch.Tensor:
+        """One frame's `FusionInputs` -> (H, W, T) observations in metres."""
+        labels = None if inputs.labels is None else inputs.labels[None].to(torch.int64)
+        out = self.forward_batch(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
+                                 inputs.weights.permute(2, 0, 1)[None], labels)
+        return out[0].permute(1, 2, 0)
+
+
+def count_parameters(net: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in net.parameters() if p.requires_grad)

@@ -1,0 +1,75 @@
+"""Command-line entry points of the training loops (`jointfusion train-fusion`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+
+import torch
+
+from jointfusion_ros.models.fusion_nets import SEMANTIC_ENCODINGS, VARIANTS, FusionNetConfig
+from jointfusion_ros.training.fusion_trainer import FusionTrainConfig, train_fusion
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """"0-79" or "0,3,5" or "0-9,20-29" -> a tuple of seeds."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            seeds += list(range(int(a), int(b) + 1))
+        elif part:
+            seeds.append(int(part))
+    if not seeds:
+        raise ValueError(f"no seeds in {text!r}")
+    return tuple(seeds)
+
+
+def add_train_fusion(sub: argparse._SubParsersAction) -> None:
+    d = FusionTrainConfig()
+    p = sub.add_parser("train-fusion", help="train a fusion network online on generated scenes (torchrun for DDP)")
+    p.add_argument("--out", required=True, help="run directory (state.pt, log.csv, loss.png, weights)")
+    p.add_argument("--variant", default="v2", choices=VARIANTS, help="network variant (default: v2)")
+    p.add_argument("--semantics", default="none", choices=SEMANTIC_ENCODINGS,
+                   help="semantic input encoding; with anything but none, frames carry ground-truth labels")
+    p.add_argument("--steps", type=int, default=d.steps, help=f"frames to train on (default: {d.steps})")
+    p.add_argument("--seeds", default="0-99", help="training scene seeds, below 100 (default: 0-99)")
+    p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene, help="trajectory length")
+    p.add_argument("--size", type=int, default=d.size, help=f"image width and height (default: {d.size})")
+    p.add_argument("--noise", nargs="+", default=list(d.noise_presets), help="noise presets drawn per scene")
+    p.add_argument("--accumulate", type=int, default=d.accumulate, help="frames per optimizer step")
+    p.add_argument("--optimizer", default=d.optimizer, choices=["adam", "rmsprop"], help="optimizer")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"initial learning rate (default: {d.lr})")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="weight decay")
+    p.add_argument("--reset-probability", type=float, default=d.reset_probability,
+                   help="per-frame probability of resetting the scene's map")
+    p.add_argument("--seed", type=int, default=d.seed, help="run seed")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="frames between checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train_fusion)
+
+
+def cmd_train_fusion(args: argparse.Namespace) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.steps < 1 or args.accumulate < 1:
+        raise ValueError("--steps and --accumulate must be positive")
+    config = replace(
+        FusionTrainConfig(),
+        net=FusionNetConfig(variant=args.variant, semantics=args.semantics),
+        seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
+        noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
+        lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+    )
+    summary = train_fusion(config, args.out, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
+                           progress=not args.quiet)
+    if summary.get("world_size", 1) == 1 or int(__import__("os").environ.get("RANK", 0)) == 0:
+        print(json.dumps(summary))
+    return 0

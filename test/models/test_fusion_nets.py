@@ -1,0 +1,111 @@
+"""Fusion networks v1/v2/v3: shapes, parameter counts, any resolution, eval-mode determinism,
+and the weights files (round trip, corrupt and mismatched files)."""
+
+import numpy as np
+import pytest
+import torch
+
+from jointfusion_ros.core.fusion import FusionInputs
+from jointfusion_ros.models.blocks import VortexPooling
+from jointfusion_ros.models.checkpoint import CheckpointError, load_fusion_net, read_metadata, save_fusion_net
+from jointfusion_ros.models.fusion_nets import VARIANTS, FusionNet, FusionNetConfig, count_parameters
+
+# (variant, semantics) -> published size, within 10 %
+SIZES = {("v1", "scalar"): 80_000, ("v2", "none"): 400_000, ("v3", "scalar"): 572_000}
+
+
+def _inputs(h, w, t=9, seed=0, labels=True):
+    g = torch.Generator().manual_seed(seed)
+    depth = torch.rand((h, w), generator=g) * 3 + 0.5
+    depth[0, :3] = 0  # a few invalid pixels
+    valid = depth > 0
+    values = (torch.rand((h, w, t), generator=g) * 2 - 1) * 0.1
+    weights = torch.rand((h, w, t), generator=g) * 20
+    lab = torch.randint(0, 21, (h, w), generator=g) if labels else None
+    return FusionInputs(depth, valid, values, weights, lab, None)
+
+
+@pytest.mark.parametrize("key", sorted(SIZES))
+def test_parameter_counts_match_the_published_sizes(key):
+    n = count_parameters(FusionNet(FusionNetConfig(variant=key[0], semantics=key[1])))
+    assert abs(n - SIZES[key]) / SIZES[key] < 0.1, n
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("semantics", ["none", "scalar", "embedding", "onehot"])
+def test_any_resolution_and_bounded_output(variant, semantics):
+    net = FusionNet(FusionNetConfig(variant=variant, semantics=semantics)).eval()
+    for h, w in ((17, 23), (40, 32)):
+        with torch.no_grad():
+            out = net(_inputs(h, w))
+        assert out.shape == (h, w, 9)
+        assert torch.isfinite(out).all() and out.abs().max() <= 0.1
+
+
+def test_eval_mode_is_deterministic_and_has_dropout_off():
+    torch.manual_seed(0)
+    net = FusionNet(FusionNetConfig(variant="v2"))
+    x = _inputs(24, 24)
+    net.eval()
+    with torch.no_grad():
+        a, b = net(x), net(x)
+    assert torch.equal(a, b)
+    net.train()
+    with torch.no_grad():
+        c, d = net(x), net(x)
+    assert not torch.equal(c, d)  # dropout is active in training mode only
+
+
+def test_vortex_global_branch_follows_the_input_size():
+    block = VortexPooling(8, 8, 4).eval()
+    for size in ((5, 7), (33, 12)):
+        assert block(torch.randn(1, 8, *size)).shape == (1, 8, *size)
+
+
+def test_bad_input_shapes_are_rejected():
+    net = FusionNet(FusionNetConfig(variant="v1"))
+    with pytest.raises(ValueError, match="do not match"):
+        net.forward_batch(torch.ones(1, 8, 8), torch.zeros(1, 7, 8, 8), torch.zeros(1, 7, 8, 8))
+    with pytest.raises(ValueError):
+        FusionNetConfig(variant="v4")
+
+
+def test_weights_round_trip_and_bad_files(tmp_path):
+    torch.manual_seed(1)
+    net = FusionNet(FusionNetConfig(variant="v1", semantics="scalar")).eval()
+    path = tmp_path / "w.safetensors"
+    save_fusion_net(path, net, {"steps": 3})
+    back = load_fusion_net(path)
+    x = _inputs(16, 16)
+    with torch.no_grad():
+        assert torch.equal(net(x), back(x))
+    config, info = read_metadata(path)
+    assert config == net.config and info == {"steps": 3}
+    with pytest.raises(CheckpointError, match="holds fusion v1, not v2"):
+        load_fusion_net(path, variant="v2")
+    with pytest.raises(CheckpointError, match="truncation"):
+        load_fusion_net(path, truncation_m=0.05)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_fusion_net(tmp_path / "missing.safetensors")
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all")
+    with pytest.raises(CheckpointError, match="not a safetensors file"):
+        load_fusion_net(bad)
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(CheckpointError):
+        load_fusion_net(truncated)
+
+
+def test_shipped_weights_load_and_fit_their_variant():
+    from jointfusion_ros.models.checkpoint import shipped_weights
+
+    for variant in VARIANTS:
+        net = load_fusion_net(variant, variant=variant, truncation_m=0.1)
+        _, info = read_metadata(shipped_weights(variant))
+        assert info["steps"] > 0 and "train_config" in info  # produced by train-fusion
+        assert not net.training
+        assert shipped_weights(variant).stat().st_size < 4_000_000
+        x = _inputs(12, 12, labels=net.config.semantics != "none")
+        with torch.no_grad():
+            assert np.isfinite(net(x).numpy()).all()

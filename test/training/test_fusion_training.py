@@ -1,0 +1,92 @@
+"""Fusion training: the loss, a short run that learns, resuming, and two-process DDP (gloo)."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from jointfusion_ros.core.fusion import FusionInputs
+from jointfusion_ros.models.checkpoint import load_fusion_net
+from jointfusion_ros.training.commands import parse_seeds
+from jointfusion_ros.training.fusion_trainer import fused_value_loss
+from jointfusion_ros.training.scene_stream import SceneStream
+
+TINY = ["--variant", "v1", "--size", "32", "--frames-per-scene", "6", "--accumulate", "2", "--quiet",
+        "--threads", "1"]
+
+
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", *args], capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+def test_loss_is_zero_for_a_perfect_observation_and_counts_valid_rays_only():
+    valid = torch.tensor([[True, False], [True, True]])
+    values = torch.full((2, 2, 3), 0.1)
+    weights = torch.zeros((2, 2, 3))
+    target = torch.tensor([[0.05, 0.0, -0.05]] * 3)
+    out = torch.zeros((2, 2, 3))
+    out[valid] = target
+    out[0, 1] = 99.0  # an invalid pixel's output is ignored
+    inputs = FusionInputs(torch.ones(2, 2), valid, values, weights)
+    loss, l1, l2 = fused_value_loss(inputs, out, target, 0.1, 10.0)
+    assert float(loss) == pytest.approx(0.0, abs=1e-7)
+    # with weight 1 already in the map, the fused value is the mean of map and observation
+    inputs = FusionInputs(torch.ones(2, 2), valid, values, torch.ones((2, 2, 3)))
+    loss, l1, l2 = fused_value_loss(inputs, out, target, 0.1, 10.0)
+    expected = ((0.1 + target) / 2 - target) / 0.1
+    assert l1 == pytest.approx(float(expected.abs().mean()), rel=1e-5)
+    assert l2 == pytest.approx(float((expected**2).mean()), rel=1e-5)
+
+
+def test_stream_is_seeded_keeps_test_seeds_out_and_parses_ranges():
+    a = SceneStream((1, 2), 3, 24, ("harsh",), rng_seed=5)
+    b = SceneStream((1, 2), 3, 24, ("harsh",), rng_seed=5)
+    for _ in range(4):
+        fa, fb = a.next(), b.next()
+        assert torch.equal(fa.frame.depth_m, fb.frame.depth_m)
+    with pytest.raises(ValueError, match="below 100"):
+        SceneStream((99, 100), 3, 24, ("harsh",), rng_seed=0)
+    assert parse_seeds("0-3,7") == (0, 1, 2, 3, 7)
+
+
+def test_a_short_run_learns_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    r = _cli("train-fusion", "--out", str(out), "--steps", "24", "--lr", "3e-3", "--checkpoint-every", "8", *TINY)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert [int(x["step"]) for x in rows] == list(range(1, 25))
+    loss = np.array([float(x["loss"]) for x in rows])
+    assert loss[-8:].mean() < loss[:8].mean()  # it learns something within 24 frames
+    assert (out / "loss.png").stat().st_size > 1000
+    net = load_fusion_net(out / "fusion_v1.safetensors", variant="v1")
+    assert not net.training
+    # resume to 32 frames: the log continues where it stopped
+    r = _cli("train-fusion", "--out", str(out), "--steps", "32", "--lr", "3e-3", "--resume", *TINY)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert [int(x["step"]) for x in rows] == list(range(1, 33))
+    state = torch.load(out / "state.pt", weights_only=True)
+    assert state["step"] == 32
+    # a mismatched network cannot resume this run
+    r = _cli("train-fusion", "--out", str(out), "--steps", "40", "--resume", *TINY[:-2], "--variant", "v2")
+    assert r.returncode == 2 and "differs" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_two_process_ddp_keeps_replicas_identical(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "jointfusion_ros.cli", "train-fusion", "--out", str(out), "--steps", "6", *TINY]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2
+    assert summary["moved_from_init"]
+    a, b = summary["replica_digests"]
+    assert a == b  # gradients were all-reduced: both replicas took the same steps
