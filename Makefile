@@ -13,7 +13,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import random; print(random.randin
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 unexport _ROS_WHEELS_BOOTSTRAP_COMPLETE
 
-.PHONY: demo test venv clean bench
+.PHONY: demo test venv clean bench weights
 
 venv: $(STAMP)
 
@@ -35,6 +35,21 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/jointfusion bench integrate
+
+# The recipe of the shipped fusion weights (jointfusion_ros/models/weights/): four online runs on
+# generated scenes 0-99, run side by side on 2 CPU cores (about 30 minutes); resumable with --resume.
+WEIGHTS_DIR := jointfusion_ros/models/weights
+TRAIN := $(VENV)/bin/jointfusion train-fusion --accumulate 2 --threads 1 --checkpoint-every 50 --quiet
+weights: $(STAMP)
+	$(TRAIN) --out runs/v1_scalar --variant v1 --semantics scalar --steps 900 & \
+	$(TRAIN) --out runs/v1_none --variant v1 --semantics none --steps 900 & \
+	$(TRAIN) --out runs/v2_none --variant v2 --semantics none --steps 700 & \
+	$(TRAIN) --out runs/v3_scalar --variant v3 --semantics scalar --steps 600 & \
+	wait
+	cp runs/v1_scalar/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1.safetensors
+	cp runs/v1_none/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1_nosem.safetensors
+	cp runs/v2_none/fusion_v2.safetensors $(WEIGHTS_DIR)/fusion_v2.safetensors
+	cp runs/v3_scalar/fusion_v3.safetensors $(WEIGHTS_DIR)/fusion_v3.safetensors
 
 clean:
 	rm -rf $(VENV) out build install log

@@ -343,12 +343,14 @@ def build_parser() -> argparse.ArgumentParser:
     acc.add_argument("--noise", default="harsh", help="noise preset (default: harsh)")
     acc.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
     acc.add_argument("--min-weight", type=float, default=2.0, help="outlier threshold of the table (default: 2)")
-    acc.add_argument("--sweep", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0],
+    acc.add_argument("--sweep", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0],
                      help="outlier thresholds of the sweep")
     acc.add_argument("--samples", type=int, default=100000, help="surface samples per mesh (default: 100000)")
     acc.add_argument("--fps-sizes", type=int, nargs="+", default=[128, 256], help="sizes timed for fps")
     acc.add_argument("--fps-frames", type=int, default=6, help="timed frames per size (default: 6)")
     acc.add_argument("--device", default="cpu", help="compute device (default: cpu)")
+    acc.add_argument("--jobs", type=int, default=1,
+                     help="scenes mapped in parallel processes, one thread each (fps is timed before, alone)")
     acc.set_defaults(func=evaluation_commands.cmd_bench_accuracy)
 
     from jointfusion_ros.training.commands import add_train_fusion

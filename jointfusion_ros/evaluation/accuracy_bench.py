@@ -138,6 +138,9 @@ def run_scene(seed: int, methods: list[Method], n_frames: int, size: int, noise:
             miou = semantic_scores(gt_pts, gt_lab, mesh.vertices.astype(np.float64), mesh.labels, label_map.ids).miou
         sweep_rows = {}
         for w in sweep:
+            if w == min_weight:
+                sweep_rows[f"{w:g}"] = [geo.precision[0], geo.recall[0], geo.fscore[0]]
+                continue
             mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
             m = mapper.extract_mesh()
             s = mesh_scores(m.vertices, m.faces, gt.vertices, gt.faces, samples // 2, (0.01,))
@@ -145,6 +148,29 @@ def run_scene(seed: int, methods: list[Method], n_frames: int, size: int, noise:
         results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin,
                                    miou, statistics.median(times[2:] or times), sweep_rows))
     return results
+
+
+def _run_scene_job(job: tuple) -> list[SceneResult]:
+    torch.set_num_threads(1)
+    return run_scene(*job)
+
+
+def run_scenes(seeds: list[int], methods: list[Method], n_frames: int, size: int, noise: str, voxel_size_m: float,
+               min_weight: float, sweep: tuple[float, ...], samples: int, device: str = "cpu", jobs: int = 1,
+               progress=None) -> list[SceneResult]:  # noqa: ANN001
+    """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1."""
+    if jobs <= 1:
+        out: list[SceneResult] = []
+        for seed in seeds:
+            out += run_scene(seed, methods, n_frames, size, noise, voxel_size_m, min_weight, sweep, samples, device,
+                             progress)
+        return out
+    import multiprocessing as mp
+
+    args = [(seed, methods, n_frames, size, noise, voxel_size_m, min_weight, sweep, samples, device) for seed in seeds]
+    with mp.get_context("spawn").Pool(jobs) as pool:
+        results = pool.map(_run_scene_job, args, chunksize=1)
+    return [r for rs in results for r in rs]
 
 
 def summarise(results: list[SceneResult], methods: list[Method], params: dict[str, int],

@@ -94,12 +94,10 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
         for m in methods:
             fps[m.label][size] = 1000.0 / ab.time_method(m, size, args.fps_frames, device=args.device,
                                                          voxel_size_m=args.voxel_size)
-    results = []
     bar = tqdm(total=len(args.seeds) * len(methods) * args.frames, desc="bench accuracy", unit="frame",
-               disable=not sys.stderr.isatty())
-    for seed in args.seeds:
-        results += ab.run_scene(seed, methods, args.frames, args.size, args.noise, args.voxel_size, args.min_weight,
-                                tuple(args.sweep), args.samples, args.device, bar)
+               disable=not sys.stderr.isatty() or args.jobs > 1)
+    results = ab.run_scenes(args.seeds, methods, args.frames, args.size, args.noise, args.voxel_size, args.min_weight,
+                            tuple(args.sweep), args.samples, args.device, args.jobs, bar)
     bar.close()
     rows = ab.summarise(results, methods, params, fps)
     settings = {k: v for k, v in vars(args).items() if k != "func"}

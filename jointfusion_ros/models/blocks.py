@@ -101,19 +101,26 @@ class VortexPooling(nn.Module):
 
 
 class PointwiseDecoder(nn.Module):
-    """1x1 prediction stages ending in `n_out` channels, scaled by `scale * tanh(.)`."""
+    """1x1 prediction stages ending in `n_out` channels of logits.
 
-    def __init__(self, c_in: int, hidden: tuple[int, ...], n_out: int, scale: float) -> None:
+    Args:
+        zero_init: start the last stage at zero (a residual decoder then starts as the identity).
+    """
+
+    def __init__(self, c_in: int, hidden: tuple[int, ...], n_out: int, zero_init: bool = False) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c = c_in
         for h in hidden:
             layers += [nn.Conv2d(c, h, 1), nn.LeakyReLU(0.1, inplace=True)]
             c = h
-        layers.append(nn.Conv2d(c, n_out, 1))
+        last = nn.Conv2d(c, n_out, 1)
+        if zero_init:
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+        layers.append(last)
         self.body = nn.Sequential(*layers)
-        self.scale = scale
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, c_in, H, W) -> (B, n_out, H, W) in (-scale, scale)."""
-        return self.scale * torch.tanh(self.body(x))
+        """(B, c_in, H, W) -> (B, n_out, H, W) logits."""
+        return self.body(x)

@@ -7,7 +7,9 @@ safetensors holds only tensors and a JSON header.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -73,7 +75,7 @@ def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
 
 
 def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", variant: str | None = None,
-                    truncation_m: float | None = None) -> FusionNet:
+                    truncation_m: float | None = None, voxel_size_m: float | None = None) -> FusionNet:
     """A network in eval mode from a weights file, or from the shipped weights of a variant name.
 
     Args:
@@ -81,6 +83,8 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
         device: where to put the network.
         variant: when given, the file must hold this variant.
         truncation_m: when given, the network must have been trained for this truncation.
+        voxel_size_m: the map's voxel size; a residual network's classic base follows it (its
+            learned corrections were trained at the voxel size in its config; a warning says so).
 
     Raises:
         CheckpointError: missing or corrupt file, or a network that does not fit.
@@ -93,6 +97,10 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
         raise CheckpointError(f"{path}: holds fusion {config.variant}, not {variant}")
     if truncation_m is not None and abs(config.truncation_m - truncation_m) > 1e-9:
         raise CheckpointError(f"{path}: trained for truncation {config.truncation_m} m, the map uses {truncation_m} m")
+    if voxel_size_m is not None and abs(voxel_size_m - config.voxel_size_m) > 1e-9:
+        logging.getLogger("jointfusion").warning(
+            "%s was trained at %g m voxels; using it at %g m", path.name, config.voxel_size_m, voxel_size_m)
+        config = dataclasses.replace(config, voxel_size_m=voxel_size_m)
     net = FusionNet(config)
     try:
         state = load_file(str(path))

@@ -20,7 +20,7 @@ def make_fusion(config: MapperConfig, checkpoint: str | None = None) -> Fusion |
             raise CheckpointError("a fusion checkpoint was given, but fusion is tsdf (classic); set fusion to v1|v2|v3")
         return None
     net = load_fusion_net(checkpoint or icfg.fusion, device=config.map.device, variant=icfg.fusion,
-                          truncation_m=config.map.truncation_m)
+                          truncation_m=config.map.truncation_m, voxel_size_m=config.map.voxel_size_m)
     if net.config.n_samples != icfg.n_samples:
         raise CheckpointError(f"{checkpoint or icfg.fusion}: the network takes {net.config.n_samples} samples per ray, the "
                               f"integrator {icfg.n_samples}")

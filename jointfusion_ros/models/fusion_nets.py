@@ -11,6 +11,13 @@ along the ray and, optionally, the semantic frame - to T new TSDF observations p
 - depth is divided by `depth_scale_m` (0 = no measurement at that pixel);
 - semantics: "scalar" is the published `(1 + id) / n_ids`, "embedding" a learned 4-vector per
   class, "onehot" one channel per class, "none" no semantic input.
+
+Output: `truncation * tanh(z)`. With `residual` (the default) the logits are added to those of the
+classic projective observation, `z = atanh(clamp(-offset * voxel_size, +-truncation) / truncation)
++ decoder(x)`, and the decoder's last stage starts at zero: an untrained network is classic
+fusion over the same 9-sample window, and training learns corrections to it. This departs from
+the paper (which predicts the observation outright) because our training budget is hours on CPUs,
+not days on GPUs; `residual=False` gives the published form.
 """
 
 from __future__ import annotations
@@ -51,6 +58,8 @@ class FusionNetConfig:
     weight_half: float = 4.0
     depth_scale_m: float = 3.0
     dropout: float = 0.2
+    residual: bool = True
+    voxel_size_m: float = 0.01
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -59,8 +68,8 @@ class FusionNetConfig:
             raise ValueError(f"semantics must be one of {SEMANTIC_ENCODINGS}, got {self.semantics!r}")
         if self.n_samples < 1 or self.n_samples % 2 == 0:
             raise ValueError(f"n_samples must be a positive odd number, got {self.n_samples}")
-        if self.truncation_m <= 0 or self.weight_half <= 0 or self.depth_scale_m <= 0:
-            raise ValueError("truncation_m, weight_half and depth_scale_m must be positive")
+        if self.truncation_m <= 0 or self.weight_half <= 0 or self.depth_scale_m <= 0 or self.voxel_size_m <= 0:
+            raise ValueError("truncation_m, weight_half, depth_scale_m and voxel_size_m must be positive")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,21 +94,26 @@ class FusionNet(nn.Module):
         t, cs = config.n_samples, config.semantic_channels
         self.embedding = nn.Embedding(config.n_ids, EMBEDDING_DIM) if config.semantics == "embedding" else None
         growth, drop = 24, config.dropout
+        half = t // 2
+        base = (-torch.arange(-half, half + 1, dtype=torch.float32) * config.voxel_size_m / config.truncation_m)
+        base_logits = torch.atanh(base.clamp(-0.999, 0.999)) if config.residual else torch.zeros(t)
+        self.register_buffer("base_logits", base_logits.reshape(1, t, 1, 1), persistent=False)
+        zero = config.residual
         if config.variant == "v1":
             self.encoder = DenseEncoder(1 + 2 * t + cs, 4, growth, drop)
             body_out = self.encoder.c_out
-            self.decoder = PointwiseDecoder(body_out, (64, 32), t, config.truncation_m)
+            self.decoder = PointwiseDecoder(body_out, (64, 32), t, zero)
         elif config.variant == "v2":
             self.encoder = DenseEncoder(1 + 2 * t + cs, 5, growth, drop)
             self.vortex = nn.Sequential(VortexPooling(self.encoder.c_out, 64, 48), VortexPooling(64, 64, 48))
-            self.decoder = PointwiseDecoder(64, (64, 32), t, config.truncation_m)
+            self.decoder = PointwiseDecoder(64, (64, 32), t, zero)
         else:
             self.encoder = DenseEncoder(1 + 2 * t, 4, growth, drop)  # depth head
             self.sem_encoder = DenseEncoder(cs + 2 * t, 4, growth, drop)
             self.vortex_depth = VortexPooling(self.encoder.c_out, 64, 48)
             self.vortex_sem = VortexPooling(self.sem_encoder.c_out, 64, 48)
             self.vortex_joint = VortexPooling(128, 64, 48)
-            self.decoder = PointwiseDecoder(64, (64, 32), t, config.truncation_m)
+            self.decoder = PointwiseDecoder(64, (64, 32), t, zero)
 
     # ------------------------------------------------------------------ inputs
     def encode(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
@@ -143,12 +157,14 @@ class FusionNet(nn.Module):
             s_in = maps if sem is None else torch.cat([sem, maps], dim=1)
             fd = self.vortex_depth(self.encoder(torch.cat([depth, maps], dim=1)))
             fs = self.vortex_sem(self.sem_encoder(s_in))
-            return self.decoder(self.vortex_joint(torch.cat([fd, fs], dim=1)))
-        x = torch.cat([depth, maps] + ([] if sem is None else [sem]), dim=1)
-        feats = self.encoder(x)
-        if v == "v2":
-            feats = self.vortex(feats)
-        return self.decoder(feats)
+            logits = self.decoder(self.vortex_joint(torch.cat([fd, fs], dim=1)))
+        else:
+            x = torch.cat([depth, maps] + ([] if sem is None else [sem]), dim=1)
+            feats = self.encoder(x)
+            if v == "v2":
+                feats = self.vortex(feats)
+            logits = self.decoder(feats)
+        return self.config.truncation_m * torch.tanh(self.base_logits + logits)
 
     def forward_batch(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
                       labels: torch.Tensor | None = None) -> torch.Tensor:

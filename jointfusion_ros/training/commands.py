@@ -34,6 +34,8 @@ def add_train_fusion(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variant", default="v2", choices=VARIANTS, help="network variant (default: v2)")
     p.add_argument("--semantics", default="none", choices=SEMANTIC_ENCODINGS,
                    help="semantic input encoding; with anything but none, frames carry ground-truth labels")
+    p.add_argument("--no-residual", action="store_true",
+                   help="predict the observation outright (the paper) instead of a correction to the classic one")
     p.add_argument("--steps", type=int, default=d.steps, help=f"frames to train on (default: {d.steps})")
     p.add_argument("--seeds", default="0-99", help="training scene seeds, below 100 (default: 0-99)")
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene, help="trajectory length")
@@ -62,7 +64,7 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
         raise ValueError("--steps and --accumulate must be positive")
     config = replace(
         FusionTrainConfig(),
-        net=FusionNetConfig(variant=args.variant, semantics=args.semantics),
+        net=FusionNetConfig(variant=args.variant, semantics=args.semantics, residual=not args.no_residual),
         seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
         noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
         lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,

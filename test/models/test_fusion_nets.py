@@ -44,7 +44,7 @@ def test_any_resolution_and_bounded_output(variant, semantics):
 
 def test_eval_mode_is_deterministic_and_has_dropout_off():
     torch.manual_seed(0)
-    net = FusionNet(FusionNetConfig(variant="v2"))
+    net = FusionNet(FusionNetConfig(variant="v2", residual=False))  # a residual net starts at zero output
     x = _inputs(24, 24)
     net.eval()
     with torch.no_grad():
@@ -109,3 +109,16 @@ def test_shipped_weights_load_and_fit_their_variant():
         x = _inputs(12, 12, labels=net.config.semantics != "none")
         with torch.no_grad():
             assert np.isfinite(net(x).numpy()).all()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_an_untrained_residual_net_is_classic_fusion(variant):
+    from jointfusion_ros.core.fusion import ProjectiveSdfNet
+
+    net = FusionNet(FusionNetConfig(variant=variant, semantics="scalar")).eval()
+    x = _inputs(20, 20)
+    with torch.no_grad():
+        assert torch.allclose(net(x), ProjectiveSdfNet(9, 0.01, 0.1)(x), atol=1e-5)
+    published = FusionNet(FusionNetConfig(variant=variant, residual=False)).eval()
+    with torch.no_grad():
+        assert not torch.allclose(published(x), ProjectiveSdfNet(9, 0.01, 0.1)(x), atol=1e-3)
