@@ -353,9 +353,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="scenes mapped in parallel processes, one thread each (fps is timed before, alone)")
     acc.set_defaults(func=evaluation_commands.cmd_bench_accuracy)
 
-    from jointfusion_ros.training.commands import add_train_fusion
+    from jointfusion_ros.training.commands import add_train_fusion, add_train_seg
 
     add_train_fusion(sub)
+    add_train_seg(sub)
     return parser
 
 

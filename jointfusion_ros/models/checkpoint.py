@@ -32,12 +32,12 @@ def shipped_weights(variant: str) -> Path:
     return WEIGHTS_DIR / f"fusion_{variant}.safetensors"
 
 
-def save_fusion_net(path: str | Path, net: FusionNet, info: dict | None = None) -> None:
-    """Write a network's weights and config (plus free-form `info`, e.g. how it was trained)."""
+def write_weights(path: str | Path, net: torch.nn.Module, fmt: str, config: dict, info: dict | None) -> None:
+    """A module's tensors plus `format`, `config` and `info` JSON metadata, written atomically."""
     from safetensors.torch import save_file
 
     state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    meta = {"format": FORMAT, "config": json.dumps(net.config.to_dict()), "info": json.dumps(info or {})}
+    meta = {"format": fmt, "config": json.dumps(config), "info": json.dumps(info or {})}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -52,26 +52,48 @@ def _umask() -> int:
     return mask
 
 
-def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
-    """The config and training info stored in a weights file."""
+def read_weights_metadata(path: str | Path, fmt: str, what: str) -> tuple[dict, dict]:
+    """The `config` and `info` metadata of a weights file of format `fmt`."""
     from safetensors import safe_open
 
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"fusion weights not found: {path}")
+        raise CheckpointError(f"{what} weights not found: {path}")
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
     except Exception as exc:  # safetensors raises its own error types for corrupt headers
         raise CheckpointError(f"{path}: not a safetensors file ({' '.join(str(exc).split())})") from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a jointfusion fusion-network file (format {meta.get('format')!r})")
+    if meta.get("format") != fmt:
+        raise CheckpointError(f"{path}: not a jointfusion {what}-network file (format {meta.get('format')!r})")
     try:
-        config = FusionNetConfig(**json.loads(meta["config"]))
-        info = json.loads(meta.get("info", "{}"))
+        return json.loads(meta["config"]), json.loads(meta.get("info", "{}"))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad network config in the metadata ({exc})") from None
-    return config, info
+
+
+def load_weights_into(net: torch.nn.Module, path: Path, what: str) -> None:
+    """Load a weights file into `net` (strict), as a `CheckpointError` when it does not fit."""
+    from safetensors.torch import load_file
+
+    try:
+        net.load_state_dict(load_file(str(path)), strict=True)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit {what} ({' '.join(str(exc).split())[:200]})") from None
+
+
+def save_fusion_net(path: str | Path, net: FusionNet, info: dict | None = None) -> None:
+    """Write a network's weights and config (plus free-form `info`, e.g. how it was trained)."""
+    write_weights(path, net, FORMAT, net.config.to_dict(), info)
+
+
+def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
+    """The config and training info stored in a weights file."""
+    config, info = read_weights_metadata(path, FORMAT, "fusion")
+    try:
+        return FusionNetConfig(**config), info
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad network config in the metadata ({exc})") from None
 
 
 def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", variant: str | None = None,
@@ -89,8 +111,6 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
     Raises:
         CheckpointError: missing or corrupt file, or a network that does not fit.
     """
-    from safetensors.torch import load_file
-
     path = shipped_weights(str(source)) if str(source) in VARIANTS else Path(source)
     config, _ = read_metadata(path)
     if variant is not None and config.variant != variant:
@@ -102,10 +122,5 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
             "%s was trained at %g m voxels; using it at %g m", path.name, config.voxel_size_m, voxel_size_m)
         config = dataclasses.replace(config, voxel_size_m=voxel_size_m)
     net = FusionNet(config)
-    try:
-        state = load_file(str(path))
-        net.load_state_dict(state, strict=True)
-    except (RuntimeError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: weights do not fit fusion {config.variant} ({' '.join(str(exc).split())[:200]})") \
-            from None
+    load_weights_into(net, path, f"fusion {config.variant}")
     return net.to(device).eval()

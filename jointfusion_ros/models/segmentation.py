@@ -25,6 +25,7 @@ from torch import nn
 from torch.nn import functional as F
 
 SIZES = ("light", "full")
+MODALITIES = ("rgbd", "rgb", "depth")
 
 
 @dataclass(frozen=True)
@@ -33,17 +34,22 @@ class SegNetConfig:
 
     Attributes:
         size: "light" or "full".
+        modality: "rgbd" (both encoders, SSMA fusion) or a unimodal "rgb" / "depth" model (the
+            first training stage; its encoder and eASPP initialise the fused model).
         n_classes: output classes including 0 = unlabeled (21 for ScanNet-20).
         depth_scale_m: depth input normalisation.
     """
 
     size: str = "light"
+    modality: str = "rgbd"
     n_classes: int = 21
     depth_scale_m: float = 3.0
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
             raise ValueError(f"size must be one of {SIZES}, got {self.size!r}")
+        if self.modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {MODALITIES}, got {self.modality!r}")
         if self.n_classes < 2:
             raise ValueError("n_classes must be at least 2")
 
@@ -149,10 +155,12 @@ class SegNet(nn.Module):
         super().__init__()
         self.config = config
         units, widths, stem, e = config.layout
+        skip = max(8, e // 4)
+        # every module exists in every modality (unused ones stay at their initialisation), so
+        # unimodal checkpoints load into the fused model by name
         self.rgb_encoder = Encoder(3, units, widths, stem)
         self.depth_encoder = Encoder(1, units, widths, stem)
         self.rgb_aspp, self.depth_aspp = EASPP(widths[-1], e), EASPP(widths[-1], e)
-        skip = max(8, e // 4)
         self.skip_reduce = nn.ModuleList([_cbr(widths[1], skip, 1), _cbr(widths[1], skip, 1),
                                           _cbr(widths[0], skip, 1), _cbr(widths[0], skip, 1)])
         self.fuse_top = SSMA(e, e)
@@ -181,11 +189,19 @@ class SegNet(nn.Module):
             raise ValueError(f"rgb must be (B, 3, H, W) and depth (B, 1, H, W); got {tuple(rgb.shape)}, "
                              f"{tuple(depth_m.shape)}")
         h, w = rgb.shape[2:]
-        r4, r8, r = self.rgb_encoder(rgb * 2 - 1)
-        d4, d8, d = self.depth_encoder(depth_m / self.config.depth_scale_m)
-        x = self.fuse_top(self.rgb_aspp(r), self.depth_aspp(d))
-        s8 = self.fuse_s8(self.skip_reduce[0](r8), self.skip_reduce[1](d8))
-        s4 = self.fuse_s4(self.skip_reduce[2](r4), self.skip_reduce[3](d4))
+        mod = self.config.modality
+        if mod != "depth":
+            r4, r8, r = self.rgb_encoder(rgb * 2 - 1)
+        if mod != "rgb":
+            d4, d8, d = self.depth_encoder(depth_m / self.config.depth_scale_m)
+        if mod == "rgbd":
+            x = self.fuse_top(self.rgb_aspp(r), self.depth_aspp(d))
+            s8 = self.fuse_s8(self.skip_reduce[0](r8), self.skip_reduce[1](d8))
+            s4 = self.fuse_s4(self.skip_reduce[2](r4), self.skip_reduce[3](d4))
+        elif mod == "rgb":
+            x, s8, s4 = self.rgb_aspp(r), self.skip_reduce[0](r8), self.skip_reduce[2](r4)
+        else:
+            x, s8, s4 = self.depth_aspp(d), self.skip_reduce[1](d8), self.skip_reduce[3](d4)
         x = self.up1(x)
         x = self.refine1(torch.cat([_fit(x, s8), s8], dim=1))
         aux1 = self.aux1(x)
@@ -201,6 +217,13 @@ class SegNet(nn.Module):
         prob = torch.softmax(self.forward(rgb, depth_m)[0], dim=1)
         conf, label = prob.max(dim=1)
         return label, conf
+
+
+def encoder_state(net: SegNet, modality: str) -> dict[str, torch.Tensor]:
+    """The encoder, eASPP and skip-reduction weights of one modality (stage-1 -> stage-2 transfer)."""
+    prefix = {"rgb": ("rgb_encoder.", "rgb_aspp.", "skip_reduce.0.", "skip_reduce.2."),
+              "depth": ("depth_encoder.", "depth_aspp.", "skip_reduce.1.", "skip_reduce.3.")}[modality]
+    return {k: v for k, v in net.state_dict().items() if k.startswith(prefix)}
 
 
 def _fit(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:

@@ -75,3 +75,48 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
     if summary.get("world_size", 1) == 1 or int(__import__("os").environ.get("RANK", 0)) == 0:
         print(json.dumps(summary))
     return 0
+
+
+def add_train_seg(sub: argparse._SubParsersAction) -> None:
+    from jointfusion_ros.models.segmentation import MODALITIES, SIZES
+    from jointfusion_ros.training.seg_trainer import SegTrainConfig
+
+    d = SegTrainConfig()
+    p = sub.add_parser("train-seg", help="train the RGB-D segmentation network on rendered scenes (torchrun for DDP)")
+    p.add_argument("--out", required=True, help="run directory (state.pt, log.csv, curves.png, weights)")
+    p.add_argument("--size", default="light", choices=SIZES, help="network size (default: light)")
+    p.add_argument("--modality", default="rgbd", choices=MODALITIES,
+                   help="rgb / depth: the unimodal first stage; rgbd: the fused model (default)")
+    p.add_argument("--init-rgb", default=None, help="stage-1 RGB run's state.pt to initialise the RGB encoder")
+    p.add_argument("--init-depth", default=None, help="stage-1 depth run's state.pt to initialise the depth encoder")
+    p.add_argument("--steps", type=int, default=d.steps, help=f"optimizer steps (default: {d.steps})")
+    p.add_argument("--batch", type=int, default=d.batch, help=f"images per step (default: {d.batch})")
+    p.add_argument("--image-size", type=int, default=d.size, help=f"image width and height (default: {d.size})")
+    p.add_argument("--seeds", default="0-99", help="training scene seeds, below 100 (default: 0-99)")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"initial learning rate (default: {d.lr})")
+    p.add_argument("--val-every", type=int, default=d.val_every, help="steps between validations / checkpoints")
+    p.add_argument("--seed", type=int, default=d.seed, help="run seed")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train_seg)
+
+
+def cmd_train_seg(args: argparse.Namespace) -> int:
+    from jointfusion_ros.models.segmentation import SegNetConfig
+    from jointfusion_ros.training.seg_trainer import SegTrainConfig, train_seg
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.steps < 1 or args.batch < 1:
+        raise ValueError("--steps and --batch must be positive")
+    config = replace(SegTrainConfig(), net=SegNetConfig(size=args.size, modality=args.modality),
+                     seeds=parse_seeds(args.seeds), size=args.image_size, batch=args.batch, steps=args.steps,
+                     lr=args.lr, val_every=args.val_every, seed=args.seed)
+    summary = train_seg(config, args.out, device=args.device, resume=args.resume, init_rgb=args.init_rgb,
+                        init_depth=args.init_depth, max_minutes=args.max_minutes, progress=not args.quiet)
+    if int(__import__("os").environ.get("RANK", 0)) == 0:
+        print(json.dumps(summary))
+    return 0

@@ -1,0 +1,317 @@
+"""Training of the RGB-D segmentation network on rendered scenes (`jointfusion train-seg`).
+
+Batches of rendered frames from generated scenes (seeds below 100) with augmentation: horizontal
+flips, random scale (zoom in or out, then crop or pad back), colour jitter, and a depth noise
+preset drawn per image. The loss is `L_main + 0.6 L_aux1 + 0.5 L_aux2` of bootstrapped
+cross-entropies; SGD with Nesterov momentum and polynomial decay. Two stages as published: first
+a unimodal model per modality (`--modality rgb`, `--modality depth`), then the fused model
+(`--modality rgbd --init-rgb RUN/state.pt --init-depth RUN/state.pt`). Held-out images of the
+test scenes give the mIoU curve.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from jointfusion_ros.data.analytic import pinhole
+from jointfusion_ros.data.noise import noise_preset
+from jointfusion_ros.data.scenes import generate_scene
+from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state, segmentation_loss
+from jointfusion_ros.training.scene_stream import TEST_SEEDS_START
+
+
+@dataclass(frozen=True)
+class SegTrainConfig:
+    """Everything a segmentation training run depends on."""
+
+    net: SegNetConfig = field(default_factory=SegNetConfig)
+    seeds: tuple[int, ...] = tuple(range(100))
+    size: int = 128
+    batch: int = 8
+    steps: int = 2000
+    lr: float = 5e-3
+    momentum: float = 0.9
+    weight_decay: float = 5e-4
+    poly_power: float = 0.9
+    noise_presets: tuple[str, ...] = ("clean", "kinect", "tof", "harsh")
+    val_seeds: tuple[int, ...] = (100, 101, 102, 103, 104)
+    val_every: int = 100
+    seed: int = 0
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @staticmethod
+    def from_json(text: str) -> "SegTrainConfig":
+        d = json.loads(text)
+        d["net"] = SegNetConfig(**d["net"])
+        for k in ("seeds", "noise_presets", "val_seeds"):
+            d[k] = tuple(d[k])
+        return SegTrainConfig(**d)
+
+
+class SegBatches:
+    """Random augmented frames of generated scenes: (rgb (B,3,H,W), depth (B,1,H,W), labels (B,H,W))."""
+
+    def __init__(self, seeds: tuple[int, ...], size: int, noise_presets: tuple[str, ...], rng_seed: int,
+                 augment: bool = True, frames_per_scene: int = 50) -> None:
+        self.seeds, self.size, self.augment = seeds, size, augment
+        self.noises = [noise_preset(n) for n in noise_presets]
+        self.rng = np.random.default_rng(rng_seed)
+        self.K = pinhole(size, size, 90.0)
+        self.frames_per_scene = frames_per_scene
+        self._scenes: dict[int, object] = {}
+
+    def _scene(self, seed: int):  # noqa: ANN202
+        if seed not in self._scenes:
+            if len(self._scenes) > 16:
+                self._scenes.pop(next(iter(self._scenes)))
+            self._scenes[seed] = generate_scene(seed, n_frames=self.frames_per_scene)
+        return self._scenes[seed]
+
+    def sample(self, seed: int | None = None, index: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One (rgb uint8, depth float32, labels int64) image, augmented when `augment`."""
+        rng = self.rng
+        seed = int(rng.choice(self.seeds)) if seed is None else seed
+        scene = self._scene(seed)
+        index = int(rng.integers(len(scene.poses))) if index is None else index
+        depth, rgb, labels = scene.render(self.K, scene.poses[index], self.size, self.size)
+        noise = self.noises[int(rng.integers(len(self.noises)))] if self.augment else self.noises[0]
+        depth = noise.apply(depth, self.K, rng)
+        if not self.augment:
+            return rgb, depth, labels
+        if rng.random() < 0.5:
+            rgb, depth, labels = rgb[:, ::-1], depth[:, ::-1], labels[:, ::-1]
+        scale = float(rng.uniform(0.75, 1.25))
+        if abs(scale - 1) > 0.02:
+            rgb, depth, labels = _rescale(rgb, depth, labels, scale, self.size, rng)
+        hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV).astype(np.float32)
+        hsv[..., 1] *= rng.uniform(0.7, 1.3)
+        hsv[..., 2] = hsv[..., 2] * rng.uniform(0.7, 1.3) + rng.uniform(-20, 20)
+        rgb = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+        return np.ascontiguousarray(rgb), np.ascontiguousarray(depth), np.ascontiguousarray(labels)
+
+    def batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return to_tensors([self.sample() for _ in range(n)])
+
+
+def _rescale(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, scale: float, size: int,
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Zoom by `scale` about a random point and crop (or pad with invalid pixels) back to size."""
+    s = max(8, int(round(size * scale)))
+    rgb = cv2.resize(rgb, (s, s), interpolation=cv2.INTER_LINEAR)
+    depth = cv2.resize(depth, (s, s), interpolation=cv2.INTER_NEAREST)
+    labels = cv2.resize(labels.astype(np.uint8), (s, s), interpolation=cv2.INTER_NEAREST).astype(np.int64)
+    if s >= size:
+        y, x = int(rng.integers(s - size + 1)), int(rng.integers(s - size + 1))
+        return rgb[y:y + size, x:x + size], depth[y:y + size, x:x + size], labels[y:y + size, x:x + size]
+    out_rgb = np.zeros((size, size, 3), np.uint8)
+    out_d = np.zeros((size, size), np.float32)
+    out_l = np.zeros((size, size), np.int64)
+    y, x = int(rng.integers(size - s + 1)), int(rng.integers(size - s + 1))
+    out_rgb[y:y + s, x:x + s], out_d[y:y + s, x:x + s], out_l[y:y + s, x:x + s] = rgb, depth, labels
+    return out_rgb, out_d, out_l
+
+
+def to_tensors(items: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor,
+                                                                               torch.Tensor]:
+    rgb = torch.from_numpy(np.stack([i[0] for i in items])).permute(0, 3, 1, 2).float() / 255.0
+    depth = torch.from_numpy(np.stack([i[1] for i in items]))[:, None].float()
+    labels = torch.from_numpy(np.stack([i[2] for i in items])).long()
+    return rgb, depth, labels
+
+
+def confusion(pred: torch.Tensor, target: torch.Tensor, n: int) -> torch.Tensor:
+    """(n, n) counts of (target, prediction) pairs over pixels with target != 0."""
+    keep = target != 0
+    idx = target[keep] * n + pred[keep]
+    return torch.bincount(idx, minlength=n * n).reshape(n, n)
+
+
+def iou_from_confusion(conf: torch.Tensor) -> tuple[list[float | None], float]:
+    """Per-class IoU (percent; None for class 0 and classes absent from the ground truth), mIoU."""
+    tp = conf.diag().double()
+    union = conf.sum(0).double() + conf.sum(1).double() - tp
+    ious: list[float | None] = [None]
+    for c in range(1, conf.shape[0]):
+        ious.append(float(100 * tp[c] / union[c]) if conf[c].sum() > 0 else None)
+    valid = [v for v in ious if v is not None]
+    return ious, float(np.mean(valid)) if valid else 0.0
+
+
+def evaluate(net: SegNet, images: list[tuple[np.ndarray, np.ndarray, np.ndarray]], device: str = "cpu",
+             batch: int = 8) -> tuple[list[float | None], float]:
+    """2D per-class IoU and mIoU of a network on (rgb, depth, labels) images."""
+    was_training = net.training
+    net.eval()
+    n = net.config.n_classes
+    conf = torch.zeros((n, n), dtype=torch.int64)
+    for start in range(0, len(images), batch):
+        rgb, depth, labels = to_tensors(images[start:start + batch])
+        pred, _ = net.predict(rgb.to(device), depth.to(device))
+        conf += confusion(pred.cpu(), labels, n)
+    net.train(was_training)
+    return iou_from_confusion(conf)
+
+
+def validation_images(config: SegTrainConfig, per_scene: int = 6) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    src = SegBatches(config.val_seeds, config.size, ("clean",), rng_seed=12345, augment=False)
+    out = []
+    for seed in config.val_seeds:
+        n = len(src._scene(seed).poses)
+        for i in np.linspace(0, n - 1, per_scene).astype(int):
+            out.append(src.sample(seed, int(i)))
+    return out
+
+
+def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", resume: bool = False,
+              init_rgb: str | None = None, init_depth: str | None = None, max_minutes: float | None = None,
+              progress: bool = True) -> dict:
+    """Train a segmentation network; writes state.pt, log.csv, curves.png, seg_<size>.safetensors."""
+    from tqdm import tqdm
+
+    from jointfusion_ros.models.seg_checkpoint import save_seg_net
+
+    if any(s >= TEST_SEEDS_START for s in config.seeds):
+        raise ValueError(f"training seeds must be below {TEST_SEEDS_START}")
+    rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    distributed = world > 1
+    if distributed:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+        if device.startswith("cuda"):
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+            torch.cuda.set_device(device)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "state.pt"
+    torch.manual_seed(config.seed)
+    net = SegNet(config.net).to(device)
+    for path, modality in ((init_rgb, "rgb"), (init_depth, "depth")):
+        if path:
+            st = torch.load(path, map_location=device, weights_only=True)
+            missing = net.load_state_dict(encoder_state(_net_from_state(st), modality), strict=False)
+            assert not missing.unexpected_keys
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay,
+                          nesterov=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1 - u / config.steps) ** config.poly_power)
+    step, seconds = 0, 0.0
+    if resume and state_path.is_file():
+        st = torch.load(state_path, map_location=device, weights_only=True)
+        if SegTrainConfig.from_json(st["config"]).net != config.net:
+            raise ValueError(f"{state_path}: the checkpoint's network differs from the one asked for")
+        net.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        step, seconds = int(st["step"]), float(st["seconds"])
+    model: nn.Module = net
+    if distributed:
+        model = nn.parallel.DistributedDataParallel(net, find_unused_parameters=config.net.modality != "rgbd")
+    data = SegBatches(config.seeds, config.size, config.noise_presets,
+                      int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]))
+    val = validation_images(config) if rank == 0 else []
+    log_path = out / "log.csv"
+    fresh = not (resume and log_path.is_file() and step > 0)
+    log_file = log_path.open("w" if fresh else "a", newline="")
+    log = csv.writer(log_file)
+    if fresh:
+        log.writerow(["step", "loss", "lr", "val_miou", "seconds"])
+
+    def save_state() -> None:
+        if rank == 0:
+            tmp = state_path.with_suffix(".tmp")
+            torch.save({"config": config.to_json(), "model": net.state_dict(), "optimizer": opt.state_dict(),
+                        "scheduler": sched.state_dict(), "step": step, "seconds": seconds}, tmp)
+            tmp.replace(state_path)
+
+    t0, s0 = time.perf_counter(), seconds
+    bar = tqdm(total=config.steps, initial=step, desc=f"train-seg {config.net.size}/{config.net.modality}",
+               disable=not progress or rank != 0)
+    net.train()
+    miou = float("nan")
+    try:
+        while step < config.steps:
+            rgb, depth, labels = (t.to(device) for t in data.batch(config.batch))
+            loss = segmentation_loss(model(rgb, depth), labels)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            seconds = s0 + time.perf_counter() - t0
+            miou_str = ""
+            if rank == 0 and (step % config.val_every == 0 or step == config.steps):
+                _, miou = evaluate(net, val, device)
+                miou_str = f"{miou:.2f}"
+                save_state()
+                log_file.flush()
+            if rank == 0:
+                log.writerow([step, f"{float(loss.detach()):.5g}", f"{sched.get_last_lr()[0]:.3g}", miou_str,
+                              f"{seconds:.1f}"])
+            bar.update(1)
+            if max_minutes is not None and time.perf_counter() - t0 > 60 * max_minutes:
+                break
+    finally:
+        bar.close()
+        log_file.close()
+    save_state()
+    summary = {"size": config.net.size, "modality": config.net.modality, "step": step, "steps": config.steps,
+               "seconds": round(seconds, 1), "val_miou": miou, "device": str(device) + (f" x{world}" if distributed
+                                                                                        else "")}
+    if rank == 0:
+        _plot(log_path, out / "curves.png")
+        save_seg_net(out / f"seg_{config.net.size}_{config.net.modality}.safetensors", net,
+                     {"steps": step, "seconds": round(seconds, 1), "device": summary["device"],
+                      "train_config": json.loads(config.to_json())})
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if distributed:
+        import torch.distributed as dist
+
+        dist.barrier()
+        dist.destroy_process_group()
+    return summary
+
+
+def _net_from_state(state: dict) -> SegNet:
+    cfg = SegTrainConfig.from_json(state["config"])
+    net = SegNet(cfg.net)
+    net.load_state_dict(state["model"])
+    return net
+
+
+def _plot(log_path: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with log_path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = np.array([int(r["step"]) for r in rows])
+    loss = np.array([float(r["loss"]) for r in rows])
+    val = [(int(r["step"]), float(r["val_miou"])) for r in rows if r["val_miou"]]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(steps, loss, lw=0.6, label="loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    if val:
+        ax2 = ax.twinx()
+        ax2.plot(*zip(*val), color="C1", marker="o", label="val mIoU")
+        ax2.set_ylabel("validation mIoU (%)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)

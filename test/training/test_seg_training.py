@@ -1,0 +1,58 @@
+"""Segmentation training: two stages through the CLI, weights that load, IoU bookkeeping."""
+
+import csv
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from jointfusion_ros.models.seg_checkpoint import load_seg_net
+from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state
+from jointfusion_ros.training.seg_trainer import SegBatches, confusion, iou_from_confusion
+
+TINY = ["--steps", "3", "--batch", "2", "--image-size", "32", "--val-every", "2", "--quiet", "--threads", "1"]
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_iou_from_a_hand_counted_confusion():
+    target = torch.tensor([1, 1, 2, 2, 0, 3])
+    pred = torch.tensor([1, 2, 2, 2, 1, 1])
+    ious, miou = iou_from_confusion(confusion(pred, target, 4))
+    # class 1: tp 1, union {0,1,5} = 3; class 2: tp 2, union {1,2,3} = 3; class 3: tp 0, union 1; pixel 4 ignored
+    assert ious == [None, pytest.approx(100 / 3), pytest.approx(200 / 3), 0.0]
+    assert miou == pytest.approx(100.0 / 3)
+
+
+def test_batches_are_augmented_images_with_labels():
+    rgb, depth, labels = SegBatches((1, 2), 40, ("harsh",), rng_seed=0).batch(3)
+    assert rgb.shape == (3, 3, 40, 40) and depth.shape == (3, 1, 40, 40) and labels.shape == (3, 40, 40)
+    assert 0 <= float(rgb.min()) and float(rgb.max()) <= 1 and int(labels.max()) <= 20 and (labels > 0).any()
+
+
+def test_two_stage_training_initialises_the_fused_encoders(tmp_path):
+    for modality in ("rgb", "depth"):
+        r = _cli("train-seg", "--out", tmp_path / modality, "--modality", modality, *TINY)
+        assert r.returncode == 0, r.stderr
+    r = _cli("train-seg", "--out", tmp_path / "fused", *TINY, "--init-rgb", tmp_path / "rgb" / "state.pt",
+             "--init-depth", tmp_path / "depth" / "state.pt")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((tmp_path / "fused" / "log.csv").open()))
+    assert len(rows) == 3 and rows[1]["val_miou"] != ""
+    assert (tmp_path / "fused" / "curves.png").stat().st_size > 1000
+    net = load_seg_net(tmp_path / "fused" / "seg_light_rgbd.safetensors")
+    assert net.config.modality == "rgbd" and not net.training
+    # the stage-2 initialisation copies exactly the stage-1 encoder
+    st = torch.load(tmp_path / "rgb" / "state.pt", weights_only=True)
+    stage1 = SegNet(SegNetConfig(modality="rgb"))
+    stage1.load_state_dict(st["model"])
+    fused = SegNet(SegNetConfig())
+    fused.load_state_dict(encoder_state(stage1, "rgb"), strict=False)
+    assert all(torch.equal(v, fused.state_dict()[k]) for k, v in encoder_state(stage1, "rgb").items())
+    # a bad initialisation file is a one-line error
+    r = _cli("train-seg", "--out", tmp_path / "x", *TINY, "--init-rgb", tmp_path / "missing.pt")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
