@@ -23,6 +23,7 @@ mapper:
     min_weight: 2.0  # outlier filter: voxels with less accumulated weight are not meshed
     color_mode: "label"  # mesh and point colours: label (palette) | rgb (fused colour)
     mesh_chunk_blocks: 2  # blocks per mesh chunk edge (one marker per chunk) [ro]
+    label_vote_radius: 0  # label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off
     world_frame: "map"  # frame id of the published map
     mesh_rate_hz: 1.0  # mesh marker publishing rate [Hz]; 0 = off [ro]
     points_rate_hz: 0.5  # point cloud publishing rate [Hz]; 0 = off [ro]

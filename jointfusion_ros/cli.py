@@ -183,7 +183,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         config = MapperConfig(
             map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
             integrator=IntegratorConfig(fusion=args.fusion),
-            mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode),
+            mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
+                            label_vote_radius=args.label_vote),
         )
         mapper = Mapper(config, load_label_map(args.label_map), fusion=make_fusion(config, args.checkpoint))
         if mapper.fusion_semantics and args.semantics == "none":
@@ -272,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
     rep.add_argument("--truncation", type=float, default=0.1, help="truncation in metres (default: 0.1)")
     rep.add_argument("--min-weight", type=float, default=2.0, help="outlier filter weight (default: 2.0)")
+    rep.add_argument("--label-vote", type=int, default=0,
+                     help="label cleaning at meshing: majority of the (2r+1)^3 neighbouring voxels (default: 0 = off)")
     rep.add_argument("--color-mode", default="label", choices=["label", "rgb"], help="mesh colours (default: label)")
     rep.add_argument("--label-map", default="scannet20", help="label map name or path (default: scannet20)")
     rep.add_argument("--device", default="cpu", help="compute device (default: cpu)")

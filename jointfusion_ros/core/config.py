@@ -128,11 +128,14 @@ class MeshConfig:
             meshing and point extraction (the paper uses 2 at 256² input, 0.5 at 128²).
         color_mode: "label" (label palette) or "rgb" (fused colour).
         chunk_blocks: a mesh chunk (one marker, one meshing unit) spans chunk_blocks**3 blocks.
+        label_vote_radius: label cleaning at meshing: each voxel takes the majority label of its
+            (2r+1)^3 neighbourhood (within its chunk); 0 = off.
     """
 
     min_weight: float = 2.0
     color_mode: str = "label"
     chunk_blocks: int = 2
+    label_vote_radius: int = 0
 
     def __post_init__(self) -> None:
         if self.min_weight < 0:
@@ -141,6 +144,8 @@ class MeshConfig:
             raise ValueError(f"color_mode must be one of {COLOR_MODES}, got {self.color_mode!r}")
         if self.chunk_blocks < 1:
             raise ValueError(f"chunk_blocks must be positive, got {self.chunk_blocks}")
+        if not 0 <= self.label_vote_radius <= 3:
+            raise ValueError(f"label_vote_radius must be in [0, 3], got {self.label_vote_radius}")
 
 
 @dataclass(frozen=True)

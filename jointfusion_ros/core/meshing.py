@@ -102,6 +102,41 @@ class _ChunkVolume:
     colors: np.ndarray
 
 
+def majority_vote(labels: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
+    """Each valid voxel takes the most frequent label (> 0) among the valid voxels of its
+    (2 radius + 1)^3 neighbourhood inside the volume; ties keep the voxel's own label when it is
+    among them, else the smaller id. A vote over labels, unlike a median over class ids (which
+    can invent a class that lies between two others numerically).
+
+    Args:
+        labels: (X, Y, Z) int class ids; valid: (X, Y, Z) bool.
+    """
+    n_cls = int(labels.max()) + 1 if labels.size else 1
+    shape = labels.shape
+    n = labels.size
+    voter = valid & (labels > 0)
+    lab_p = np.pad(np.where(voter, labels, 0), radius)
+    vot_p = np.pad(voter, radius)
+    counts = np.zeros(n_cls * n, np.int32)
+    cells = np.arange(n)
+    r = range(2 * radius + 1)
+    for dx in r:
+        for dy in r:
+            for dz in r:
+                lab = lab_p[dx:dx + shape[0], dy:dy + shape[1], dz:dz + shape[2]].reshape(-1)
+                vot = vot_p[dx:dx + shape[0], dy:dy + shape[1], dz:dz + shape[2]].reshape(-1)
+                counts += np.bincount(lab[vot] * n + cells[vot], minlength=n_cls * n).astype(np.int32)
+    counts = counts.reshape(n_cls, n)
+    counts[0] = 0
+    own = labels.reshape(-1)
+    best = counts.argmax(axis=0)  # smallest id among the maxima
+    top = counts[best, cells]
+    keep_own = (own > 0) & (counts[np.clip(own, 0, n_cls - 1), cells] == top)
+    voted = np.where(keep_own, own, best)
+    out = np.where(valid.reshape(-1) & (top > 0), voted, own)
+    return out.reshape(shape).astype(labels.dtype)
+
+
 class ChunkMesher:
     """Meshes chunks of a `BlockMap`."""
 
@@ -207,6 +242,10 @@ class ChunkMesher:
             return Mesh.empty()
         if faces.shape[0] == 0:
             return Mesh.empty()
+        if self.config.label_vote_radius > 0:
+            vol = _ChunkVolume(vol.origin_vox, vol.values, vol.valid,
+                               majority_vote(vol.labels, vol.valid, self.config.label_vote_radius), vol.scores,
+                               vol.colors)
         labels, confidence, rgb = self._vertex_attributes(vol, verts)
         colors = self._palette[np.clip(labels, 0, len(self._palette) - 1)] if self.config.color_mode == "label" else rgb
         vs = self.map.config.voxel_size_m

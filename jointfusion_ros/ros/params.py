@@ -44,6 +44,7 @@ PARAMS: tuple[Param, ...] = (
     Param("min_weight", 2.0, "outlier filter: voxels with less accumulated weight are not meshed"),
     Param("color_mode", "label", "mesh and point colours: label (palette) | rgb (fused colour)"),
     Param("mesh_chunk_blocks", 2, "blocks per mesh chunk edge (one marker per chunk)", True),
+    Param("label_vote_radius", 0, "label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off"),
     Param("world_frame", "map", "frame id of the published map"),
     Param("mesh_rate_hz", 1.0, "mesh marker publishing rate [Hz]; 0 = off", True),
     Param("points_rate_hz", 0.5, "point cloud publishing rate [Hz]; 0 = off", True),
@@ -101,6 +102,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             min_weight=float(v["min_weight"]),
             color_mode=str(v["color_mode"]),
             chunk_blocks=int(v["mesh_chunk_blocks"]),
+            label_vote_radius=int(v["label_vote_radius"]),
         ),
     )
 

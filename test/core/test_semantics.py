@@ -83,3 +83,44 @@ def test_frames_without_labels_leave_the_labels_alone(label_map):
     m.integrate(Frame(depth, K, T))
     labels, scores = _surface_labels(m)
     assert (labels == 5).all() and torch.allclose(scores, torch.tensor(0.6))
+
+
+def test_majority_vote_cleans_salt_noise_and_is_a_vote_not_a_median():
+    from jointfusion_ros.core.meshing import majority_vote
+
+    rng = np.random.default_rng(0)
+    labels = np.full((12, 12, 12), 3, np.int64)
+    labels[:, :, 6:] = 7
+    clean = labels.copy()
+    noisy = labels.copy()
+    flip = rng.random(labels.shape) < 0.1
+    noisy[flip] = rng.integers(1, 21, flip.sum())
+    valid = np.ones(labels.shape, bool)
+    voted = majority_vote(noisy, valid, 1)
+    inner = (slice(1, -1), slice(1, -1), slice(1, 11))
+    assert np.mean(voted[inner] == clean[inner]) > 0.99 and np.mean(noisy[inner] == clean[inner]) < 0.95
+    # neighbours 1, 1, 1, 9, 9: a median of ids over a mixed patch can yield a class absent from it; the vote
+    # yields the most frequent class present
+    line = np.array([[[1, 1, 9, 9, 5]]])
+    out = majority_vote(line, np.ones(line.shape, bool), 1)
+    assert set(out.reshape(-1)) <= {1, 9, 5} and out[0, 0, 1] == 1
+    # invalid voxels neither vote nor change; radius 0 is the identity
+    valid[0] = False
+    assert np.array_equal(majority_vote(noisy, valid, 1)[0], noisy[0])
+
+
+def test_label_vote_at_meshing_cleans_noisy_labels_on_a_plane(label_map):
+    import dataclasses
+
+    rng = np.random.default_rng(3)
+    m = _mapper(label_map)
+    Kb = analytic.pinhole(48, 48, 60.0)
+    depth, _ = PLANE.render(Kb, T, 48, 48)
+    labels = np.where(rng.random((48, 48)) < 0.2, rng.integers(3, 21, (48, 48)), 2)
+    conf = rng.uniform(0.5, 1.0, (48, 48)).astype(np.float32)
+    m.integrate(Frame(depth, Kb, T, labels=labels, confidence=conf))
+    m.set_mesh_config(dataclasses.replace(m.config.mesh, min_weight=0.1))
+    raw = np.mean(m.extract_mesh().labels == 2)
+    m.set_mesh_config(dataclasses.replace(m.config.mesh, label_vote_radius=1))
+    voted = np.mean(m.extract_mesh().labels == 2)
+    assert raw < 0.9 and voted > 0.95 and voted > raw + 0.05, (raw, voted)
