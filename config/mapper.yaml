@@ -18,7 +18,8 @@ mapper:
     classic_back_m: 0.04  # classic fusion window behind the surface [m] [ro]
     min_depth_m: 0.05  # depths below are invalid [m] [ro]
     max_depth_m: 5.0  # depths above are invalid [m] [ro]
-    semantics: "none"  # none | topic (label and confidence images from topics) [ro]
+    semantics: "none"  # none | topic (label and confidence images from topics) | net (own segmenter) [ro]
+    seg_checkpoint: ""  # segmentation weights for semantics net; empty = the shipped light net [ro]
     label_map: "scannet20"  # label map name (config/labels/NAME.yaml) or path [ro]
     min_weight: 2.0  # outlier filter: voxels with less accumulated weight are not meshed
     color_mode: "label"  # mesh and point colours: label (palette) | rgb (fused colour)

@@ -175,8 +175,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if not Path(args.bag).exists():
         raise CliError(f"bag not found: {args.bag}")
-    if args.semantics == "net":
-        raise CliError("semantics 'net' needs the segmentation network, which this version does not ship yet")
     try:
         topics = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic,
                                args.semantics)
@@ -191,7 +189,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
             logging.getLogger("jointfusion").warning(
                 "fusion %s takes a semantic input, but --semantics is none: it will see every pixel as unlabeled",
                 args.fusion)
-        stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet)
+        label_frame = None
+        if args.semantics == "net":
+            from jointfusion_ros.models.segmenter import Segmenter
+
+            label_frame = Segmenter(source=args.seg_checkpoint or "light", device=args.device).label_frame
+        stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
+                       label_frame=label_frame)
     except (BagError, CheckpointError) as exc:
         raise CliError(str(exc)) from None
     write_outputs(mapper, args.out, stats)
@@ -268,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--fusion", default="tsdf", choices=["tsdf", "v1", "v2", "v3"], help="fusion (default: tsdf)")
     rep.add_argument("--checkpoint", default=None,
                      help="fusion network weights (.safetensors); default: the shipped weights of --fusion")
+    rep.add_argument("--seg-checkpoint", default=None,
+                     help="segmentation weights for --semantics net (.safetensors); default: the shipped light net")
     rep.add_argument("--semantics", default="none", choices=["none", "topic", "net"],
                      help="labels: none, from the bag's label/confidence topics, or the segmentation net")
     rep.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")

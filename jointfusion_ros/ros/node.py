@@ -33,6 +33,7 @@ from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.occupancy import occupancy_grid
 from jointfusion_ros.models.checkpoint import CheckpointError
 from jointfusion_ros.models.factory import make_fusion
+from jointfusion_ros.models.segmenter import Segmenter
 from jointfusion_ros.outputs import write_outputs
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.ros import cdr, decode, encode
@@ -63,13 +64,18 @@ class MapperNode(Node):
             config = mapper_config_from(self.p)
         except ValueError as exc:
             raise StartupError(f"bad parameter: {exc}") from None
-        if self.p["semantics"] not in ("none", "topic"):
-            raise StartupError(f"semantics must be none or topic, got {self.p['semantics']!r}")
+        if self.p["semantics"] not in ("none", "topic", "net"):
+            raise StartupError(f"semantics must be none, topic or net, got {self.p['semantics']!r}")
         if self.p["queue_policy"] not in ("latest", "all"):
             raise StartupError(f"queue_policy must be latest or all, got {self.p['queue_policy']!r}")
         try:
             label_map = load_label_map(str(self.p["label_map"]))
             fusion = make_fusion(config, str(self.p["checkpoint"]) or None)
+            self.segmenter = None
+            if self.p["semantics"] == "net":
+                if not self.p["color_topic"]:
+                    raise StartupError("semantics net needs a colour image: set color_topic")
+                self.segmenter = Segmenter(source=str(self.p["seg_checkpoint"]) or "light", device=config.map.device)
             self.mapper = Mapper(config, label_map, fusion=fusion)
             if self.mapper.fusion_semantics and self.p["semantics"] == "none":
                 self.get_logger().warning(f"fusion {config.integrator.fusion} takes a semantic input, but semantics is "
@@ -249,6 +255,8 @@ class MapperNode(Node):
                 continue
             t0 = time.monotonic()
             try:
+                if self.segmenter is not None:
+                    frame = self.segmenter.label_frame(frame)  # outside the lock: publishers keep going
                 with self.lock:
                     self.mapper.integrate(frame)
             except Exception as exc:  # never lose the map or the node to one bad frame

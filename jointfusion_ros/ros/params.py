@@ -38,7 +38,8 @@ PARAMS: tuple[Param, ...] = (
     Param("classic_back_m", 0.04, "classic fusion window behind the surface [m]", True),
     Param("min_depth_m", 0.05, "depths below are invalid [m]", True),
     Param("max_depth_m", 5.0, "depths above are invalid [m]", True),
-    Param("semantics", "none", "none | topic (label and confidence images from topics)", True),
+    Param("semantics", "none", "none | topic (label and confidence images from topics) | net (own segmenter)", True),
+    Param("seg_checkpoint", "", "segmentation weights for semantics net; empty = the shipped light net", True),
     Param("label_map", "scannet20", "label map name (config/labels/NAME.yaml) or path", True),
     # meshing and outputs
     Param("min_weight", 2.0, "outlier filter: voxels with less accumulated weight are not meshed"),

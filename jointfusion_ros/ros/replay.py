@@ -8,9 +8,10 @@ is deterministic.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from jointfusion_ros.core.frame import FrameError
+from jointfusion_ros.core.frame import Frame, FrameError
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.bags import CAMERA_INFO, IMAGE, ODOMETRY, POSE, bag_topics, read_bag
 from jointfusion_ros.outputs import RunStats
@@ -77,13 +78,18 @@ def detect_topics(bag: str, depth: str | None = None, color: str | None = None, 
         confidence = _pick("confidence", others, types, ("confidence",))
         if labels is None:
             raise TopicError(f"--semantics topic needs a label image topic. Bag topics: {listing}")
+    if semantics == "net" and color is None:
+        raise TopicError(f"--semantics net needs a colour image topic; pass --rgb-topic. Bag topics: {listing}")
     return ReplayTopics(depth=depth, info=info, pose=pose, pose_type="odometry" if types[pose] == ODOMETRY else "pose",
                         color=color, labels=labels, confidence=confidence)
 
 
 def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 0.02, max_pose_jump_m: float = 1.0,
-           progress: bool = False) -> RunStats:
-    """Integrate every frame of the bag; returns per-frame results and drop counts."""
+           progress: bool = False, label_frame: Callable[[Frame], Frame] | None = None) -> RunStats:
+    """Integrate every frame of the bag; returns per-frame results and drop counts.
+
+    `label_frame` (e.g. `Segmenter.label_frame`) adds labels to each frame before integration.
+    """
     from tqdm import tqdm
 
     want: tuple[str, ...] = ()
@@ -115,6 +121,8 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
             except FrameError:
                 stats.frames_dropped += 1
                 continue
+            if label_frame is not None:
+                frame = label_frame(frame)
             stats.results.append(mapper.integrate(frame))
 
     for m in read_bag(bag, list(roles)):

@@ -117,3 +117,23 @@ def test_replay_with_learned_fusion_uses_the_shipped_weights_and_rejects_bad_one
         assert r.returncode == 2 and msg in r.stderr and r.stderr.count("\n") == 1, r.stderr
     r = jf("replay", bags["mcap"], "--out", tmp_path / "o4", "--checkpoint", shipped_weights("v1"), "--quiet")
     assert r.returncode == 2 and "fusion is tsdf" in r.stderr
+
+
+def test_replay_with_the_segmenter_labels_the_map(bags, tmp_path):
+    import torch
+
+    from jointfusion_ros.models.seg_checkpoint import save_seg_net
+    from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
+
+    torch.manual_seed(0)
+    weights = tmp_path / "seg.safetensors"
+    save_seg_net(weights, SegNet(SegNetConfig()).eval())  # untrained: labels are arbitrary but present
+    out = tmp_path / "net"
+    r = jf("replay", bags["mcap"], "--out", out, "--semantics", "net", "--seg-checkpoint", weights, "--voxel-size",
+           "0.04", "--min-weight", "0.5", "--quiet")
+    assert r.returncode == 0, r.stderr
+    mesh = read_labelled_ply(out / "mesh.ply")
+    assert mesh.n_faces > 100 and (mesh.labels > 0).mean() > 0.5 and (mesh.confidence > 0).all()
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "o5", "--semantics", "net", "--seg-checkpoint",
+           tmp_path / "none.safetensors", "--quiet")
+    assert r.returncode == 2 and "segmentation weights not found" in r.stderr and r.stderr.count("\n") == 1
