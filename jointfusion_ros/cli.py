@@ -361,6 +361,15 @@ def build_parser() -> argparse.ArgumentParser:
     acc.add_argument("--jobs", type=int, default=1,
                      help="scenes mapped in parallel processes, one thread each (fps is timed before, alone)")
     acc.set_defaults(func=evaluation_commands.cmd_bench_accuracy)
+    seg = bench_sub.add_parser("seg", help="segmentation: 2D mIoU on held-out rendered images and fps per size")
+    seg.add_argument("--nets", nargs="+", default=["light"],
+                     help="shipped size names, .safetensors paths, or untrained:light|full (timing only)")
+    seg.add_argument("--image-size", type=int, default=128, help="size of the held-out images (default: 128)")
+    seg.add_argument("--per-scene", type=int, default=6, help="held-out images per test scene (default: 6)")
+    seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5)")
+    seg.add_argument("--device", default="cpu", help="compute device (default: cpu)")
+    seg.add_argument("--out", default=None, help="write the rows as JSON here")
+    seg.set_defaults(func=evaluation_commands.cmd_bench_seg)
 
     from jointfusion_ros.training.commands import add_train_fusion, add_train_seg
 

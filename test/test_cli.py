@@ -16,7 +16,8 @@ def jf(*args, timeout=300):
 
 
 @pytest.mark.parametrize("cmd", [[], ["demo"], ["replay"], ["play"], ["eval"], ["bench", "integrate"],
-                                 ["bench", "accuracy"], ["make-scene"], ["train-fusion"]])
+                                 ["bench", "accuracy"], ["bench", "seg"], ["make-scene"], ["train-fusion"],
+                                 ["train-seg"]])
 def test_every_command_has_help(cmd):
     r = jf(*cmd, "--help")
     assert r.returncode == 0 and "usage: jointfusion" in r.stdout

@@ -109,3 +109,52 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+
+
+def cmd_bench_seg(args: argparse.Namespace) -> int:
+    """2D mIoU on held-out rendered images of the test scenes, and frames per second per size."""
+    import time
+
+    import torch
+
+    from jointfusion_ros.models.checkpoint import CheckpointError
+    from jointfusion_ros.models.seg_checkpoint import load_seg_net
+    from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
+    from jointfusion_ros.training.seg_trainer import SegTrainConfig, evaluate, validation_images
+
+    rows = []
+    for source in args.nets:
+        if source.startswith("untrained:"):
+            net, name = SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval(), source
+        else:
+            try:
+                net, name = load_seg_net(source, args.device), source
+            except CheckpointError as exc:
+                raise CliError(str(exc)) from None
+        row = {"net": name, "size": net.config.size, "parameters": sum(p.numel() for p in net.parameters())}
+        if not source.startswith("untrained:"):
+            images = validation_images(SegTrainConfig(size=args.image_size), per_scene=args.per_scene)
+            ious, miou = evaluate(net, images, args.device)
+            row.update({"miou": miou, "per_class_iou": ious})
+        for w, h in ((256, 256), (640, 480)):
+            rgb, depth = torch.rand(1, 3, h, w, device=args.device), torch.rand(1, 1, h, w, device=args.device) * 3
+            net.predict(rgb, depth)
+            times = []
+            for _ in range(args.frames):
+                t0 = time.perf_counter()
+                net.predict(rgb, depth)
+                if args.device.startswith("cuda"):
+                    torch.cuda.synchronize()
+                times.append(time.perf_counter() - t0)
+            row[f"fps_{w}x{h}"] = 1.0 / float(np.median(times))
+        rows.append(row)
+    print(f"| net | size | parameters | 2D mIoU | fps 256x256 | fps 640x480 |  (device {args.device}, "
+          f"torch threads {torch.get_num_threads()})")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        miou = f"{r['miou']:.1f}" if "miou" in r else "-"
+        print(f"| {r['net']} | {r['size']} | {r['parameters'] / 1e6:.2f} M | {miou} | {r['fps_256x256']:.2f} | "
+              f"{r['fps_640x480']:.2f} |")
+    if args.out:
+        Path(args.out).write_text(json.dumps(rows, indent=1))
+    return 0

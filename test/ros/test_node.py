@@ -251,4 +251,9 @@ def test_help_and_bad_parameters_exit_cleanly(tmp_path):
     node.proc.wait(60)
     log = node.stop()
     assert node.proc.returncode == 1 and "fusion weights not found" in log and "Traceback" not in log
+    node = NodeProcess(domain, {"semantics": "net", "seg_checkpoint": str(tmp_path / "missing.safetensors")},
+                       tmp_path / "bad4.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and "segmentation weights not found" in log and "Traceback" not in log
     assert point_mesh_distance is not None
