@@ -13,7 +13,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import random; print(random.randin
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 unexport _ROS_WHEELS_BOOTSTRAP_COMPLETE
 
-.PHONY: demo test venv clean bench weights
+.PHONY: demo test venv clean bench weights seg-weights
 
 venv: $(STAMP)
 
@@ -50,6 +50,16 @@ weights: $(STAMP)
 	cp runs/v1_none/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1_nosem.safetensors
 	cp runs/v2_none/fusion_v2.safetensors $(WEIGHTS_DIR)/fusion_v2.safetensors
 	cp runs/v3_scalar/fusion_v3.safetensors $(WEIGHTS_DIR)/fusion_v3.safetensors
+
+# The recipe of the shipped light segmentation weights: two unimodal stages, then the fused model
+# (96x96 renders of scenes 0-99, batch 8, SGD with Nesterov momentum; about 25 minutes on 1 core).
+SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --image-size 96 --threads 1 --quiet
+seg-weights: $(STAMP)
+	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100
+	$(SEG) --out runs/seg_depth --modality depth --steps 400 --val-every 100
+	$(SEG) --out runs/seg_light --modality rgbd --steps 1200 --val-every 200 \
+		--init-rgb runs/seg_rgb/state.pt --init-depth runs/seg_depth/state.pt
+	cp runs/seg_light/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
 
 clean:
 	rm -rf $(VENV) out build install log

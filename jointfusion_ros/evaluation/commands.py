@@ -1,4 +1,4 @@
-"""`jointfusion eval` and `jointfusion bench accuracy`."""
+"""`jointfusion eval`, `jointfusion bench accuracy` and `jointfusion bench seg`."""
 
 from __future__ import annotations
 
@@ -87,8 +87,8 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
         params = {m.label: ab.method_parameters(m, args.device) for m in methods}
     except CheckpointError as exc:
         raise CliError(str(exc)) from None
-    if any(s >= 100 for s in args.seeds) is False:
-        logging.getLogger("jointfusion").warning("seeds below 100 are training scenes")
+    if any(s < 100 for s in args.seeds):
+        logging.getLogger("jointfusion").warning("seeds below 100 are training scenes: not a fair test")
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
     for size in args.fps_sizes:
         for m in methods:

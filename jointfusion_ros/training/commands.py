@@ -1,9 +1,10 @@
-"""Command-line entry points of the training loops (`jointfusion train-fusion`)."""
+"""Command-line entry points of the training loops (`jointfusion train-fusion`, `jointfusion train-seg`)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import replace
 
 import torch
@@ -72,7 +73,7 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
     )
     summary = train_fusion(config, args.out, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
                            progress=not args.quiet)
-    if summary.get("world_size", 1) == 1 or int(__import__("os").environ.get("RANK", 0)) == 0:
+    if summary.get("world_size", 1) == 1 or int(os.environ.get("RANK", 0)) == 0:
         print(json.dumps(summary))
     return 0
 
@@ -117,6 +118,6 @@ def cmd_train_seg(args: argparse.Namespace) -> int:
                      lr=args.lr, val_every=args.val_every, seed=args.seed)
     summary = train_seg(config, args.out, device=args.device, resume=args.resume, init_rgb=args.init_rgb,
                         init_depth=args.init_depth, max_minutes=args.max_minutes, progress=not args.quiet)
-    if int(__import__("os").environ.get("RANK", 0)) == 0:
+    if int(os.environ.get("RANK", 0)) == 0:
         print(json.dumps(summary))
     return 0
