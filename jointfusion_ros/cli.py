@@ -358,6 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     acc.add_argument("--fps-sizes", type=int, nargs="+", default=[128, 256], help="sizes timed for fps")
     acc.add_argument("--fps-frames", type=int, default=6, help="timed frames per size (default: 6)")
     acc.add_argument("--device", default="cpu", help="compute device (default: cpu)")
+    acc.add_argument("--max-depth", type=float, default=5.0, help="depth range of the mapper in metres (default: 5)")
     acc.add_argument("--jobs", type=int, default=1,
                      help="scenes mapped in parallel processes, one thread each (fps is timed before, alone)")
     acc.set_defaults(func=evaluation_commands.cmd_bench_accuracy)

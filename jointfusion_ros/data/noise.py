@@ -130,7 +130,8 @@ class NoiseModel:
     """A composition of the effects above; zero / None switches an effect off.
 
     Attributes are in metres, pixels and degrees as named; `baseline_m` and `focal_px` (None =
-    the image's fx) set the disparity quantisation of structured light.
+    the image's fx) set the disparity quantisation of structured light, and `focal_px` also
+    scales the lateral noise (given in sensor pixels) to the rendered image's pixels.
     """
 
     kinect_axial: bool = False

@@ -79,9 +79,13 @@ def _frames(seed: int, n_frames: int, size: int, noise: str) -> tuple[object, li
     return scene, frames
 
 
+MAX_DEPTH_M = 5.0  # the mapper's default depth range; `bench accuracy --max-depth` changes it
+
+
 def _mapper(method: Method, voxel_size_m: float, min_weight: float, device: str, label_map) -> Mapper:  # noqa: ANN001
     config = MapperConfig(map=MapConfig(voxel_size_m=voxel_size_m, device=device),
-                          integrator=IntegratorConfig(fusion=method.fusion), mesh=MeshConfig(min_weight=min_weight))
+                          integrator=IntegratorConfig(fusion=method.fusion, max_depth_m=MAX_DEPTH_M),
+                          mesh=MeshConfig(min_weight=min_weight))
     return Mapper(config, label_map, fusion=make_fusion(config, method.checkpoint))
 
 
@@ -151,26 +155,50 @@ def run_scene(seed: int, methods: list[Method], n_frames: int, size: int, noise:
 
 
 def _run_scene_job(job: tuple) -> list[SceneResult]:
+    global MAX_DEPTH_M
     torch.set_num_threads(1)
-    return run_scene(*job)
+    *rest, max_depth = job
+    MAX_DEPTH_M = max_depth
+    return run_scene(*rest)
 
 
 def run_scenes(seeds: list[int], methods: list[Method], n_frames: int, size: int, noise: str, voxel_size_m: float,
                min_weight: float, sweep: tuple[float, ...], samples: int, device: str = "cpu", jobs: int = 1,
-               progress=None) -> list[SceneResult]:  # noqa: ANN001
-    """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1."""
-    if jobs <= 1:
-        out: list[SceneResult] = []
-        for seed in seeds:
-            out += run_scene(seed, methods, n_frames, size, noise, voxel_size_m, min_weight, sweep, samples, device,
-                             progress)
-        return out
-    import multiprocessing as mp
+               progress=None, scene_dir: Path | None = None) -> list[SceneResult]:  # noqa: ANN001
+    """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1.
 
-    args = [(seed, methods, n_frames, size, noise, voxel_size_m, min_weight, sweep, samples, device) for seed in seeds]
-    with mp.get_context("spawn").Pool(jobs) as pool:
-        results = pool.map(_run_scene_job, args, chunksize=1)
-    return [r for rs in results for r in rs]
+    With `scene_dir`, each scene's results are written to `scene_<seed>.json` as soon as it is
+    done, and scenes already there are read instead of mapped again (an interrupted benchmark
+    continues where it stopped).
+    """
+    done: list[SceneResult] = []
+    todo = []
+    for seed in seeds:
+        path = None if scene_dir is None else scene_dir / f"scene_{seed}.json"
+        if path is not None and path.is_file():
+            done += [SceneResult(**r) for r in json.loads(path.read_text())]
+        else:
+            todo.append(seed)
+    args = [(seed, methods, n_frames, size, noise, voxel_size_m, min_weight, sweep, samples, device, MAX_DEPTH_M)
+            for seed in todo]
+
+    def keep(rs: list[SceneResult]) -> None:
+        done.extend(rs)
+        if scene_dir is not None and rs:
+            scene_dir.mkdir(parents=True, exist_ok=True)
+            (scene_dir / f"scene_{rs[0].seed}.json").write_text(json.dumps([dataclasses.asdict(r) for r in rs]))
+
+    if jobs <= 1:
+        for a in args:
+            keep(run_scene(*a[:-1], progress))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(jobs) as pool:
+            for rs in pool.imap_unordered(_run_scene_job, args, chunksize=1):
+                keep(rs)
+    order = {s: i for i, s in enumerate(seeds)}
+    return sorted(done, key=lambda r: order.get(r.seed, 0))
 
 
 def summarise(results: list[SceneResult], methods: list[Method], params: dict[str, int],
