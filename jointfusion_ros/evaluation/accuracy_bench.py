@@ -67,7 +67,23 @@ class SceneResult:
     sweep: dict[str, list[float]]  # min_weight -> [P, R, F] at 1 cm
 
 
-def _frames(seed: int, n_frames: int, size: int, noise: str) -> tuple[object, list[Frame]]:
+@dataclass(frozen=True)
+class BenchSettings:
+    """What every scene and method of one benchmark run shares."""
+
+    n_frames: int = 60
+    size: int = 256
+    noise: str = "harsh"
+    voxel_size_m: float = 0.01
+    min_weight: float = 2.0
+    sweep: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+    samples: int = 100000
+    device: str = "cpu"
+    max_depth_m: float = 5.0
+
+
+def render_frames(seed: int, n_frames: int, size: int, noise: str) -> tuple[object, list[Frame]]:
+    """A test scene and its noisy frames (the same noise draw as `make-scene`)."""
     scene = generate_scene(seed, n_frames=n_frames)
     K = pinhole(size, size, 90.0)
     model = noise_preset(noise)
@@ -79,13 +95,14 @@ def _frames(seed: int, n_frames: int, size: int, noise: str) -> tuple[object, li
     return scene, frames
 
 
-MAX_DEPTH_M = 5.0  # the mapper's default depth range; `bench accuracy --max-depth` changes it
+def _config(method: Method, settings: BenchSettings, min_weight: float) -> MapperConfig:
+    return MapperConfig(map=MapConfig(voxel_size_m=settings.voxel_size_m, device=settings.device),
+                        integrator=IntegratorConfig(fusion=method.fusion, max_depth_m=settings.max_depth_m),
+                        mesh=MeshConfig(min_weight=min_weight))
 
 
-def _mapper(method: Method, voxel_size_m: float, min_weight: float, device: str, label_map) -> Mapper:  # noqa: ANN001
-    config = MapperConfig(map=MapConfig(voxel_size_m=voxel_size_m, device=device),
-                          integrator=IntegratorConfig(fusion=method.fusion, max_depth_m=MAX_DEPTH_M),
-                          mesh=MeshConfig(min_weight=min_weight))
+def _mapper(method: Method, settings: BenchSettings, min_weight: float, label_map) -> Mapper:  # noqa: ANN001
+    config = _config(method, settings, min_weight)
     return Mapper(config, label_map, fusion=make_fusion(config, method.checkpoint))
 
 
@@ -95,38 +112,35 @@ def _strip_labels(f: Frame) -> Frame:
 
 def method_parameters(method: Method, device: str = "cpu") -> int:
     """Trainable parameters of the method's network (0 for classic fusion)."""
-    mapper = _mapper(method, 0.01, 2.0, device, load_label_map())
-    net = getattr(mapper.fusion, "net", None)
+    fusion = make_fusion(_config(method, BenchSettings(device=device), 2.0), method.checkpoint)
+    net = getattr(fusion, "net", None)
     return count_parameters(net) if net is not None else 0
 
 
-def time_method(method: Method, size: int, n_frames: int = 8, warmup: int = 2, seed: int = 100,
-                voxel_size_m: float = 0.01, device: str = "cpu") -> float:
-    """Median milliseconds per frame (fusion and integration) at `size` x `size`."""
-    _, frames = _frames(seed, n_frames + warmup, size, "harsh")
-    mapper = _mapper(method, voxel_size_m, 2.0, device, load_label_map())
+def time_method(method: Method, frames: list[Frame], settings: BenchSettings, warmup: int = 2) -> float:
+    """Median milliseconds per frame (fusion and integration) over `frames` after `warmup`."""
+    mapper = _mapper(method, settings, settings.min_weight, load_label_map())
     times = []
     for f in frames:
         t0 = time.perf_counter()
         mapper.integrate(f if method.gt_semantics else _strip_labels(f))
-        if device.startswith("cuda"):
+        if settings.device.startswith("cuda"):
             torch.cuda.synchronize()
         times.append(1000 * (time.perf_counter() - t0))
     return statistics.median(times[warmup:])
 
 
-def run_scene(seed: int, methods: list[Method], n_frames: int, size: int, noise: str, voxel_size_m: float,
-              min_weight: float, sweep: tuple[float, ...], samples: int, device: str = "cpu",
-              progress=None) -> list[SceneResult]:  # noqa: ANN001
+def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progress=None) -> list[SceneResult]:  # noqa: ANN001
     """Every method on one scene."""
+    st = settings
     label_map = load_label_map()
-    scene, frames = _frames(seed, n_frames, size, noise)
+    scene, frames = render_frames(seed, st.n_frames, st.size, st.noise)
     gt = scene_gt_mesh(scene, 0.02, label_map.palette())
-    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, samples, seed=0)
+    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, st.samples, seed=0)
     gt_lab = gt.labels[gt.faces[gt_face, 0]]
     results = []
     for method in methods:
-        mapper = _mapper(method, voxel_size_m, min_weight, device, label_map)
+        mapper = _mapper(method, st, st.min_weight, label_map)
         times = []
         for f in frames:
             t0 = time.perf_counter()
@@ -135,36 +149,32 @@ def run_scene(seed: int, methods: list[Method], n_frames: int, size: int, noise:
             if progress is not None:
                 progress.update(1)
         mesh = mapper.extract_mesh()
-        geo = mesh_scores(mesh.vertices, mesh.faces, gt.vertices, gt.faces, samples)
-        thin = thin_recall(mesh.vertices, mesh.faces, gt.vertices, gt.faces, gt.confidence >= 0.5, 0.01, samples)
+        geo = mesh_scores(mesh.vertices, mesh.faces, gt.vertices, gt.faces, st.samples)
+        thin = thin_recall(mesh.vertices, mesh.faces, gt.vertices, gt.faces, gt.confidence >= 0.5, 0.01, st.samples)
         miou = None
         if method.gt_semantics or method.fusion == "tsdf":
             miou = semantic_scores(gt_pts, gt_lab, mesh.vertices.astype(np.float64), mesh.labels, label_map.ids).miou
         sweep_rows = {}
-        for w in sweep:
-            if w == min_weight:
+        for w in st.sweep:
+            if w == st.min_weight:
                 sweep_rows[f"{w:g}"] = [geo.precision[0], geo.recall[0], geo.fscore[0]]
                 continue
             mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
             m = mapper.extract_mesh()
-            s = mesh_scores(m.vertices, m.faces, gt.vertices, gt.faces, samples // 2, (0.01,))
+            s = mesh_scores(m.vertices, m.faces, gt.vertices, gt.faces, st.samples // 2, (0.01,))
             sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]]
         results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin,
                                    miou, statistics.median(times[2:] or times), sweep_rows))
     return results
 
 
-def _run_scene_job(job: tuple) -> list[SceneResult]:
-    global MAX_DEPTH_M
+def _run_scene_job(job: tuple[int, list[Method], BenchSettings]) -> list[SceneResult]:
     torch.set_num_threads(1)
-    *rest, max_depth = job
-    MAX_DEPTH_M = max_depth
-    return run_scene(*rest)
+    return run_scene(*job)
 
 
-def run_scenes(seeds: list[int], methods: list[Method], n_frames: int, size: int, noise: str, voxel_size_m: float,
-               min_weight: float, sweep: tuple[float, ...], samples: int, device: str = "cpu", jobs: int = 1,
-               progress=None, scene_dir: Path | None = None) -> list[SceneResult]:  # noqa: ANN001
+def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings, jobs: int = 1, progress=None,
+               scene_dir: Path | None = None) -> list[SceneResult]:  # noqa: ANN001
     """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1.
 
     With `scene_dir`, each scene's results are written to `scene_<seed>.json` as soon as it is
@@ -179,8 +189,6 @@ def run_scenes(seeds: list[int], methods: list[Method], n_frames: int, size: int
             done += [SceneResult(**r) for r in json.loads(path.read_text())]
         else:
             todo.append(seed)
-    args = [(seed, methods, n_frames, size, noise, voxel_size_m, min_weight, sweep, samples, device, MAX_DEPTH_M)
-            for seed in todo]
 
     def keep(rs: list[SceneResult]) -> None:
         done.extend(rs)
@@ -189,13 +197,13 @@ def run_scenes(seeds: list[int], methods: list[Method], n_frames: int, size: int
             (scene_dir / f"scene_{rs[0].seed}.json").write_text(json.dumps([dataclasses.asdict(r) for r in rs]))
 
     if jobs <= 1:
-        for a in args:
-            keep(run_scene(*a[:-1], progress))
+        for seed in todo:
+            keep(run_scene(seed, methods, settings, progress))
     else:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(jobs) as pool:
-            for rs in pool.imap_unordered(_run_scene_job, args, chunksize=1):
+            for rs in pool.imap_unordered(_run_scene_job, [(seed, methods, settings) for seed in todo], chunksize=1):
                 keep(rs)
     order = {s: i for i, s in enumerate(seeds)}
     return sorted(done, key=lambda r: order.get(r.seed, 0))
@@ -236,10 +244,9 @@ def markdown_table(rows: list[dict]) -> str:
 
 def plot_sweep(rows: list[dict], path: Path) -> None:
     """Precision, recall and F at 1 cm against the outlier threshold, one line per method."""
-    import matplotlib
+    from jointfusion_ros.evaluation.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharex=True)
     for r in rows:

@@ -89,27 +89,30 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     if any(s < 100 for s in args.seeds):
         logging.getLogger("jointfusion").warning("seeds below 100 are training scenes: not a fair test")
-    ab.MAX_DEPTH_M = args.max_depth
+    settings = ab.BenchSettings(n_frames=args.frames, size=args.size, noise=args.noise, voxel_size_m=args.voxel_size,
+                                min_weight=args.min_weight, sweep=tuple(args.sweep), samples=args.samples,
+                                device=args.device, max_depth_m=args.max_depth)
     out = Path(args.out)
     fps_path = out / "fps.json"
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
     if fps_path.is_file():  # an interrupted run: keep its timings
         fps.update({k: {int(s): v for s, v in d.items()} for k, d in json.loads(fps_path.read_text()).items()})
+    warmup = 2
     for size in args.fps_sizes:
+        if all(size in fps[m.label] for m in methods):
+            continue
+        _, frames = ab.render_frames(100, args.fps_frames + warmup, size, "harsh")  # rendered once per size
         for m in methods:
             if size not in fps[m.label]:
-                fps[m.label][size] = 1000.0 / ab.time_method(m, size, args.fps_frames, device=args.device,
-                                                             voxel_size_m=args.voxel_size)
+                fps[m.label][size] = 1000.0 / ab.time_method(m, frames, settings, warmup)
     out.mkdir(parents=True, exist_ok=True)
     fps_path.write_text(json.dumps(fps))
     bar = tqdm(total=len(args.seeds) * len(methods) * args.frames, desc="bench accuracy", unit="frame",
                disable=not sys.stderr.isatty() or args.jobs > 1)
-    results = ab.run_scenes(args.seeds, methods, args.frames, args.size, args.noise, args.voxel_size, args.min_weight,
-                            tuple(args.sweep), args.samples, args.device, args.jobs, bar, out / "scenes")
+    results = ab.run_scenes(args.seeds, methods, settings, args.jobs, bar, out / "scenes")
     bar.close()
     rows = ab.summarise(results, methods, params, fps)
-    settings = {k: v for k, v in vars(args).items() if k != "func"}
-    table = ab.write_report(Path(args.out), rows, results, settings)
+    table = ab.write_report(out, rows, results, {k: v for k, v in vars(args).items() if k != "func"})
     print(f"seeds {args.seeds}, {args.frames} frames {args.size}x{args.size}, {args.noise} noise, "
           f"{args.voxel_size * 100:g} cm voxels, outlier threshold {args.min_weight}, device {args.device}")
     print(table)
