@@ -9,7 +9,8 @@ import numpy as np
 from jointfusion_ros.evaluation.metrics import MeshDistances
 
 
-def _plt():  # noqa: ANN202
+def pyplot():  # noqa: ANN201
+    """matplotlib.pyplot on the file-only Agg backend (these machines have no screen)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -21,7 +22,7 @@ def _plt():  # noqa: ANN202
 def plot_iou_bars(names: tuple[str, ...], iou: tuple[float | None, ...], path: Path,
                   upper: tuple[float | None, ...] | None = None, colors: np.ndarray | None = None) -> None:
     """Per-class IoU bars (classes present in the ground truth), the upper bound beside them."""
-    plt = _plt()
+    plt = pyplot()
     keep = [i for i, v in enumerate(iou) if v is not None or (upper is not None and upper[i] is not None)]
     x = np.arange(len(keep))
     fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(keep) + 2), 3.8))
@@ -45,7 +46,7 @@ def plot_iou_bars(names: tuple[str, ...], iou: tuple[float | None, ...], path: P
 
 def plot_precision_recall(d: MeshDistances, path: Path, max_tau_m: float = 0.1) -> None:
     """Precision, recall and F-score against the threshold tau."""
-    plt = _plt()
+    plt = pyplot()
     taus = np.linspace(0.0025, max_tau_m, 80)
     p = np.array([100 * np.mean(d.d_pred < t) for t in taus]) if len(d.d_pred) else np.zeros_like(taus)
     r = np.array([100 * np.mean(d.d_gt < t) for t in taus])
@@ -70,7 +71,7 @@ def plot_topdown(points: np.ndarray, error_m: np.ndarray, labels: np.ndarray, pa
                  max_error_m: float = 0.05, ceiling_cut_m: float = 0.3) -> None:
     """Top-down views of the predicted surface: coloured by distance to the ground truth, and by
     label. Points within `ceiling_cut_m` of the highest point are left out to show the inside."""
-    plt = _plt()
+    plt = pyplot()
     if len(points) == 0:
         return
     keep = points[:, 2] < points[:, 2].max() - ceiling_cut_m

@@ -10,11 +10,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 from pathlib import Path
 
 import torch
 
+from jointfusion_ros.core.export import atomic_write_bytes
 from jointfusion_ros.models.fusion_nets import VARIANTS, FusionNet, FusionNetConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -34,22 +34,11 @@ def shipped_weights(variant: str) -> Path:
 
 def write_weights(path: str | Path, net: torch.nn.Module, fmt: str, config: dict, info: dict | None) -> None:
     """A module's tensors plus `format`, `config` and `info` JSON metadata, written atomically."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     meta = {"format": fmt, "config": json.dumps(config), "info": json.dumps(info or {})}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    save_file(state, str(tmp), metadata=meta)
-    os.chmod(tmp, 0o666 & ~_umask())
-    tmp.replace(path)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    atomic_write_bytes(path, save(state, metadata=meta))
 
 
 def read_weights_metadata(path: str | Path, fmt: str, what: str) -> tuple[dict, dict]:

@@ -17,9 +17,8 @@ import contextlib
 import csv
 import hashlib
 import json
-import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +32,7 @@ from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.models.checkpoint import save_fusion_net
 from jointfusion_ros.models.fusion_nets import FusionNet, FusionNetConfig, count_parameters
 from jointfusion_ros.resources import load_label_map
+from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import SceneStream
 
 
@@ -141,10 +141,6 @@ def target_tsdf(item_scene, depth_m: torch.Tensor, K: torch.Tensor, T_W_C: torch
     return torch.from_numpy(sdf.reshape(pts.shape[:2]).astype(np.float32))
 
 
-def _dist_env() -> tuple[int, int, int]:
-    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
-
-
 def _param_digest(net: nn.Module) -> str:
     """Digest of the trainable parameters (BatchNorm running statistics are per replica)."""
     flat = torch.cat([p.detach().reshape(-1).cpu() for p in net.parameters()])
@@ -152,10 +148,9 @@ def _param_digest(net: nn.Module) -> str:
 
 
 def _plot_log(log_path: Path, png_path: Path) -> None:
-    import matplotlib
+    from jointfusion_ros.evaluation.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     with log_path.open() as f:
         rows = list(csv.DictReader(f))
@@ -187,16 +182,8 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     """
     from tqdm import tqdm
 
-    rank, world, local_rank = _dist_env()
-    distributed = world > 1
-    if distributed:
-        import torch.distributed as dist
-
-        backend = "nccl" if device.startswith("cuda") else "gloo"
-        dist.init_process_group(backend)
-        if device.startswith("cuda"):
-            device = f"cuda:{local_rank}"
-            torch.cuda.set_device(device)
+    run = distributed_run.start(device)
+    rank, world, local_rank, device, distributed = run.rank, run.world, run.local_rank, run.device, run.distributed
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "state.pt"
@@ -322,14 +309,6 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
                 "train_config": json.loads(config.to_json())}
         save_fusion_net(out / f"fusion_{config.net.variant}.safetensors", net, info)
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    if distributed:
-        import torch.distributed as dist
-
-        dist.barrier()
-        dist.destroy_process_group()
+    distributed_run.finish(run)
     return summary
 
-
-def with_steps(config: FusionTrainConfig, steps: int) -> FusionTrainConfig:
-    """The same run with another length."""
-    return replace(config, steps=steps)

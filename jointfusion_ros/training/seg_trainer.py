@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.noise import noise_preset
 from jointfusion_ros.data.scenes import generate_scene
 from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state, segmentation_loss
+from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import TEST_SEEDS_START
 
 
@@ -184,15 +184,8 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
 
     if any(s >= TEST_SEEDS_START for s in config.seeds):
         raise ValueError(f"training seeds must be below {TEST_SEEDS_START}")
-    rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
-    distributed = world > 1
-    if distributed:
-        import torch.distributed as dist
-
-        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-        if device.startswith("cuda"):
-            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-            torch.cuda.set_device(device)
+    run = distributed_run.start(device)
+    rank, world, device, distributed = run.rank, run.world, run.device, run.distributed
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "state.pt"
@@ -276,11 +269,7 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
                      {"steps": step, "seconds": round(seconds, 1), "device": summary["device"],
                       "train_config": json.loads(config.to_json())})
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    if distributed:
-        import torch.distributed as dist
-
-        dist.barrier()
-        dist.destroy_process_group()
+    distributed_run.finish(run)
     return summary
 
 
@@ -292,10 +281,9 @@ def _net_from_state(state: dict) -> SegNet:
 
 
 def _plot(log_path: Path, png: Path) -> None:
-    import matplotlib
+    from jointfusion_ros.evaluation.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     with log_path.open() as f:
         rows = list(csv.DictReader(f))
