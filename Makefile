@@ -41,23 +41,25 @@ bench: $(STAMP)
 WEIGHTS_DIR := jointfusion_ros/models/weights
 TRAIN := $(VENV)/bin/jointfusion train-fusion --accumulate 2 --threads 1 --checkpoint-every 50 --quiet
 weights: $(STAMP)
-	$(TRAIN) --out runs/v1_scalar --variant v1 --semantics scalar --steps 900 & \
-	$(TRAIN) --out runs/v1_none --variant v1 --semantics none --steps 900 & \
-	$(TRAIN) --out runs/v2_none --variant v2 --semantics none --steps 700 & \
-	$(TRAIN) --out runs/v3_scalar --variant v3 --semantics scalar --steps 600 & \
+	$(TRAIN) --out runs/v1_scalar --variant v1 --semantics scalar --steps 900 --tail 9 & \
+	$(TRAIN) --out runs/v1_none --variant v1 --semantics none --steps 900 --tail 9 & \
+	$(TRAIN) --out runs/v2_none --variant v2 --semantics none --steps 700 --tail 7 --max-minutes 30 & \
+	$(TRAIN) --out runs/v3_scalar --variant v3 --semantics scalar --steps 600 --tail 7 --max-minutes 30 & \
 	wait
 	cp runs/v1_scalar/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1.safetensors
 	cp runs/v1_none/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1_nosem.safetensors
 	cp runs/v2_none/fusion_v2.safetensors $(WEIGHTS_DIR)/fusion_v2.safetensors
 	cp runs/v3_scalar/fusion_v3.safetensors $(WEIGHTS_DIR)/fusion_v3.safetensors
 
-# The recipe of the shipped light segmentation weights: two unimodal stages, then the fused model
-# (96x96 renders of scenes 0-99, batch 8, SGD with Nesterov momentum; about 25 minutes on 1 core).
-SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --image-size 96 --threads 1 --quiet
+# The recipe of the shipped light segmentation weights: two unimodal stages (96x96 renders of
+# scenes 0-99, SGD with Nesterov momentum as published), then the fused model (128x128 renders,
+# AdamW, which from scratch converges faster than SGD; see the README). About 55 min on 1 core.
+SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --quiet
 seg-weights: $(STAMP)
-	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100
-	$(SEG) --out runs/seg_depth --modality depth --steps 400 --val-every 100
-	$(SEG) --out runs/seg_light --modality rgbd --steps 1200 --val-every 200 \
+	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100 --image-size 96
+	$(SEG) --out runs/seg_depth --modality depth --steps 400 --val-every 100 --image-size 96
+	$(SEG) --out runs/seg_light --modality rgbd --steps 4000 --val-every 250 --image-size 128 \
+		--optimizer adamw --lr 2e-3 --weight-decay 1e-2 \
 		--init-rgb runs/seg_rgb/state.pt --init-depth runs/seg_depth/state.pt
 	cp runs/seg_light/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
 

@@ -345,7 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
     acc = bench_sub.add_parser("accuracy", help="fusion methods on generated test scenes: F-score, thin recall, fps")
     acc.add_argument("--out", default="out/bench_accuracy", help="output directory (default: out/bench_accuracy)")
     acc.add_argument("--methods", nargs="+", default=["tsdf", "tsdf+gt", "v1", "v1+gt", "v2", "v3+gt"],
-                     help="NAME[+gt][@WEIGHTS] with NAME tsdf|v1|v2|v3; +gt: ground-truth labels as input")
+                     help="NAME[+gt|+net][@WEIGHTS] with NAME tsdf|v1|v2|v3; +gt: ground-truth labels as input, "
+                          "+net: the segmentation network's labels")
+    acc.add_argument("--seg-weights", default="light",
+                     help="segmentation weights for +net methods: light (shipped) or a .safetensors path")
     acc.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104], help="test scene seeds")
     acc.add_argument("--frames", type=int, default=60, help="frames per scene (default: 60)")
     acc.add_argument("--size", type=int, default=256, help="image size (default: 256)")
@@ -365,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     seg = bench_sub.add_parser("seg", help="segmentation: 2D mIoU on held-out rendered images and fps per size")
     seg.add_argument("--nets", nargs="+", default=["light"],
                      help="shipped size names, .safetensors paths, or untrained:light|full (timing only)")
-    seg.add_argument("--image-size", type=int, default=128, help="size of the held-out images (default: 128)")
+    seg.add_argument("--image-sizes", type=int, nargs="+", default=[128, 256],
+                     help="sizes of the held-out images, 90 degree field of view (default: 128 256)")
     seg.add_argument("--per-scene", type=int, default=6, help="held-out images per test scene (default: 6)")
     seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5)")
     seg.add_argument("--device", default="cpu", help="compute device (default: cpu)")

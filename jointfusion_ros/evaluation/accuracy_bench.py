@@ -3,9 +3,12 @@
 Each test scene (seeds 100+, never used for training) is rendered once with a noise preset; every
 method maps the same noisy frames; the mesh is scored against the exact scene mesh (DESIGN.md
 §4.4: precision, recall, F at 1/2/5 cm, thin-structure recall, 3D mIoU) and re-meshed at several
-outlier thresholds for the threshold sweep. Methods are written `NAME[+gt][@WEIGHTS]`:
-`tsdf` (classic), `v1`/`v2`/`v3` (shipped weights, or WEIGHTS), `+gt` = frames carry the
-ground-truth label image (semantic input of the network and label fusion).
+outlier thresholds for the threshold sweep. Recall, thin recall and mIoU are measured on the
+ground-truth surface that the trajectory saw (`visibility.seen_mask`); the recall over the whole
+room is kept beside it (`recall_room`). Methods are written `NAME[+gt|+net][@WEIGHTS]`: `tsdf`
+(classic), `v1`/`v2`/`v3` (shipped weights, or WEIGHTS); `+gt` = frames carry the ground-truth
+label image, `+net` = the segmentation network's labels and confidences (semantic input of the
+network and label fusion).
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.noise import noise_preset
 from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
-from jointfusion_ros.evaluation.metrics import mesh_scores, sample_surface, semantic_scores, thin_recall
+from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface, semantic_scores
+from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.models.factory import make_fusion
 from jointfusion_ros.models.fusion_nets import count_parameters
 from jointfusion_ros.resources import load_label_map
@@ -37,20 +41,20 @@ class Method:
     """One row of the table."""
 
     fusion: str
-    gt_semantics: bool = False
+    semantics: str = "none"  # none | gt | net
     checkpoint: str | None = None
 
     @staticmethod
     def parse(text: str) -> "Method":
         name, _, ckpt = text.partition("@")
         fusion, _, sem = name.partition("+")
-        if fusion not in ("tsdf", "v1", "v2", "v3") or sem not in ("", "gt"):
-            raise ValueError(f"bad method {text!r}: use NAME[+gt][@WEIGHTS], NAME one of tsdf, v1, v2, v3")
-        return Method(fusion, sem == "gt", ckpt or None)
+        if fusion not in ("tsdf", "v1", "v2", "v3") or sem not in ("", "gt", "net"):
+            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][@WEIGHTS], NAME one of tsdf, v1, v2, v3")
+        return Method(fusion, sem or "none", ckpt or None)
 
     @property
     def label(self) -> str:
-        s = self.fusion + (" + GT semantics" if self.gt_semantics else "")
+        s = self.fusion + {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
 
@@ -65,6 +69,9 @@ class SceneResult:
     miou: float | None
     frame_ms: float
     sweep: dict[str, list[float]]  # min_weight -> [P, R, F] at 1 cm
+    recall_room: list[float]  # recall over the whole room's surface, seen or not
+    seen_share: float  # share of the room's surface the trajectory saw (percent)
+    per_class_iou: list[float | None] | None = None
 
 
 @dataclass(frozen=True)
@@ -80,19 +87,30 @@ class BenchSettings:
     samples: int = 100000
     device: str = "cpu"
     max_depth_m: float = 5.0
+    seg_weights: str = "light"
 
 
-def render_frames(seed: int, n_frames: int, size: int, noise: str) -> tuple[object, list[Frame]]:
-    """A test scene and its noisy frames (the same noise draw as `make-scene`)."""
+@dataclass(frozen=True)
+class TestScene:
+    """A rendered test scene: noisy frames and the noise-free depth images."""
+
+    scene: object
+    frames: list[Frame]
+    clean_depths: list[np.ndarray]
+
+
+def render_frames(seed: int, n_frames: int, size: int, noise: str) -> TestScene:
+    """A test scene, its noisy frames (the same noise draw as `make-scene`) and clean depths."""
     scene = generate_scene(seed, n_frames=n_frames)
     K = pinhole(size, size, 90.0)
     model = noise_preset(noise)
     rng = np.random.default_rng(seed + 1_000_003)  # as make-scene
-    frames = []
+    frames, clean = [], []
     for i, T in enumerate(scene.poses):
         depth, rgb, labels = scene.render(K, T, size, size)
+        clean.append(depth)
         frames.append(Frame(model.apply(depth, K, rng), K, T, stamp_ns=i * 100_000_000, rgb=rgb, labels=labels))
-    return scene, frames
+    return TestScene(scene, frames, clean)
 
 
 def _config(method: Method, settings: BenchSettings, min_weight: float) -> MapperConfig:
@@ -110,6 +128,25 @@ def _strip_labels(f: Frame) -> Frame:
     return dataclasses.replace(f, labels=None, confidence=None)
 
 
+class _FrameSets:
+    """The frames each semantic source feeds the mapper (segmented once, shared by methods)."""
+
+    def __init__(self, frames: list[Frame], seg_weights: str, device: str) -> None:
+        self.frames, self.seg_weights, self.device = frames, seg_weights, device
+        self._sets: dict[str, list[Frame]] = {"gt": frames}
+
+    def get(self, semantics: str) -> list[Frame]:
+        if semantics not in self._sets:
+            if semantics == "none":
+                self._sets[semantics] = [_strip_labels(f) for f in self.frames]
+            else:
+                from jointfusion_ros.models.segmenter import Segmenter
+
+                seg = Segmenter(source=self.seg_weights, device=self.device)
+                self._sets[semantics] = [seg.label_frame(_strip_labels(f)) for f in self.frames]
+        return self._sets[semantics]
+
+
 def method_parameters(method: Method, device: str = "cpu") -> int:
     """Trainable parameters of the method's network (0 for classic fusion)."""
     fusion = make_fusion(_config(method, BenchSettings(device=device), 2.0), method.checkpoint)
@@ -120,10 +157,11 @@ def method_parameters(method: Method, device: str = "cpu") -> int:
 def time_method(method: Method, frames: list[Frame], settings: BenchSettings, warmup: int = 2) -> float:
     """Median milliseconds per frame (fusion and integration) over `frames` after `warmup`."""
     mapper = _mapper(method, settings, settings.min_weight, load_label_map())
+    frames = _FrameSets(frames, settings.seg_weights, settings.device).get(method.semantics)
     times = []
     for f in frames:
         t0 = time.perf_counter()
-        mapper.integrate(f if method.gt_semantics else _strip_labels(f))
+        mapper.integrate(f)
         if settings.device.startswith("cuda"):
             torch.cuda.synchronize()
         times.append(1000 * (time.perf_counter() - t0))
@@ -134,26 +172,34 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
     """Every method on one scene."""
     st = settings
     label_map = load_label_map()
-    scene, frames = render_frames(seed, st.n_frames, st.size, st.noise)
-    gt = scene_gt_mesh(scene, 0.02, label_map.palette())
-    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, st.samples, seed=0)
+    test = render_frames(seed, st.n_frames, st.size, st.noise)
+    gt = scene_gt_mesh(test.scene, 0.02, label_map.palette())
+    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, st.samples, seed=0)  # as mesh_distances samples
     gt_lab = gt.labels[gt.faces[gt_face, 0]]
+    seen = seen_mask(gt_pts, np.asarray(test.frames[0].K), [np.asarray(f.T_W_C) for f in test.frames], test.clean_depths,
+                     st.max_depth_m)
+    thin = (gt.confidence[gt.faces[gt_face]] >= 0.5).all(axis=1) & seen
+    frame_sets = _FrameSets(test.frames, st.seg_weights, st.device)
     results = []
     for method in methods:
         mapper = _mapper(method, st, st.min_weight, label_map)
         times = []
-        for f in frames:
+        for f in frame_sets.get(method.semantics):
             t0 = time.perf_counter()
-            mapper.integrate(f if method.gt_semantics else _strip_labels(f))
+            mapper.integrate(f)
             times.append(1000 * (time.perf_counter() - t0))
             if progress is not None:
                 progress.update(1)
         mesh = mapper.extract_mesh()
-        geo = mesh_scores(mesh.vertices, mesh.faces, gt.vertices, gt.faces, st.samples)
-        thin = thin_recall(mesh.vertices, mesh.faces, gt.vertices, gt.faces, gt.confidence >= 0.5, 0.01, st.samples)
-        miou = None
-        if method.gt_semantics or method.fusion == "tsdf":
-            miou = semantic_scores(gt_pts, gt_lab, mesh.vertices.astype(np.float64), mesh.labels, label_map.ids).miou
+        d = mesh_distances(mesh.vertices, mesh.faces, gt.vertices, gt.faces, st.samples)
+        geo = geometry_scores(d.d_pred, d.d_gt[seen])
+        room = geometry_scores(d.d_pred, d.d_gt)
+        thin_r = 100.0 * float(np.mean(d.d_gt[thin] < 0.01)) if thin.any() else float("nan")
+        miou, per_class = None, None
+        if method.semantics != "none" or method.fusion == "tsdf":
+            sem = semantic_scores(gt_pts[seen], gt_lab[seen], mesh.vertices.astype(np.float64), mesh.labels,
+                                  label_map.ids)
+            miou, per_class = sem.miou, list(sem.iou)
         sweep_rows = {}
         for w in st.sweep:
             if w == st.min_weight:
@@ -161,10 +207,12 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
                 continue
             mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
             m = mapper.extract_mesh()
-            s = mesh_scores(m.vertices, m.faces, gt.vertices, gt.faces, st.samples // 2, (0.01,))
+            dw = mesh_distances(m.vertices, m.faces, gt.vertices, gt.faces, st.samples)
+            s = geometry_scores(dw.d_pred, dw.d_gt[seen], (0.01,))
             sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]]
-        results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin,
-                                   miou, statistics.median(times[2:] or times), sweep_rows))
+        results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin_r,
+                                   miou, statistics.median(times[2:] or times), sweep_rows, list(room.recall),
+                                   100.0 * float(seen.mean()), per_class))
     return results
 
 
@@ -222,23 +270,37 @@ def summarise(results: list[SceneResult], methods: list[Method], params: dict[st
                      "precision_1cm": mean([r.precision[0] for r in rs]), "recall_1cm": mean([r.recall[0] for r in rs]),
                      "fscore_1cm": mean([r.fscore[0] for r in rs]), "fscore_2cm": mean([r.fscore[1] for r in rs]),
                      "fscore_5cm": mean([r.fscore[2] for r in rs]),
+                     "recall_room_1cm": mean([r.recall_room[0] for r in rs]),
+                     "seen_share": mean([r.seen_share for r in rs]),
                      "thin_recall_1cm": mean([r.thin_recall for r in rs]), "miou": mean(miou) if miou else None,
+                     "per_class_iou": _mean_per_class([r.per_class_iou for r in rs if r.per_class_iou]),
                      "fps": {str(k): v for k, v in fps.get(m.label, {}).items()}, "sweep": sweep,
                      "scenes": [r.seed for r in rs]})
     return rows
 
 
+def _mean_per_class(tables: list[list[float | None]]) -> list[float | None] | None:
+    """Per class, the mean IoU over the scenes where the class is present (None where never)."""
+    if not tables:
+        return None
+    out: list[float | None] = []
+    for c in range(len(tables[0])):
+        vals = [t[c] for t in tables if t[c] is not None]
+        out.append(float(np.mean(vals)) if vals else None)
+    return out
+
+
 def markdown_table(rows: list[dict]) -> str:
     sizes = sorted({int(k) for r in rows for k in r["fps"]})
-    head = "| method | params | P@1cm | R@1cm | F@1cm | F@2cm | thin R@1cm | 3D mIoU | " + \
+    head = "| method | params | P@1cm | R@1cm | F@1cm | F@2cm | thin R@1cm | R@1cm room | 3D mIoU | " + \
         " | ".join(f"fps {s}²" for s in sizes) + " |"
-    lines = [head, "|" + "---|" * (8 + len(sizes))]
+    lines = [head, "|" + "---|" * (9 + len(sizes))]
     for r in rows:
         miou = "-" if r["miou"] is None else f"{r['miou']:.1f}"
         fps = " | ".join(f"{r['fps'].get(str(s), float('nan')):.2f}" for s in sizes)
         lines.append(f"| {r['method']} | {r['parameters'] / 1000:.0f}k | {r['precision_1cm']:.1f} | "
                      f"{r['recall_1cm']:.1f} | {r['fscore_1cm']:.1f} | {r['fscore_2cm']:.1f} | "
-                     f"{r['thin_recall_1cm']:.1f} | {miou} | {fps} |")
+                     f"{r['thin_recall_1cm']:.1f} | {r['recall_room_1cm']:.1f} | {miou} | {fps} |")
     return "\n".join(lines)
 
 
@@ -265,11 +327,39 @@ def plot_sweep(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+UPPER_BOUND = "tsdf + GT semantics"
+
+
+def semantic_table(rows: list[dict], names: tuple[str, ...]) -> str:
+    """Per-class 3D IoU of the rows with semantics (classes present in any of them), mIoU last."""
+    sem = [r for r in rows if r.get("per_class_iou")]
+    if not sem:
+        return ""
+    keep = [c for c in range(1, len(names)) if any(r["per_class_iou"][c] is not None for r in sem)]
+    lines = ["| method | " + " | ".join(names[c] for c in keep) + " | mIoU |", "|" + "---|" * (len(keep) + 2)]
+    for r in sem:
+        cells = ["-" if r["per_class_iou"][c] is None else f"{r['per_class_iou'][c]:.1f}" for c in keep]
+        lines.append(f"| {r['method']} | " + " | ".join(cells) + f" | {r['miou']:.1f} |")
+    return "\n".join(lines)
+
+
 def write_report(out: Path, rows: list[dict], results: list[SceneResult], settings: dict) -> str:
+    """accuracy.json / .md, outlier_sweep.png, and per semantic method iou_<method>.png beside
+    the upper bound (classic fusion with ground-truth labels) when that row is there."""
+    from jointfusion_ros.evaluation.figures import plot_iou_bars
+
     out.mkdir(parents=True, exist_ok=True)
+    label_map = load_label_map()
     table = markdown_table(rows)
+    sem = semantic_table(rows, label_map.names)
     (out / "accuracy.json").write_text(json.dumps({"settings": settings, "summary": rows,
                                                    "scenes": [dataclasses.asdict(r) for r in results]}, indent=1))
-    (out / "accuracy.md").write_text(table + "\n")
+    (out / "accuracy.md").write_text(table + "\n" + ("\n3D IoU per class (seen surface):\n\n" + sem + "\n" if sem else ""))
     plot_sweep(rows, out / "outlier_sweep.png")
-    return table
+    upper = next((r["per_class_iou"] for r in rows if r["method"] == UPPER_BOUND and r.get("per_class_iou")), None)
+    for r in rows:
+        if r.get("per_class_iou") and r["method"] != UPPER_BOUND and "semantics" in r["method"]:
+            slug = "".join(ch if ch.isalnum() else "_" for ch in r["method"]).strip("_")
+            plot_iou_bars(label_map.names, tuple(r["per_class_iou"]), out / f"iou_{slug}.png",
+                          tuple(upper) if upper else None, label_map.palette())
+    return table + ("\n\n" + sem if sem else "")

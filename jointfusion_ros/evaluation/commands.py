@@ -91,7 +91,7 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
         logging.getLogger("jointfusion").warning("seeds below 100 are training scenes: not a fair test")
     settings = ab.BenchSettings(n_frames=args.frames, size=args.size, noise=args.noise, voxel_size_m=args.voxel_size,
                                 min_weight=args.min_weight, sweep=tuple(args.sweep), samples=args.samples,
-                                device=args.device, max_depth_m=args.max_depth)
+                                device=args.device, max_depth_m=args.max_depth, seg_weights=args.seg_weights)
     out = Path(args.out)
     fps_path = out / "fps.json"
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
@@ -101,7 +101,7 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     for size in args.fps_sizes:
         if all(size in fps[m.label] for m in methods):
             continue
-        _, frames = ab.render_frames(100, args.fps_frames + warmup, size, "harsh")  # rendered once per size
+        frames = ab.render_frames(100, args.fps_frames + warmup, size, "harsh").frames  # rendered once per size
         for m in methods:
             if size not in fps[m.label]:
                 fps[m.label][size] = 1000.0 / ab.time_method(m, frames, settings, warmup)
@@ -122,50 +122,84 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
 
 
 
-def cmd_bench_seg(args: argparse.Namespace) -> int:
-    """2D mIoU on held-out rendered images of the test scenes, and frames per second per size."""
+def _segmenter_miou(segmenter, images: list, fx_px: float, n_classes: int) -> tuple[list[float | None], float]:  # noqa: ANN001
+    """2D per-class IoU and mIoU of a `Segmenter` on (rgb, depth, labels) images."""
+    import torch
+
+    from jointfusion_ros.training.seg_trainer import confusion, iou_from_confusion
+
+    conf = torch.zeros((n_classes, n_classes), dtype=torch.int64)
+    for rgb, depth, labels in images:
+        pred, _ = segmenter.segment(torch.from_numpy(rgb), torch.from_numpy(depth), fx_px)
+        conf += confusion(pred, torch.from_numpy(labels), n_classes)
+    return iou_from_confusion(conf)
+
+
+def _segment_fps(segmenter, width: int, height: int, fx_px: float | None, frames: int, device: str) -> float:  # noqa: ANN001
     import time
 
     import torch
 
+    rgb = torch.randint(0, 255, (height, width, 3), dtype=torch.uint8)
+    depth = torch.rand(height, width) * 3
+    segmenter.segment(rgb, depth, fx_px)
+    times = []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        segmenter.segment(rgb, depth, fx_px)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return 1.0 / float(np.median(times))
+
+
+# (width, height, focal length in pixels) of the timed cameras: the benchmark renders (90 degrees)
+# and a Kinect-like 640x480 camera
+TIMED_CAMERAS = ((256, 256, 128.0), (640, 480, 525.0))
+
+
+def cmd_bench_seg(args: argparse.Namespace) -> int:
+    """2D mIoU on held-out rendered images of the test scenes, and frames per second per size."""
+    import torch
+
     from jointfusion_ros.models.checkpoint import CheckpointError
-    from jointfusion_ros.models.seg_checkpoint import load_seg_net
     from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
-    from jointfusion_ros.training.seg_trainer import SegTrainConfig, evaluate, validation_images
+    from jointfusion_ros.models.segmenter import Segmenter
+    from jointfusion_ros.training.seg_trainer import SegTrainConfig, validation_images
 
     rows = []
     for source in args.nets:
-        if source.startswith("untrained:"):
-            net, name = SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval(), source
-        else:
-            try:
-                net, name = load_seg_net(source, args.device), source
-            except CheckpointError as exc:
-                raise CliError(str(exc)) from None
-        row = {"net": name, "size": net.config.size, "parameters": sum(p.numel() for p in net.parameters())}
+        try:
+            if source.startswith("untrained:"):
+                seg = Segmenter(SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval(), device=args.device)
+            else:
+                seg = Segmenter(source=source, device=args.device)
+        except CheckpointError as exc:
+            raise CliError(str(exc)) from None
+        net = seg.net
+        row = {"net": source, "size": net.config.size, "parameters": sum(p.numel() for p in net.parameters()),
+               "focal_px": seg.focal_px, "miou": {}, "per_class_iou": {}}
         if not source.startswith("untrained:"):
-            images = validation_images(SegTrainConfig(size=args.image_size), per_scene=args.per_scene)
-            ious, miou = evaluate(net, images, args.device)
-            row.update({"miou": miou, "per_class_iou": ious})
-        for w, h in ((256, 256), (640, 480)):
-            rgb, depth = torch.rand(1, 3, h, w, device=args.device), torch.rand(1, 1, h, w, device=args.device) * 3
-            net.predict(rgb, depth)
-            times = []
-            for _ in range(args.frames):
-                t0 = time.perf_counter()
-                net.predict(rgb, depth)
-                if args.device.startswith("cuda"):
-                    torch.cuda.synchronize()
-                times.append(time.perf_counter() - t0)
-            row[f"fps_{w}x{h}"] = 1.0 / float(np.median(times))
+            for size in args.image_sizes:
+                images = validation_images(SegTrainConfig(size=size), per_scene=args.per_scene)
+                ious, miou = _segmenter_miou(seg, images, size / 2.0, net.config.n_classes)  # 90 degree renders
+                row["miou"][str(size)] = miou
+                row["per_class_iou"][str(size)] = ious
+        for w, h, fx in TIMED_CAMERAS:
+            row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device)
+            row[f"fps_{w}x{h}_full_res"] = _segment_fps(seg, w, h, None, args.frames, args.device)
         rows.append(row)
-    print(f"| net | size | parameters | 2D mIoU | fps 256x256 | fps 640x480 |  (device {args.device}, "
-          f"torch threads {torch.get_num_threads()})")
-    print("|---|---|---|---|---|---|")
+    sizes = [str(s) for s in args.image_sizes]
+    print(f"device {args.device}, torch threads {torch.get_num_threads()}; fps at the working focal length "
+          "(full resolution in brackets)")
+    print("| net | size | parameters | " + " | ".join(f"2D mIoU {s}²" for s in sizes) +
+          " | fps 256x256 | fps 640x480 |")
+    print("|---|---|---|" + "---|" * len(sizes) + "---|---|")
     for r in rows:
-        miou = f"{r['miou']:.1f}" if "miou" in r else "-"
-        print(f"| {r['net']} | {r['size']} | {r['parameters'] / 1e6:.2f} M | {miou} | {r['fps_256x256']:.2f} | "
-              f"{r['fps_640x480']:.2f} |")
+        mious = " | ".join(f"{r['miou'][s]:.1f}" if s in r["miou"] else "-" for s in sizes)
+        print(f"| {r['net']} | {r['size']} | {r['parameters'] / 1e6:.2f} M | {mious} | "
+              f"{r['fps_256x256']:.1f} ({r['fps_256x256_full_res']:.1f}) | "
+              f"{r['fps_640x480']:.1f} ({r['fps_640x480_full_res']:.1f}) |")
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))
     return 0

@@ -21,7 +21,5 @@ def make_fusion(config: MapperConfig, checkpoint: str | None = None) -> Fusion |
         return None
     net = load_fusion_net(checkpoint or icfg.fusion, device=config.map.device, variant=icfg.fusion,
                           truncation_m=config.map.truncation_m, voxel_size_m=config.map.voxel_size_m)
-    if net.config.n_samples != icfg.n_samples:
-        raise CheckpointError(f"{checkpoint or icfg.fusion}: the network takes {net.config.n_samples} samples per ray, the "
-                              f"integrator {icfg.n_samples}")
-    return NetworkFusion(net, icfg.n_samples, icfg.n_tail)
+    # the sample window is the one the network was trained with (stored with its weights)
+    return NetworkFusion(net, net.config.n_samples, net.config.n_tail)

@@ -41,7 +41,11 @@ class FusionNetConfig:
 
     Attributes:
         variant: "v1", "v2" or "v3".
-        n_samples: T, samples per ray (odd).
+        n_samples: T, samples per ray (odd), one voxel apart and centred on the depth.
+        n_tail: the first `n_tail` samples (camera side first) are integrated: the window the
+            network was trained with (9 / 7 = 4 voxels in front of the depth, 2 behind;
+            9 / 9 = 4 and 4, what `train-fusion` uses by default). The default here is the
+            published 7, which files written before the window was stored were trained with.
         truncation_m: output scale and value normalisation.
         semantics: semantic input encoding (see the module docstring).
         n_ids: number of label ids including 0 = unlabeled (21 for ScanNet-20).
@@ -52,6 +56,7 @@ class FusionNetConfig:
 
     variant: str = "v2"
     n_samples: int = 9
+    n_tail: int = 7
     truncation_m: float = 0.1
     semantics: str = "none"
     n_ids: int = 21
@@ -68,6 +73,8 @@ class FusionNetConfig:
             raise ValueError(f"semantics must be one of {SEMANTIC_ENCODINGS}, got {self.semantics!r}")
         if self.n_samples < 1 or self.n_samples % 2 == 0:
             raise ValueError(f"n_samples must be a positive odd number, got {self.n_samples}")
+        if not 1 <= self.n_tail <= self.n_samples:
+            raise ValueError(f"n_tail must be in [1, n_samples], got {self.n_tail}")
         if self.truncation_m <= 0 or self.weight_half <= 0 or self.depth_scale_m <= 0 or self.voxel_size_m <= 0:
             raise ValueError("truncation_m, weight_half, depth_scale_m and voxel_size_m must be positive")
 

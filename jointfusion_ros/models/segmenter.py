@@ -5,39 +5,81 @@ from __future__ import annotations
 import dataclasses
 
 import torch
+import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
-from jointfusion_ros.models.seg_checkpoint import load_seg_net
+from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
 from jointfusion_ros.models.segmentation import SegNet
+
+MIN_SIDE_PX = 16
 
 
 class Segmenter:
     """Runs a segmentation network on a frame's colour and depth.
 
+    A CNN sees objects at the pixel scale it was trained on, so each image is resized until its
+    focal length is the training images' (`focal_px`, recorded in the weights file), segmented,
+    and the class probabilities are resized back to the input's pixels. This also makes large
+    camera images cheap: a 640x480 Kinect frame (fx 525) is segmented at 78x59 for weights
+    trained at fx 64.
+
     Args:
         net: the network (eval mode), or None to load `source`.
         source: "light", "full" (shipped weights) or a `.safetensors` path.
         device: where to run it.
+        focal_px: the working focal length in pixels; None = the one recorded with the weights
+            (images are used as they are when neither gives one).
     """
 
-    def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu") -> None:
+    def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu",
+                 focal_px: float | None = None) -> None:
         self.net = net if net is not None else load_seg_net(source, device)
         self.net.eval()
         self.device = device
+        if focal_px is None and net is None:
+            focal_px = seg_focal_px(source)
+        if focal_px is not None and not focal_px > 0:
+            raise ValueError(f"focal_px must be positive, got {focal_px}")
+        self.focal_px = focal_px
+
+    def working_size(self, height: int, width: int, fx_px: float | None) -> tuple[int, int]:
+        """The (height, width) an image of this size and focal length is segmented at."""
+        if self.focal_px is None or fx_px is None or not fx_px > 0:
+            return height, width
+        s = self.focal_px / fx_px
+        if abs(s - 1) < 0.05:
+            return height, width
+        return max(MIN_SIDE_PX, round(height * s)), max(MIN_SIDE_PX, round(width * s))
 
     @torch.no_grad()
-    def segment(self, rgb: torch.Tensor, depth_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(H, W, 3) uint8 and (H, W) metres -> (H, W) int64 labels and (H, W) float32 confidence."""
+    def segment(self, rgb: torch.Tensor, depth_m: torch.Tensor, fx_px: float | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(H, W, 3) uint8 and (H, W) metres -> (H, W) int64 labels and (H, W) float32 confidence.
+
+        Args:
+            rgb: (H, W, 3) uint8 colour.
+            depth_m: (H, W) depth in metres, 0 = invalid.
+            fx_px: the image's focal length (pixels); None = segment at the input size.
+        """
         if rgb.ndim != 3 or rgb.shape[2] != 3 or depth_m.shape != rgb.shape[:2]:
             raise ValueError(f"rgb must be (H, W, 3) and depth (H, W); got {tuple(rgb.shape)}, {tuple(depth_m.shape)}")
+        h, w = rgb.shape[:2]
         x = rgb.to(self.device).permute(2, 0, 1)[None].float() / 255.0
         d = depth_m.to(self.device)[None, None].float()
-        label, conf = self.net.predict(x, d)
+        size = self.working_size(h, w, fx_px)
+        if size == (h, w):
+            label, conf = self.net.predict(x, d)
+            return label[0].cpu(), conf[0].cpu()
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+        d = F.interpolate(d, size=size, mode="nearest")
+        prob = torch.softmax(self.net(x, d)[0], dim=1)
+        prob = F.interpolate(prob, size=(h, w), mode="bilinear", align_corners=False)
+        conf, label = prob.max(dim=1)
         return label[0].cpu(), conf[0].cpu()
 
     def label_frame(self, frame: Frame) -> Frame:
         """The frame with the network's labels and confidences (unchanged when it has no colour)."""
         if frame.rgb is None:
             return frame
-        labels, conf = self.segment(frame.rgb, frame.depth_m)
+        labels, conf = self.segment(frame.rgb, frame.depth_m, float(frame.K[0, 0]))
         return dataclasses.replace(frame, labels=labels, confidence=conf)

@@ -37,6 +37,11 @@ def add_train_fusion(sub: argparse._SubParsersAction) -> None:
                    help="semantic input encoding; with anything but none, frames carry ground-truth labels")
     p.add_argument("--no-residual", action="store_true",
                    help="predict the observation outright (the paper) instead of a correction to the classic one")
+    p.add_argument("--samples", type=int, default=d.net.n_samples,
+                   help=f"T, samples per ray centred on the depth (default: {d.net.n_samples})")
+    p.add_argument("--tail", type=int, default=9,
+                   help="the first TAIL samples from the camera side are integrated (default: 9, all of them; "
+                        "the paper integrates 7 of 9)")
     p.add_argument("--steps", type=int, default=d.steps, help=f"frames to train on (default: {d.steps})")
     p.add_argument("--seeds", default="0-99", help="training scene seeds, below 100 (default: 0-99)")
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene, help="trajectory length")
@@ -65,7 +70,8 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
         raise ValueError("--steps and --accumulate must be positive")
     config = replace(
         FusionTrainConfig(),
-        net=FusionNetConfig(variant=args.variant, semantics=args.semantics, residual=not args.no_residual),
+        net=FusionNetConfig(variant=args.variant, semantics=args.semantics, residual=not args.no_residual,
+                            n_samples=args.samples, n_tail=args.tail),
         seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
         noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
         lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
@@ -94,7 +100,11 @@ def add_train_seg(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch", type=int, default=d.batch, help=f"images per step (default: {d.batch})")
     p.add_argument("--image-size", type=int, default=d.size, help=f"image width and height (default: {d.size})")
     p.add_argument("--seeds", default="0-99", help="training scene seeds, below 100 (default: 0-99)")
+    p.add_argument("--optimizer", default=d.optimizer, choices=["sgd", "adamw"],
+                   help="sgd: Nesterov SGD as published; adamw: converges faster from scratch (default: sgd)")
     p.add_argument("--lr", type=float, default=d.lr, help=f"initial learning rate (default: {d.lr})")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay,
+                   help=f"weight decay (default: {d.weight_decay})")
     p.add_argument("--val-every", type=int, default=d.val_every, help="steps between validations / checkpoints")
     p.add_argument("--seed", type=int, default=d.seed, help="run seed")
     p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
@@ -115,7 +125,8 @@ def cmd_train_seg(args: argparse.Namespace) -> int:
         raise ValueError("--steps and --batch must be positive")
     config = replace(SegTrainConfig(), net=SegNetConfig(size=args.size, modality=args.modality),
                      seeds=parse_seeds(args.seeds), size=args.image_size, batch=args.batch, steps=args.steps,
-                     lr=args.lr, val_every=args.val_every, seed=args.seed)
+                     optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
+                     val_every=args.val_every, seed=args.seed)
     summary = train_seg(config, args.out, device=args.device, resume=args.resume, init_rgb=args.init_rgb,
                         init_depth=args.init_depth, max_minutes=args.max_minutes, progress=not args.quiet)
     if int(os.environ.get("RANK", 0)) == 0:

@@ -46,7 +46,6 @@ class FusionTrainConfig:
     size: int = 128
     noise_presets: tuple[str, ...] = ("harsh", "harsh", "tof", "kinect", "routedfusion")
     voxel_size_m: float = 0.01
-    n_tail: int = 7
     steps: int = 2000
     accumulate: int = 8
     optimizer: str = "adam"
@@ -67,6 +66,8 @@ class FusionTrainConfig:
     @staticmethod
     def from_json(text: str) -> "FusionTrainConfig":
         d = json.loads(text)
+        if "n_tail" in d:  # older runs kept the window here
+            d["net"].setdefault("n_tail", d.pop("n_tail"))
         d["net"] = FusionNetConfig(**d["net"])
         d["seeds"], d["noise_presets"] = tuple(d["seeds"]), tuple(d["noise_presets"])
         return FusionTrainConfig(**d)
@@ -218,8 +219,8 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     # 4^3 blocks: the same voxels, but far less copying per frame for the sparse rays of small images
     mcfg = MapConfig(voxel_size_m=config.voxel_size_m, truncation_m=config.net.truncation_m, device=device,
                      block_size=4, max_blocks=1_000_000)
-    icfg = IntegratorConfig(fusion=config.net.variant, n_samples=config.net.n_samples, n_tail=config.n_tail)
-    fusion = _TrainingFusion(forward, config.net.n_samples, config.n_tail)
+    icfg = IntegratorConfig(fusion=config.net.variant, n_samples=config.net.n_samples, n_tail=config.net.n_tail)
+    fusion = _TrainingFusion(forward, config.net.n_samples, config.net.n_tail)
     mapper = Mapper(MapperConfig(map=mcfg, integrator=icfg), load_label_map(), fusion=fusion)
     # the data stream depends on (seed, rank, step): a resumed run continues with fresh scenes
     stream = SceneStream(config.seeds, config.frames_per_scene, config.size, config.noise_presets,

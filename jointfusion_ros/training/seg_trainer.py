@@ -39,6 +39,7 @@ class SegTrainConfig:
     size: int = 128
     batch: int = 8
     steps: int = 2000
+    optimizer: str = "sgd"
     lr: float = 5e-3
     momentum: float = 0.9
     weight_decay: float = 5e-4
@@ -55,6 +56,7 @@ class SegTrainConfig:
     def from_json(text: str) -> "SegTrainConfig":
         d = json.loads(text)
         d["net"] = SegNetConfig(**d["net"])
+        d.setdefault("optimizer", "sgd")
         for k in ("seeds", "noise_presets", "val_seeds"):
             d[k] = tuple(d[k])
         return SegTrainConfig(**d)
@@ -197,8 +199,7 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
             missing = net.load_state_dict(encoder_state(_net_from_state(st), modality), strict=False)
             assert not missing.unexpected_keys
     params = [p for p in net.parameters() if p.requires_grad]
-    opt = torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay,
-                          nesterov=True)
+    opt = make_optimizer(config, params)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1 - u / config.steps) ** config.poly_power)
     step, seconds = 0, 0.0
     if resume and state_path.is_file():
@@ -267,10 +268,21 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
         _plot(log_path, out / "curves.png")
         save_seg_net(out / f"seg_{config.net.size}_{config.net.modality}.safetensors", net,
                      {"steps": step, "seconds": round(seconds, 1), "device": summary["device"],
+                      "focal_px": float(data.K[0, 0]),
                       "train_config": json.loads(config.to_json())})
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
     distributed_run.finish(run)
     return summary
+
+
+def make_optimizer(config: SegTrainConfig, params: list[nn.Parameter]) -> torch.optim.Optimizer:
+    """SGD with Nesterov momentum (the published choice) or AdamW (faster from scratch)."""
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay,
+                               nesterov=True)
+    if config.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    raise ValueError(f"optimizer must be sgd or adamw, got {config.optimizer!r}")
 
 
 def _net_from_state(state: dict) -> SegNet:

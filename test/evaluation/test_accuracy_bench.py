@@ -12,7 +12,9 @@ from jointfusion_ros.evaluation.accuracy_bench import Method
 
 def test_method_strings():
     assert Method.parse("tsdf") == Method("tsdf")
-    assert Method.parse("v1+gt@/w.safetensors") == Method("v1", True, "/w.safetensors")
+    assert Method.parse("v1+gt@/w.safetensors") == Method("v1", "gt", "/w.safetensors")
+    assert Method.parse("v3+net") == Method("v3", "net")
+    assert Method.parse("v3+net").label == "v3 + predicted semantics"
     with pytest.raises(ValueError, match="bad method"):
         Method.parse("v4")
 
@@ -20,18 +22,24 @@ def test_method_strings():
 def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
     out = tmp_path / "bench"
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--out", str(out),
-                        "--methods", "tsdf", "tsdf+gt", "v1+gt", "--seeds", "100", "--frames", "6", "--size", "64",
+                        "--methods", "tsdf", "tsdf+gt", "v1+gt", "tsdf+net", "--seeds", "100", "--frames", "6", "--size", "64",
                         "--voxel-size", "0.02", "--min-weight", "1", "--samples", "5000", "--fps-sizes", "32",
                         "--fps-frames", "1", "--sweep", "0.5", "1"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     data = json.loads((out / "accuracy.json").read_text())
     rows = {row["method"]: row for row in data["summary"]}
-    assert set(rows) == {"tsdf", "tsdf + GT semantics", "v1 + GT semantics"}
+    assert set(rows) == {"tsdf", "tsdf + GT semantics", "v1 + GT semantics", "tsdf + predicted semantics"}
     assert rows["v1 + GT semantics"]["parameters"] > 70_000 and rows["tsdf"]["parameters"] == 0
     for row in rows.values():
         assert 0 < row["precision_1cm"] <= 100 and row["scenes"] == [100] and set(row["sweep"]) == {"0.5", "1"}
         assert row["fps"]["32"] > 0
+        # recall over the seen surface: at least the whole room's, since unseen surface only adds misses
+        assert 0 < row["seen_share"] < 100 and row["recall_1cm"] >= row["recall_room_1cm"] > 0
     # labels are fused only when the frames carry them: the upper-bound row has a real mIoU
     assert rows["tsdf + GT semantics"]["miou"] > rows["tsdf"]["miou"]
+    # the segmenter's labels land in the map too (same geometry as classic fusion)
+    pred = rows["tsdf + predicted semantics"]
+    assert pred["miou"] > rows["tsdf"]["miou"] and pred["fscore_1cm"] == pytest.approx(rows["tsdf"]["fscore_1cm"])
+    assert len(pred["per_class_iou"]) == 21
     assert "| tsdf + GT semantics |" in (out / "accuracy.md").read_text()
     assert mpimg.imread(out / "outlier_sweep.png").std() > 0.05

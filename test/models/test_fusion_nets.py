@@ -122,3 +122,41 @@ def test_an_untrained_residual_net_is_classic_fusion(variant):
     published = FusionNet(FusionNetConfig(variant=variant, residual=False)).eval()
     with torch.no_grad():
         assert not torch.allclose(published(x), ProjectiveSdfNet(9, 0.01, 0.1)(x), atol=1e-3)
+
+
+def test_the_sample_window_travels_with_the_weights(tmp_path):
+    """A net trained on the 21 / 15 window (classic fusion's band at 1 cm) is used with it; untrained,
+    it maps exactly as classic fusion does."""
+    from conftest import render_frames
+
+    from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+    from jointfusion_ros.core.mapper import Mapper
+    from jointfusion_ros.data import analytic
+    from jointfusion_ros.models.factory import make_fusion
+    from jointfusion_ros.resources import load_label_map
+
+    with pytest.raises(ValueError, match="n_tail"):
+        FusionNetConfig(n_samples=9, n_tail=10)
+    torch.manual_seed(0)
+    net = FusionNet(FusionNetConfig(variant="v1", n_samples=21, n_tail=15, voxel_size_m=0.02, truncation_m=0.2))
+    path = tmp_path / "w21.safetensors"
+    save_fusion_net(path, net.eval())
+    assert read_metadata(path)[0].n_tail == 15
+    config = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.2),
+                          integrator=IntegratorConfig(fusion="v1", classic_front_m=0.2, classic_back_m=0.08),
+                          mesh=MeshConfig(min_weight=0.5))
+    fusion = make_fusion(config, str(path))
+    assert fusion.offsets_vox.tolist() == list(range(-10, 11)) and fusion.n_integrate == 15
+    classic_config = MapperConfig(map=config.map, integrator=IntegratorConfig(classic_front_m=0.2, classic_back_m=0.08),
+                                  mesh=config.mesh)
+    scene = analytic.demo_room()
+    poses = analytic.orbit_poses(3, np.array([0.0, 0.0]), 1.0, 1.4, 0.5)
+    maps = []
+    for cfg, fus in ((config, fusion), (classic_config, None)):
+        mapper = Mapper(cfg, load_label_map(), fusion=fus)
+        for f in render_frames(scene, poses, 48, 48, labels=False):
+            mapper.integrate(f)
+        maps.append(mapper.extract_mesh())
+    assert len(maps[0].vertices) > 1000
+    assert len(maps[0].vertices) == len(maps[1].vertices)
+    assert np.allclose(maps[0].vertices, maps[1].vertices, atol=1e-4)

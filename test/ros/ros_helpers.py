@@ -36,6 +36,19 @@ def room_frames(n=16, size=96, period_ns=200_000_000, with_semantics=True):
     return out
 
 
+def scene_frames(seed=100, n=10, size=128, period_ns=200_000_000):
+    """Colour, depth and pose (no labels) of a generated test scene, with its exact mesh."""
+    from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+
+    scene = generate_scene(seed, n_frames=n)
+    K = analytic.pinhole(size, size, 90.0)
+    out = []
+    for i, T in enumerate(scene.poses):
+        depth, rgb, _ = scene.render(K, T, size, size)
+        out.append(FrameArrays(1_700_000_000_000_000_000 + i * period_ns, depth, K, T, rgb, None, None))
+    return out, scene_gt_mesh(scene, 0.02, load_label_map().palette())
+
+
 def make_room_bag(path: Path, storage="mcap", depth_encoding="16UC1", **kw) -> Path:
     return write_bag(path, room_frames(**kw), storage=storage, depth_encoding=depth_encoding)
 

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from ros_helpers import Listener, NodeProcess, make_room_bag, play, random_domain, room_gt_mesh
+from ros_helpers import Listener, NodeProcess, make_room_bag, play, random_domain, room_gt_mesh, scene_frames
 
 from jointfusion_ros.data.analytic import demo_room
 from jointfusion_ros.evaluation.metrics import mesh_scores, point_mesh_distance
@@ -95,6 +95,41 @@ def test_bag_replay_drives_the_node(room, tmp_path):
         evals.append(json.loads(mesh.with_suffix(".json").read_text()))
     assert evals[0]["geometry"]["fscore"] == pytest.approx(evals[1]["geometry"]["fscore"], abs=0.5)
     assert evals[0]["semantics"]["miou"] == pytest.approx(evals[1]["semantics"]["miou"], abs=0.5)
+
+
+def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
+    """semantics:=net with the shipped light weights: a generated test scene without label images
+    comes out as a labelled mesh and point cloud, mostly with the right classes."""
+    from scipy.spatial import cKDTree
+
+    from jointfusion_ros.data.bags import write_bag
+    from jointfusion_ros.ros.encode import points_from_pointcloud2
+
+    frames, gt = scene_frames(seed=100, n=10, size=128)
+    bag = write_bag(tmp_path / "scene", frames)
+    domain = random_domain()
+    params = dict(BASE, queue_policy="all", semantics="net")
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    with NodeProcess(domain, params, tmp_path / "node.log") as node:
+        assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
+        r = play(bag, domain, rate=1.0)
+        assert r.returncode == 0, r.stderr
+        assert _wait_integrated(listener, 10), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
+        listener.points = None
+        assert listener.spin_until(lambda: listener.points is not None and len(listener.markers) > 0, 20)
+        assert node.alive() and listener.diagnostics["frames_dropped"] == "0"
+    listener.close()
+    cloud = points_from_pointcloud2(listener.points)
+    xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
+    d, idx = cKDTree(gt.vertices).query(xyz)
+    near = d < 0.03
+    truth, label = gt.labels[idx[near]], cloud["label"][near]
+    assert near.sum() > 1000 and (label > 0).mean() > 0.95
+    agree = float(np.mean(truth == label))
+    majority = max(float(np.mean(truth == c)) for c in np.unique(truth))
+    assert agree > max(0.6, majority + 0.1), (agree, majority)  # beats labelling everything as the commonest class
+    assert len(np.unique(label)) >= 3
 
 
 def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):

@@ -1,0 +1,48 @@
+"""`jointfusion bench seg` and the shipped segmentation weights."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px, shipped_seg_weights
+from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
+from jointfusion_ros.training.seg_trainer import SegTrainConfig, evaluate, validation_images
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    return validation_images(SegTrainConfig(size=96), per_scene=2)  # test scenes 100-104
+
+
+def test_shipped_light_weights_are_trained(held_out):
+    path = shipped_seg_weights("light")
+    assert path.is_file() and path.stat().st_size < 4_000_000
+    net = load_seg_net("light")
+    assert net.config.size == "light" and net.config.modality == "rgbd" and not net.training
+    assert seg_focal_px("light") == pytest.approx(64.0)  # trained on 128x128 renders, 90 degrees
+    torch.manual_seed(0)
+    _, untrained = evaluate(SegNet(SegNetConfig()).eval(), held_out)
+    ious, trained = evaluate(net, held_out)
+    assert trained > 15.0 and trained > 3 * untrained, (trained, untrained)
+    assert ious[1] > 40 and ious[2] > 40  # wall and floor, the big classes
+
+
+def test_bench_seg_reports_miou_and_fps(tmp_path):
+    out = tmp_path / "seg.json"
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light",
+                        "untrained:light", "--image-sizes", "64", "--per-scene", "1", "--frames", "1", "--out",
+                        str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = {row["net"]: row for row in json.loads(out.read_text())}
+    assert set(rows) == {"light", "untrained:light"}
+    assert 0 < rows["light"]["miou"]["64"] <= 100 and len(rows["light"]["per_class_iou"]["64"]) == 21
+    assert rows["untrained:light"]["miou"] == {} and rows["light"]["focal_px"] == pytest.approx(64.0)
+    for row in rows.values():
+        assert all(row[k] > 0 for k in ("fps_256x256", "fps_640x480", "fps_640x480_full_res"))
+    assert "| light | light |" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", str(tmp_path / "x.st")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not found" in r.stderr and r.stderr.count("\n") == 1

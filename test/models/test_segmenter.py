@@ -1,0 +1,69 @@
+"""The per-frame segmenter: working focal length, shapes, frames, and the recorded training focal."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from jointfusion_ros.core.frame import Frame
+from jointfusion_ros.data.analytic import pinhole
+from jointfusion_ros.models.seg_checkpoint import save_seg_net, seg_focal_px
+from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
+from jointfusion_ros.models.segmenter import Segmenter
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return SegNet(SegNetConfig(size="light")).eval()
+
+
+def test_working_size_follows_the_focal_length(net):
+    seg = Segmenter(net, focal_px=64.0)
+    assert seg.working_size(256, 256, 128.0) == (128, 128)
+    assert seg.working_size(480, 640, 525.0) == (59, 78)
+    assert seg.working_size(128, 128, 63.0) == (128, 128)  # within 5 %: as it is
+    assert seg.working_size(100, 100, 1e4) == (16, 16)  # never below 16 px
+    assert Segmenter(net).working_size(480, 640, 525.0) == (480, 640)  # no working focal: full size
+    with pytest.raises(ValueError, match="focal_px"):
+        Segmenter(net, focal_px=0.0)
+
+
+def test_segmenting_at_the_working_size_is_segmenting_the_resized_image(net):
+    rng = np.random.default_rng(0)
+    rgb = torch.from_numpy(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8))
+    depth = torch.from_numpy(rng.uniform(0.5, 3.0, (96, 128)).astype(np.float32))
+    seg = Segmenter(net, focal_px=32.0)
+    label, conf = seg.segment(rgb, depth, fx_px=64.0)
+    assert label.shape == (96, 128) and conf.shape == (96, 128) and label.dtype == torch.int64
+    # by hand: half size, probabilities back to full size
+    x = F.interpolate(rgb.permute(2, 0, 1)[None].float() / 255, size=(48, 64), mode="bilinear", antialias=True)
+    d = F.interpolate(depth[None, None], size=(48, 64), mode="nearest")
+    with torch.no_grad():
+        prob = F.interpolate(torch.softmax(net(x, d)[0], 1), size=(96, 128), mode="bilinear")
+    assert torch.equal(label, prob.max(1)[1][0]) and torch.allclose(conf, prob.max(1)[0][0])
+    # without a focal length the image is segmented as it is
+    assert torch.equal(seg.segment(rgb, depth)[0], net.predict(rgb.permute(2, 0, 1)[None].float() / 255,
+                                                               depth[None, None])[0][0])
+    with pytest.raises(ValueError, match="rgb must be"):
+        seg.segment(rgb[:, :, :2], depth)
+
+
+def test_label_frame_uses_the_frame_intrinsics_and_the_weights_focal(net, tmp_path):
+    path = tmp_path / "seg.safetensors"
+    save_seg_net(path, net, {"focal_px": 32.0})
+    assert seg_focal_px(path) == 32.0
+    seg = Segmenter(source=str(path))
+    assert seg.focal_px == 32.0
+    K = pinhole(64, 64, 90.0)  # fx 32: segmented as it is
+    rng = np.random.default_rng(1)
+    frame = Frame(rng.uniform(1, 2, (64, 64)).astype(np.float32), K, np.eye(4), 0,
+                  rgb=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    out = seg.label_frame(frame)
+    assert out.labels.shape == (64, 64) and out.confidence.shape == (64, 64)
+    assert torch.equal(torch.as_tensor(out.labels), Segmenter(net).segment(torch.as_tensor(frame.rgb),
+                                                                         torch.as_tensor(frame.depth_m))[0])
+    save_seg_net(tmp_path / "old.safetensors", net)  # weights without a recorded focal length
+    assert seg_focal_px(tmp_path / "old.safetensors") is None and Segmenter(source=str(tmp_path / "old.safetensors")).focal_px is None
+    bare = Frame(frame.depth_m, K, np.eye(4), 0)
+    assert seg.label_frame(bare) is bare  # no colour: unchanged
