@@ -176,6 +176,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not Path(args.bag).exists():
         raise CliError(f"bag not found: {args.bag}")
     try:
+        if args.semantics == "auto":  # the segmenter when the bag has colour images
+            found = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic)
+            args.semantics = "net" if found.color else "none"
+            if not found.color:
+                logging.getLogger("jointfusion").info("no colour image topic: mapping without semantics")
         topics = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic,
                                args.semantics)
         config = MapperConfig(
@@ -269,13 +274,15 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("replay", help="map every frame of a rosbag2 bag (MCAP or sqlite3), deterministically")
     rep.add_argument("bag", help="bag directory (or .mcap / .db3 file)")
     rep.add_argument("--out", required=True, help="output directory")
-    rep.add_argument("--fusion", default="tsdf", choices=["tsdf", "v1", "v2", "v3"], help="fusion (default: tsdf)")
+    rep.add_argument("--fusion", default="v1", choices=["tsdf", "v1", "v2", "v3"],
+                     help="fusion: tsdf (classic) or a learned network (default: v1)")
     rep.add_argument("--checkpoint", default=None,
                      help="fusion network weights (.safetensors); default: the shipped weights of --fusion")
     rep.add_argument("--seg-checkpoint", default=None,
                      help="segmentation weights for --semantics net (.safetensors); default: the shipped light net")
-    rep.add_argument("--semantics", default="none", choices=["none", "topic", "net"],
-                     help="labels: none, from the bag's label/confidence topics, or the segmentation net")
+    rep.add_argument("--semantics", default="auto", choices=["auto", "none", "topic", "net"],
+                     help="labels: none, from the bag's label/confidence topics, or the segmentation net; "
+                          "auto (default): net when the bag has colour images, else none")
     rep.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
     rep.add_argument("--truncation", type=float, default=0.1, help="truncation in metres (default: 0.1)")
     rep.add_argument("--min-weight", type=float, default=2.0, help="outlier filter weight (default: 2.0)")

@@ -31,14 +31,15 @@ PARAMS: tuple[Param, ...] = (
     Param("max_blocks", 400000, "memory budget [blocks]; farthest blocks are evicted past it", True),
     Param("max_weight", 1000.0, "cap of the accumulated weight per voxel", True),
     # fusion
-    Param("fusion", "tsdf", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True),
+    Param("fusion", "v1", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True),
     Param("checkpoint", "", "fusion network checkpoint; empty = the shipped weights", True),
     Param("classic_distance", "ray", "classic fusion distance: ray (projective) | normal (tangent plane)", True),
     Param("classic_front_m", 0.1, "classic fusion window in front of the surface [m]", True),
     Param("classic_back_m", 0.04, "classic fusion window behind the surface [m]", True),
     Param("min_depth_m", 0.05, "depths below are invalid [m]", True),
     Param("max_depth_m", 5.0, "depths above are invalid [m]", True),
-    Param("semantics", "none", "none | topic (label and confidence images from topics) | net (own segmenter)", True),
+    Param("semantics", "net", "net (own segmenter, needs color_topic) | topic (label and confidence images from "
+          "topics) | none", True),
     Param("seg_checkpoint", "", "segmentation weights for semantics net; empty = the shipped light net", True),
     Param("label_map", "scannet20", "label map name (config/labels/NAME.yaml) or path", True),
     # meshing and outputs

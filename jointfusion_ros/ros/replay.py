@@ -97,7 +97,9 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
         want += ("color",)
     if topics.labels:
         want += ("labels",) + (("confidence",) if topics.confidence else ())
-    sync = FrameSynchronizer(int(tolerance_s * 1e9), timeout_ns=10**18, queue_size=1 << 30, want=want)
+    # the bag lists its topics, so a first colour image that comes after its depth image is waited for
+    sync = FrameSynchronizer(int(tolerance_s * 1e9), timeout_ns=10**18, queue_size=1 << 30, want=want,
+                             streams_known=True)
     pose_filter = PoseJumpFilter(max_pose_jump_m)
     stats = RunStats()
     roles = {topics.depth: "depth", topics.info: "info", topics.pose: "pose"}

@@ -56,9 +56,13 @@ class FrameSynchronizer:
         timeout_ns: how long (stamp time) a depth image waits for its matches.
         queue_size: buffered messages per input (the oldest go first).
         want: the optional streams to match ("color", "labels", "confidence").
+        streams_known: the wanted streams exist (a bag lists its topics), so a depth image waits
+            for them even before their first message; live, a stream not heard from yet is
+            treated as absent and the frame goes on without it.
     """
 
-    def __init__(self, tolerance_ns: int, timeout_ns: int, queue_size: int, want: tuple[str, ...] = ()) -> None:
+    def __init__(self, tolerance_ns: int, timeout_ns: int, queue_size: int, want: tuple[str, ...] = (),
+                 streams_known: bool = False) -> None:
         unknown = set(want) - set(STREAMS)
         if unknown:
             raise ValueError(f"unknown streams {sorted(unknown)}")
@@ -73,6 +77,7 @@ class FrameSynchronizer:
         self.missing_optional: Counter[str] = Counter()
         self.last_emitted_ns: int | None = None
         self.now_ns = 0
+        self.streams_known = bool(streams_known)
 
     # ------------------------------------------------------------------ inputs
     def add_info(self, K: np.ndarray, width: int, height: int) -> None:
@@ -134,7 +139,10 @@ class FrameSynchronizer:
                 matched[name] = hit[1]  # type: ignore[index]
                 continue
             hopeless = hit is not None and not ok and buf.stamps[-1] > stamp + self.tolerance_ns
-            alive = buf.last_seen_ns is not None and self.now_ns - buf.last_seen_ns <= 2 * self.timeout_ns
+            if buf.last_seen_ns is None:  # not heard from yet: wait for it only when it is known to exist
+                alive = self.streams_known
+            else:
+                alive = self.now_ns - buf.last_seen_ns <= 2 * self.timeout_ns
             if name == "pose":
                 if hopeless or expired:
                     self.drops["no_pose"] += 1

@@ -51,13 +51,16 @@ def test_colcon_build_installs_the_executables_config_and_marker(tmp_path):
     probe = ("import jointfusion_ros, jointfusion_ros.resources as r; "
              "print(jointfusion_ros.__file__); print(r.config_dir()); print(r.load_label_map().names[1]); "
              "from jointfusion_ros.models.checkpoint import load_fusion_net, shipped_weights; "
-             "load_fusion_net('v1'); print(shipped_weights('v1'))")
+             "load_fusion_net('v1'); print(shipped_weights('v1')); "
+             "from jointfusion_ros.models.seg_checkpoint import load_seg_net, shipped_seg_weights; "
+             "load_seg_net('light'); print(shipped_seg_weights('light'))")
     p = subprocess.run([sys.executable, "-c", probe], env=dict(run_env, AMENT_PREFIX_PATH=str(install)),
                        capture_output=True, text=True, timeout=120, cwd=tmp_path)
     lines = p.stdout.split()
     assert p.returncode == 0, p.stderr
     assert lines[0].startswith(str(site)) and lines[1].startswith(str(share)) and lines[2] == "wall"
     assert lines[3].startswith(str(site))  # the shipped fusion weights are installed with the package
+    assert lines[4].startswith(str(site))  # and the segmentation weights
 
 
 def test_mapper_yaml_mirrors_the_parameter_table():

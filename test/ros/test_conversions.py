@@ -163,6 +163,22 @@ def test_synchroniser_optional_streams():
     assert s.poll(flush=True) == []
 
 
+def test_synchroniser_waits_for_a_known_stream_before_its_first_message():
+    depth = np.ones((3, 4), np.float32)
+    for known in (False, True):
+        s = FrameSynchronizer(2, timeout_ns=10**18, queue_size=100, want=("color",), streams_known=known)
+        s.add_info(np.eye(3), 4, 3)
+        s.add("pose", 100, np.eye(4))
+        s.add("pose", 110, np.eye(4))
+        s.add_depth(100, depth)  # its colour image comes next, as in a bag written depth first
+        first = s.poll()
+        s.add("color", 100, np.zeros((3, 4, 3), np.uint8))
+        s.add("color", 110, np.zeros((3, 4, 3), np.uint8))
+        out = first + s.poll()
+        assert len(out) == 1
+        assert (out[0].rgb is not None) == known  # live: an unheard stream is absent; a bag's: waited for
+
+
 def test_pose_jump_filter():
     f = PoseJumpFilter(1.0)
     T = np.eye(4)

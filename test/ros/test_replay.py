@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from ros_helpers import make_room_bag, room_gt_mesh
+from ros_helpers import make_room_bag, room_frames, room_gt_mesh
 
 from jointfusion_ros.data.bags import bag_topics, read_bag
 from jointfusion_ros.evaluation.io import read_labelled_ply
@@ -115,7 +115,7 @@ def test_replay_with_learned_fusion_uses_the_shipped_weights_and_rejects_bad_one
                       (bad, "not a safetensors file")):
         r = jf("replay", bags["mcap"], "--out", tmp_path / "o3", "--fusion", "v1", "--checkpoint", ckpt, "--quiet")
         assert r.returncode == 2 and msg in r.stderr and r.stderr.count("\n") == 1, r.stderr
-    r = jf("replay", bags["mcap"], "--out", tmp_path / "o4", "--checkpoint", shipped_weights("v1"), "--quiet")
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "o4", "--fusion", "tsdf", "--checkpoint", shipped_weights("v1"), "--quiet")
     assert r.returncode == 2 and "fusion is tsdf" in r.stderr
 
 
@@ -129,11 +129,30 @@ def test_replay_with_the_segmenter_labels_the_map(bags, tmp_path):
     weights = tmp_path / "seg.safetensors"
     save_seg_net(weights, SegNet(SegNetConfig()).eval())  # untrained: labels are arbitrary but present
     out = tmp_path / "net"
-    r = jf("replay", bags["mcap"], "--out", out, "--semantics", "net", "--seg-checkpoint", weights, "--voxel-size",
-           "0.04", "--min-weight", "0.5", "--quiet")
+    r = jf("replay", bags["mcap"], "--out", out, "--fusion", "tsdf", "--semantics", "net", "--seg-checkpoint", weights,
+           "--voxel-size", "0.04", "--min-weight", "0.5", "--quiet")
     assert r.returncode == 0, r.stderr
     mesh = read_labelled_ply(out / "mesh.ply")
     assert mesh.n_faces > 100 and (mesh.labels > 0).mean() > 0.5 and (mesh.confidence > 0).all()
     r = jf("replay", bags["mcap"], "--out", tmp_path / "o5", "--semantics", "net", "--seg-checkpoint",
            tmp_path / "none.safetensors", "--quiet")
     assert r.returncode == 2 and "segmentation weights not found" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_replay_segments_by_default_when_the_bag_has_colour(tmp_path):
+    import dataclasses
+
+    from jointfusion_ros.data.bags import write_bag
+
+    frames = room_frames(n=8, size=64, with_semantics=False)
+    bags = {"colour": write_bag(tmp_path / "colour", frames),
+            "depth_only": write_bag(tmp_path / "depth_only", [dataclasses.replace(f, rgb=None) for f in frames])}
+    labelled = {}
+    for key, bag in bags.items():
+        r = jf("replay", bag, "--out", tmp_path / f"out_{key}", "--voxel-size", "0.04", "--min-weight", "0.5",
+               "--quiet")
+        assert r.returncode == 0, r.stderr
+        mesh = read_labelled_ply(tmp_path / f"out_{key}" / "mesh.ply")
+        assert mesh.n_faces > 100
+        labelled[key] = float((mesh.labels > 0).mean())
+    assert labelled["colour"] > 0.9 and labelled["depth_only"] == 0.0  # the shipped segmenter, or no semantics
