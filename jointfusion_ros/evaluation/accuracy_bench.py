@@ -344,8 +344,9 @@ def semantic_table(rows: list[dict], names: tuple[str, ...]) -> str:
 
 
 def write_report(out: Path, rows: list[dict], results: list[SceneResult], settings: dict) -> str:
-    """accuracy.json / .md, outlier_sweep.png, and per semantic method iou_<method>.png beside
-    the upper bound (classic fusion with ground-truth labels) when that row is there."""
+    """accuracy.json / .md, outlier_sweep.png, and per predicted-semantics method
+    iou_<method>.png beside its upper bound (the same fusion with ground-truth labels, else classic
+    fusion with them) when that row is there."""
     from jointfusion_ros.evaluation.figures import plot_iou_bars
 
     out.mkdir(parents=True, exist_ok=True)
@@ -356,10 +357,13 @@ def write_report(out: Path, rows: list[dict], results: list[SceneResult], settin
                                                    "scenes": [dataclasses.asdict(r) for r in results]}, indent=1))
     (out / "accuracy.md").write_text(table + "\n" + ("\n3D IoU per class (seen surface):\n\n" + sem + "\n" if sem else ""))
     plot_sweep(rows, out / "outlier_sweep.png")
-    upper = next((r["per_class_iou"] for r in rows if r["method"] == UPPER_BOUND and r.get("per_class_iou")), None)
-    for r in rows:
-        if r.get("per_class_iou") and r["method"] != UPPER_BOUND and "semantics" in r["method"]:
-            slug = "".join(ch if ch.isalnum() else "_" for ch in r["method"]).strip("_")
-            plot_iou_bars(label_map.names, tuple(r["per_class_iou"]), out / f"iou_{slug}.png",
-                          tuple(upper) if upper else None, label_map.palette())
+    by_name = {r["method"]: r for r in rows if r.get("per_class_iou")}
+    for r in by_name.values():
+        if "predicted semantics" not in r["method"]:
+            continue
+        # the upper bound of the same geometry (ground-truth labels), else classic fusion's
+        twin = by_name.get(r["method"].replace("predicted semantics", "GT semantics"), by_name.get(UPPER_BOUND))
+        slug = "_".join("".join(ch if ch.isalnum() else " " for ch in r["method"]).split())
+        plot_iou_bars(label_map.names, tuple(r["per_class_iou"]), out / f"iou_{slug}.png",
+                      tuple(twin["per_class_iou"]) if twin else None, label_map.palette())
     return table + ("\n\n" + sem if sem else "")

@@ -105,7 +105,8 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
     if variant is not None and config.variant != variant:
         raise CheckpointError(f"{path}: holds fusion {config.variant}, not {variant}")
     if truncation_m is not None and abs(config.truncation_m - truncation_m) > 1e-9:
-        raise CheckpointError(f"{path}: trained for truncation {config.truncation_m} m, the map uses {truncation_m} m")
+        raise CheckpointError(f"{path}: trained for truncation {config.truncation_m} m, the map uses {truncation_m} m "
+                              "(use that truncation, or classic fusion: fusion tsdf)")
     if voxel_size_m is not None and abs(voxel_size_m - config.voxel_size_m) > 1e-9:
         logging.getLogger("jointfusion").warning(
             "%s was trained at %g m voxels; using it at %g m", path.name, config.voxel_size_m, voxel_size_m)

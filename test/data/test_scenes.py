@@ -90,7 +90,7 @@ def test_make_scene_writes_a_bag_that_replays(tmp_path):
     manifest = json.loads((tmp_path / "s" / "manifest.json").read_text())
     assert manifest["frames"] == 8 and manifest["noise"] == "kinect"
     r = subprocess.run(cmd + ["replay", str(tmp_path / "s" / "bag"), "--out", str(tmp_path / "o"), "--voxel-size",
-                              "0.04", "--truncation", "0.12", "--min-weight", "0.2", "--semantics", "topic",
+                              "0.04", "--truncation", "0.12", "--min-weight", "0.2", "--semantics", "topic", "--fusion", "tsdf",
                               "--quiet"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())

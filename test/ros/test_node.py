@@ -29,7 +29,8 @@ def _wait_integrated(listener, n, timeout=90.0):
 
 def test_bag_replay_drives_the_node(room, tmp_path):
     domain = random_domain()
-    params = dict(BASE, queue_policy="all", semantics="topic", output_dir=str(tmp_path / "saved"))
+    # classic fusion: this test is about the node's plumbing (the learned default has its own test below)
+    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="topic", output_dir=str(tmp_path / "saved"))
     listener = Listener(domain)
     listener.subscribe_outputs()
     with NodeProcess(domain, params, tmp_path / "node.log") as node:
@@ -85,7 +86,8 @@ def test_bag_replay_drives_the_node(room, tmp_path):
     out = tmp_path / "offline"
     cmd = [sys.executable, "-m", "jointfusion_ros.cli"]
     r = subprocess.run(cmd + ["replay", str(room["bag"]), "--out", str(out), "--voxel-size", "0.02", "--min-weight",
-                              "0.5", "--semantics", "topic", "--quiet"], capture_output=True, text=True, timeout=300)
+                              "0.5", "--semantics", "topic", "--fusion", "tsdf", "--quiet"], capture_output=True,
+                       text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     evals = []
     for mesh in (tmp_path / "saved" / "mesh.ply", out / "mesh.ply"):
