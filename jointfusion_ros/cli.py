@@ -176,13 +176,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not Path(args.bag).exists():
         raise CliError(f"bag not found: {args.bag}")
     try:
-        if args.semantics == "auto":  # the segmenter when the bag has colour images
-            found = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic)
-            args.semantics = "net" if found.color else "none"
-            if not found.color:
-                logging.getLogger("jointfusion").info("no colour image topic: mapping without semantics")
         topics = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic,
-                               args.semantics)
+                               "none" if args.semantics == "auto" else args.semantics)
+        if args.semantics == "auto":  # the segmenter when the bag has colour images
+            args.semantics = "net" if topics.color else "none"
+            if not topics.color:
+                logging.getLogger("jointfusion").info("no colour image topic: mapping without semantics")
         config = MapperConfig(
             map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
             integrator=IntegratorConfig(fusion=args.fusion),

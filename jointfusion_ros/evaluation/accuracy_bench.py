@@ -174,7 +174,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
     label_map = load_label_map()
     test = render_frames(seed, st.n_frames, st.size, st.noise)
     gt = scene_gt_mesh(test.scene, 0.02, label_map.palette())
-    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, st.samples, seed=0)  # as mesh_distances samples
+    gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, st.samples, seed=0)
     gt_lab = gt.labels[gt.faces[gt_face, 0]]
     seen = seen_mask(gt_pts, np.asarray(test.frames[0].K), [np.asarray(f.T_W_C) for f in test.frames], test.clean_depths,
                      st.max_depth_m)
@@ -191,7 +191,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
             if progress is not None:
                 progress.update(1)
         mesh = mapper.extract_mesh()
-        d = mesh_distances(mesh.vertices, mesh.faces, gt.vertices, gt.faces, st.samples)
+        d = mesh_distances(mesh.vertices, mesh.faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
         geo = geometry_scores(d.d_pred, d.d_gt[seen])
         room = geometry_scores(d.d_pred, d.d_gt)
         thin_r = 100.0 * float(np.mean(d.d_gt[thin] < 0.01)) if thin.any() else float("nan")
@@ -207,7 +207,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
                 continue
             mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
             m = mapper.extract_mesh()
-            dw = mesh_distances(m.vertices, m.faces, gt.vertices, gt.faces, st.samples)
+            dw = mesh_distances(m.vertices, m.faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
             s = geometry_scores(dw.d_pred, dw.d_gt[seen], (0.01,))
             sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]]
         results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin_r,

@@ -154,10 +154,11 @@ class MeshDistances:
 
 
 def mesh_distances(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
-                   n_samples: int = 200000, seed: int = 0) -> MeshDistances:
+                   n_samples: int = 200000, seed: int = 0, gt_points: np.ndarray | None = None) -> MeshDistances:
     """Uniform surface samples of each mesh (the predicted one may be a point set without
-    faces), measured to the other's surface."""
-    gt_pts, _ = sample_surface(gt_vertices, gt_faces, n_samples, seed)
+    faces), measured to the other's surface. `gt_points` (M, 3): ground-truth samples drawn once
+    by the caller (e.g. to mask or label them), instead of drawing `n_samples` here."""
+    gt_pts = sample_surface(gt_vertices, gt_faces, n_samples, seed)[0] if gt_points is None else gt_points
     if pred_faces.shape[0]:
         pred_pts, pred_face = sample_surface(pred_vertices, pred_faces, n_samples, seed + 1)
     else:

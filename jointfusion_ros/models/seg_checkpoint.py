@@ -25,9 +25,14 @@ def save_seg_net(path: str | Path, net: SegNet, info: dict | None = None) -> Non
                                       "depth_scale_m": cfg.depth_scale_m}, info)
 
 
+def _weights_path(source: str | Path) -> Path:
+    """A shipped size name's weights file, or the path as given."""
+    return shipped_seg_weights(str(source)) if str(source) in SIZES else Path(source)
+
+
 def seg_focal_px(source: str | Path) -> float | None:
     """The focal length (pixels) of the images a weights file was trained on, if recorded."""
-    path = shipped_seg_weights(str(source)) if str(source) in SIZES else Path(source)
+    path = _weights_path(source)
     _, info = read_weights_metadata(path, FORMAT, "segmentation")
     focal = info.get("focal_px")
     return float(focal) if isinstance(focal, (int, float)) and focal > 0 else None
@@ -35,7 +40,7 @@ def seg_focal_px(source: str | Path) -> float | None:
 
 def load_seg_net(source: str | Path, device: str | torch.device = "cpu") -> SegNet:
     """A segmentation network in eval mode from a weights file or a shipped size name."""
-    path = shipped_seg_weights(str(source)) if str(source) in SIZES else Path(source)
+    path = _weights_path(source)
     config, _ = read_weights_metadata(path, FORMAT, "segmentation")
     try:
         cfg = SegNetConfig(**config)

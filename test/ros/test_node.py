@@ -1,5 +1,6 @@
 """The mapper node over real DDS on loopback (random ROS_DOMAIN_ID per test)."""
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -27,16 +28,27 @@ def _wait_integrated(listener, n, timeout=90.0):
     return listener.spin_until(lambda: int(listener.diagnostics.get("frames_integrated", 0)) >= n, timeout)
 
 
-def test_bag_replay_drives_the_node(room, tmp_path):
+@contextlib.contextmanager
+def _node_playing(tmp_path, params, bag, rate):
+    """The node started with `params` and discovered, then `bag` played into it at `rate`.
+    Yields (domain, node, listener); the listener is closed afterwards."""
     domain = random_domain()
-    # classic fusion: this test is about the node's plumbing (the learned default has its own test below)
-    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="topic", output_dir=str(tmp_path / "saved"))
     listener = Listener(domain)
     listener.subscribe_outputs()
-    with NodeProcess(domain, params, tmp_path / "node.log") as node:
-        assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
-        r = play(room["bag"], domain, rate=1.0)
-        assert r.returncode == 0, r.stderr
+    try:
+        with NodeProcess(domain, params, tmp_path / "node.log") as node:
+            assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
+            r = play(bag, domain, rate=rate)
+            assert r.returncode == 0, r.stderr
+            yield domain, node, listener
+    finally:
+        listener.close()
+
+
+def test_bag_replay_drives_the_node(room, tmp_path):
+    # classic fusion: this test is about the node's plumbing (the learned default has its own test below)
+    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="topic", output_dir=str(tmp_path / "saved"))
+    with _node_playing(tmp_path, params, room["bag"], 1.0) as (domain, node, listener):
         assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
         assert listener.spin_until(lambda: listener.mesh_msgs > 0 and listener.points is not None
                                    and listener.occupancy is not None, 20)
@@ -80,7 +92,6 @@ def test_bag_replay_drives_the_node(room, tmp_path):
         res = listener.trigger("/mapper/reset")
         assert res.success
         assert listener.spin_until(lambda: listener.diagnostics.get("blocks_allocated") == "0", 10)
-    listener.close()
 
     # the saved map scores as the offline replay of the same bag
     out = tmp_path / "offline"
@@ -109,19 +120,12 @@ def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
 
     frames, gt = scene_frames(seed=100, n=10, size=128)
     bag = write_bag(tmp_path / "scene", frames)
-    domain = random_domain()
     params = dict(BASE, queue_policy="all", semantics="net")
-    listener = Listener(domain)
-    listener.subscribe_outputs()
-    with NodeProcess(domain, params, tmp_path / "node.log") as node:
-        assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
-        r = play(bag, domain, rate=1.0)
-        assert r.returncode == 0, r.stderr
+    with _node_playing(tmp_path, params, bag, 1.0) as (_, node, listener):
         assert _wait_integrated(listener, 10), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
         listener.points = None
         assert listener.spin_until(lambda: listener.points is not None and len(listener.markers) > 0, 20)
         assert node.alive() and listener.diagnostics["frames_dropped"] == "0"
-    listener.close()
     cloud = points_from_pointcloud2(listener.points)
     xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
     d, idx = cKDTree(gt.vertices).query(xyz)
@@ -135,15 +139,9 @@ def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
 
 
 def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
-    domain = random_domain()
     fast = make_room_bag(tmp_path / "fast", n=24, size=128, period_ns=50_000_000, with_semantics=False)
     params = dict(BASE, voxel_size_m=0.01, queue_policy="latest", save_on_shutdown=True, output_dir=str(tmp_path / "o"))
-    listener = Listener(domain)
-    listener.subscribe_outputs()
-    with NodeProcess(domain, params, tmp_path / "node.log") as node:
-        assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
-        r = play(fast, domain, rate=4.0)
-        assert r.returncode == 0, r.stderr
+    with _node_playing(tmp_path, params, fast, 4.0) as (_, node, listener):
         # (a frame the worker is integrating has left the queue but is not counted yet)
         assert listener.spin_until(lambda: int(listener.diagnostics.get("dropped_backlog", 0)) > 0
                                    and listener.diagnostics.get("queue_length") == "0"
@@ -152,7 +150,6 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
         integrated = int(listener.diagnostics["frames_integrated"])
         assert 0 < integrated < 24
         log = node.stop(sig=signal.SIGTERM)
-    listener.close()
     assert node.proc.returncode == 0
     assert "frames integrated" in log and (tmp_path / "o" / "map.npz").is_file()  # saved on SIGTERM
     # a saved map is loaded at start, and mapping goes on from it
