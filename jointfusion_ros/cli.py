@@ -16,6 +16,7 @@ from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfi
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.core.mapper import Mapper, MapFileError
+from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.data import analytic
 from jointfusion_ros.outputs import stage_table, write_outputs
 from jointfusion_ros.resources import load_label_map
@@ -73,7 +74,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         mapper = Mapper(config, label_map, fusion=make_fusion(config))
     except CheckpointError as exc:
         raise CliError(str(exc)) from None
-    stats = replay(str(bag), mapper, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
+    with reproducible():
+        stats = replay(str(bag), mapper, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
     paths = write_outputs(mapper, out, stats)
     mesh = mapper.extract_mesh()
     if mesh.n_vertices == 0:
@@ -198,8 +200,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
             from jointfusion_ros.models.segmenter import Segmenter
 
             label_frame = Segmenter(source=args.seg_checkpoint or "light", device=args.device).label_frame
-        stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
-                       label_frame=label_frame)
+        with reproducible():  # bit-identical maps from run to run
+            stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
+                           label_frame=label_frame)
     except (BagError, CheckpointError) as exc:
         raise CliError(str(exc)) from None
     write_outputs(mapper, args.out, stats)

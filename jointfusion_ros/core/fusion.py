@@ -11,8 +11,6 @@ from typing import Protocol
 
 import torch
 
-from jointfusion_ros.core.reproducible import reproducible
-
 
 @dataclass(frozen=True)
 class FusionInputs:
@@ -143,7 +141,7 @@ class NetworkFusion:
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         if inputs is None:
             raise ValueError("network fusion needs extracted inputs")
-        with torch.no_grad(), reproducible():
+        with torch.no_grad():
             out = self.net(inputs)
         expected = tuple(inputs.values.shape)
         if tuple(out.shape) != expected:

@@ -1,10 +1,11 @@
-"""Bit-reproducible CPU inference.
+"""Bit-reproducible CPU inference for the offline commands.
 
-oneDNN (PyTorch's CPU convolution backend) may pick kernels whose float rounding depends on where
-the buffers happen to lie in memory, so the same frames give maps that differ by one float16 step
-in a few thousand voxels from one process to the next (seen with `replay`: a longer output path
-was enough). Its deterministic mode removes that; the fusion and segmentation networks run
-inside `reproducible()`.
+oneDNN (PyTorch's default CPU convolution backend) may pick kernels whose float rounding depends on
+where buffers happen to lie in memory: the same bag replayed with a longer `--out` path gave maps
+that differed by one float16 step in a few thousand voxels. Its `deterministic` flag did not remove
+that (a fresh clone still differed); PyTorch's native convolutions did, in every trial. `replay`
+and `demo` therefore map inside `reproducible()`; the node keeps the faster oneDNN kernels (a live
+stream is not replayable bit for bit anyway).
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ import torch
 
 @contextlib.contextmanager
 def reproducible() -> Iterator[None]:
-    """Run the block with oneDNN's deterministic algorithms, then restore the previous setting."""
-    previous = torch.backends.mkldnn.deterministic
-    torch.backends.mkldnn.deterministic = True
+    """Run the block with oneDNN switched off (native kernels), then restore the previous setting."""
+    previous = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False
     try:
         yield
     finally:
-        torch.backends.mkldnn.deterministic = previous
+        torch.backends.mkldnn.enabled = previous

@@ -8,7 +8,6 @@ import torch
 import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
-from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
 from jointfusion_ros.models.segmentation import SegNet
 
@@ -69,13 +68,11 @@ class Segmenter:
         d = depth_m.to(self.device)[None, None].float()
         size = self.working_size(h, w, fx_px)
         if size == (h, w):
-            with reproducible():
-                label, conf = self.net.predict(x, d)
+            label, conf = self.net.predict(x, d)
             return label[0].cpu(), conf[0].cpu()
         x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
         d = F.interpolate(d, size=size, mode="nearest")
-        with reproducible():
-            prob = torch.softmax(self.net(x, d)[0], dim=1)
+        prob = torch.softmax(self.net(x, d)[0], dim=1)
         prob = F.interpolate(prob, size=(h, w), mode="bilinear", align_corners=False)
         conf, label = prob.max(dim=1)
         return label[0].cpu(), conf[0].cpu()
