@@ -20,6 +20,9 @@ mapper:
     max_depth_m: 5.0  # depths above are invalid [m] [ro]
     semantics: "net"  # net (own segmenter, needs color_topic) | topic (label and confidence images from topics) | none [ro]
     seg_checkpoint: ""  # segmentation weights for semantics net; empty = the shipped light net [ro]
+    seg_flip: true  # semantics net also segments the mirrored image and averages (about 1.4x its time) [ro]
+    label_update: "max"  # voxel label rule: max (most confident label, published) | vote (confidence-weighted running vote) [ro]
+    label_score_max: 100.0  # cap of the vote rule's score, so that old labels can be outvoted [ro]
     label_map: "scannet20"  # label map name (config/labels/NAME.yaml) or path [ro]
     min_weight: 2.0  # outlier filter: voxels with less accumulated weight are not meshed
     color_mode: "label"  # mesh and point colours: label (palette) | rgb (fused colour)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.config import LABEL_UPDATES, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.core.mapper import Mapper, MapFileError
@@ -186,7 +186,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 logging.getLogger("jointfusion").info("no colour image topic: mapping without semantics")
         config = MapperConfig(
             map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
-            integrator=IntegratorConfig(fusion=args.fusion),
+            integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
@@ -199,7 +199,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if args.semantics == "net":
             from jointfusion_ros.models.segmenter import Segmenter
 
-            label_frame = Segmenter(source=args.seg_checkpoint or "light", device=args.device).label_frame
+            label_frame = Segmenter(source=args.seg_checkpoint or "light", device=args.device,
+                                    flip=args.seg_flip).label_frame
         with reproducible():  # bit-identical maps from run to run
             stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
                            label_frame=label_frame)
@@ -290,6 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--min-weight", type=float, default=2.0, help="outlier filter weight (default: 2.0)")
     rep.add_argument("--label-vote", type=int, default=0,
                      help="label cleaning at meshing: majority of the (2r+1)^3 neighbouring voxels (default: 0 = off)")
+    rep.add_argument("--label-update", default="max", choices=list(LABEL_UPDATES),
+                     help="voxel label rule: max (most confident label, published; default) or vote "
+                          "(confidence-weighted running vote)")
+    rep.add_argument("--no-seg-flip", dest="seg_flip", action="store_false",
+                     help="segment each image once (default: also the mirrored image, averaged)")
     rep.add_argument("--color-mode", default="label", choices=["label", "rgb"], help="mesh colours (default: label)")
     rep.add_argument("--label-map", default="scannet20", help="label map name or path (default: scannet20)")
     rep.add_argument("--device", default="cpu", help="compute device (default: cpu)")
@@ -358,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "+net: the segmentation network's labels")
     acc.add_argument("--seg-weights", default="light",
                      help="segmentation weights for +net methods: light (shipped) or a .safetensors path")
+    acc.add_argument("--no-seg-flip", dest="seg_flip", action="store_false",
+                     help="+net methods segment each image once (default: also mirrored, averaged)")
     acc.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104], help="test scene seeds")
     acc.add_argument("--frames", type=int, default=60, help="frames per scene (default: 60)")
     acc.add_argument("--size", type=int, default=256, help="image size (default: 256)")
@@ -381,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="sizes of the held-out images, 90 degree field of view (default: 128 256)")
     seg.add_argument("--per-scene", type=int, default=6, help="held-out images per test scene (default: 6)")
     seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5)")
+    seg.add_argument("--flip", default="on", choices=["on", "off", "both"],
+                     help="mirrored-image averaging: on (the default of the node and replay), off, or both rows")
     seg.add_argument("--device", default="cpu", help="compute device (default: cpu)")
     seg.add_argument("--out", default=None, help="write the rows as JSON here")
     seg.set_defaults(func=evaluation_commands.cmd_bench_seg)

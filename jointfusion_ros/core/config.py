@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 STORAGE_DTYPES = ("float16", "float32")
 STORAGE_LOCATIONS = ("host", "device")
+LABEL_UPDATES = ("max", "vote")
 FUSION_MODES = ("tsdf", "v1", "v2", "v3")
 COLOR_MODES = ("label", "rgb")
 
@@ -88,6 +89,13 @@ class IntegratorConfig:
         min_depth_m: depths below this are invalid.
         max_depth_m: depths above this are invalid (also bounds the per-frame work).
         ray_chunk: rays processed at once (bounds peak memory at large inputs).
+        label_update: the per-voxel label rule. "max" (published): the frame's label replaces
+            the stored one when its confidence is at least the stored score, and the score
+            becomes the larger of both. "vote": a confidence-weighted running vote in the same
+            two fields: a frame that agrees adds its confidence to the score, one that disagrees
+            subtracts it, and the label flips when the score would go negative (the weighted
+            majority of a sequence whenever one label holds more than half of the weight).
+        label_score_max: the vote score is clamped here, so that old evidence can be outvoted.
     """
 
     fusion: str = "tsdf"
@@ -99,6 +107,8 @@ class IntegratorConfig:
     min_depth_m: float = 0.05
     max_depth_m: float = 5.0
     ray_chunk: int = 32768
+    label_update: str = "max"
+    label_score_max: float = 100.0
 
     def __post_init__(self) -> None:
         if self.fusion not in FUSION_MODES:
@@ -117,6 +127,10 @@ class IntegratorConfig:
             )
         if self.ray_chunk < 1:
             raise ValueError(f"ray_chunk must be positive, got {self.ray_chunk}")
+        if self.label_update not in LABEL_UPDATES:
+            raise ValueError(f"label_update must be one of {LABEL_UPDATES}, got {self.label_update!r}")
+        if not 1.0 <= self.label_score_max <= 60000.0:
+            raise ValueError(f"label_score_max must be in [1, 60000] (float16 storage), got {self.label_score_max}")
 
 
 @dataclass(frozen=True)

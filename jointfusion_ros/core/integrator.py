@@ -4,9 +4,11 @@ Extraction reads, for every ray sample, the trilinear interpolation of the map's
 weights. Integration is its exact adjoint: each sample's observation is splatted to the same 8
 corners with the same weights into a running weighted average,
 `V <- (W V + sum w v) / (W + sum w)`, `W <- min(W + sum w, max_weight)`. Several rays touching a
-voxel in one frame are summed (`index_add_`), never raced. The semantic update keeps per voxel
-the most confident label: the frame's best (score, label) per voxel wins over the stored one
-when its score is at least the stored score (ties between rays: the smaller id wins).
+voxel in one frame are summed (`index_add_`), never raced. The semantic update takes per voxel
+the frame's best (confidence, label) (ties between rays: the smaller id wins), then applies the
+configured rule (`IntegratorConfig.label_update`): "max" keeps the most confident label (the
+frame wins when its confidence is at least the stored score), "vote" a confidence-weighted
+running vote.
 
 Speed: all 8 corners of a sample lie in the one-voxel-padded block of its floor voxel, so their
 padded indices are the floor voxel's plus 8 constants; a per-frame table maps padded indices to
@@ -324,10 +326,15 @@ class Integrator:
             key = acc.sem_key[seen]
             frame_score = (key >> 16).to(torch.float32) / _SCORE_SCALE
             frame_label = 65535 - (key & 0xFFFF)
-            stored = S[seen]
-            wins = frame_score >= stored
-            L[seen] = torch.where(wins, frame_label, L[seen])
-            S[seen] = torch.maximum(stored, frame_score)
+            stored, stored_label = S[seen], L[seen]
+            if self.config.label_update == "vote":
+                signed = torch.where(frame_label == stored_label, stored + frame_score, stored - frame_score)
+                L[seen] = torch.where(signed < 0, frame_label, stored_label)
+                S[seen] = signed.abs().clamp_max(self.config.label_score_max)
+            else:
+                wins = frame_score >= stored
+                L[seen] = torch.where(wins, frame_label, stored_label)
+                S[seen] = torch.maximum(stored, frame_score)
 
 
 def _with_void_row(ws: WorkingSet, truncation_m: float) -> WorkingSet:

@@ -58,6 +58,8 @@ class ReferenceMap:
         labels: np.ndarray | None = None,
         confidence: np.ndarray | None = None,
         label_band_vox: float = 2.0,
+        label_update: str = "max",
+        label_score_max: float = 100.0,
     ) -> None:
         """Integrate N rays: points (N, 3), dirs (N, 3), offsets (T,), observations (N, T)."""
         acc_w: dict[Voxel, float] = defaultdict(float)
@@ -82,6 +84,15 @@ class ReferenceMap:
             self.values[voxel] = (W * V + acc_wv[voxel]) / (W + sw)
             self.weights[voxel] = min(W + sw, self.max_weight)
         for voxel, (score, neg_label) in best.items():
-            if score >= self.scores.get(voxel, 0.0):
+            stored, stored_label = self.scores.get(voxel, 0.0), self.labels.get(voxel, 0)
+            if label_update == "vote":
+                signed = stored + score if -neg_label == stored_label else stored - score
+                if signed < 0:
+                    self.labels[voxel] = -neg_label
+                else:
+                    self.labels[voxel] = stored_label
+                self.scores[voxel] = min(abs(signed), label_score_max)
+                continue
+            if score >= stored:
                 self.labels[voxel] = -neg_label
-            self.scores[voxel] = max(score, self.scores.get(voxel, 0.0))
+            self.scores[voxel] = max(score, stored)

@@ -8,7 +8,8 @@ ground-truth surface that the trajectory saw (`visibility.seen_mask`); the recal
 room is kept beside it (`recall_room`). Methods are written `NAME[+gt|+net][@WEIGHTS]`: `tsdf`
 (classic), `v1`/`v2`/`v3` (shipped weights, or WEIGHTS); `+gt` = frames carry the ground-truth
 label image, `+net` = the segmentation network's labels and confidences (semantic input of the
-network and label fusion).
+network and label fusion); `/vote` = the map's labels by the confidence-weighted vote instead of
+the published most-confident rule (`IntegratorConfig.label_update`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.config import LABEL_UPDATES, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.analytic import pinhole
@@ -43,18 +44,23 @@ class Method:
     fusion: str
     semantics: str = "none"  # none | gt | net
     checkpoint: str | None = None
+    label_update: str = "max"  # IntegratorConfig.label_update
 
     @staticmethod
     def parse(text: str) -> "Method":
+        """`NAME[+gt|+net][/max|/vote][@WEIGHTS]`, e.g. `tsdf+net/vote` or `v1@runs/v1/fusion_v1.safetensors`."""
         name, _, ckpt = text.partition("@")
+        name, _, rule = name.partition("/")
         fusion, _, sem = name.partition("+")
-        if fusion not in ("tsdf", "v1", "v2", "v3") or sem not in ("", "gt", "net"):
-            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][@WEIGHTS], NAME one of tsdf, v1, v2, v3")
-        return Method(fusion, sem or "none", ckpt or None)
+        if fusion not in ("tsdf", "v1", "v2", "v3") or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES):
+            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][@WEIGHTS], NAME one of tsdf, v1, "
+                             "v2, v3")
+        return Method(fusion, sem or "none", ckpt or None, rule or "max")
 
     @property
     def label(self) -> str:
         s = self.fusion + {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
+        s += f" ({self.label_update} rule)" if self.label_update != "max" else ""
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
 
@@ -88,6 +94,7 @@ class BenchSettings:
     device: str = "cpu"
     max_depth_m: float = 5.0
     seg_weights: str = "light"
+    seg_flip: bool = True
 
 
 @dataclass(frozen=True)
@@ -115,7 +122,8 @@ def render_frames(seed: int, n_frames: int, size: int, noise: str) -> TestScene:
 
 def _config(method: Method, settings: BenchSettings, min_weight: float) -> MapperConfig:
     return MapperConfig(map=MapConfig(voxel_size_m=settings.voxel_size_m, device=settings.device),
-                        integrator=IntegratorConfig(fusion=method.fusion, max_depth_m=settings.max_depth_m),
+                        integrator=IntegratorConfig(fusion=method.fusion, max_depth_m=settings.max_depth_m,
+                                                    label_update=method.label_update),
                         mesh=MeshConfig(min_weight=min_weight))
 
 
@@ -131,8 +139,9 @@ def _strip_labels(f: Frame) -> Frame:
 class _FrameSets:
     """The frames each semantic source feeds the mapper (segmented once, shared by methods)."""
 
-    def __init__(self, frames: list[Frame], seg_weights: str, device: str) -> None:
-        self.frames, self.seg_weights, self.device = frames, seg_weights, device
+    def __init__(self, frames: list[Frame], settings: BenchSettings) -> None:
+        self.frames, self.seg_weights, self.device, self.flip = frames, settings.seg_weights, settings.device, \
+            settings.seg_flip
         self._sets: dict[str, list[Frame]] = {"gt": frames}
 
     def get(self, semantics: str) -> list[Frame]:
@@ -142,7 +151,7 @@ class _FrameSets:
             else:
                 from jointfusion_ros.models.segmenter import Segmenter
 
-                seg = Segmenter(source=self.seg_weights, device=self.device)
+                seg = Segmenter(source=self.seg_weights, device=self.device, flip=self.flip)
                 self._sets[semantics] = [seg.label_frame(_strip_labels(f)) for f in self.frames]
         return self._sets[semantics]
 
@@ -157,7 +166,7 @@ def method_parameters(method: Method, device: str = "cpu") -> int:
 def time_method(method: Method, frames: list[Frame], settings: BenchSettings, warmup: int = 2) -> float:
     """Median milliseconds per frame (fusion and integration) over `frames` after `warmup`."""
     mapper = _mapper(method, settings, settings.min_weight, load_label_map())
-    frames = _FrameSets(frames, settings.seg_weights, settings.device).get(method.semantics)
+    frames = _FrameSets(frames, settings).get(method.semantics)
     times = []
     for f in frames:
         t0 = time.perf_counter()
@@ -179,7 +188,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
     seen = seen_mask(gt_pts, np.asarray(test.frames[0].K), [np.asarray(f.T_W_C) for f in test.frames], test.clean_depths,
                      st.max_depth_m)
     thin = (gt.confidence[gt.faces[gt_face]] >= 0.5).all(axis=1) & seen
-    frame_sets = _FrameSets(test.frames, st.seg_weights, st.device)
+    frame_sets = _FrameSets(test.frames, st)
     results = []
     for method in methods:
         mapper = _mapper(method, st, st.min_weight, label_map)
@@ -362,7 +371,8 @@ def write_report(out: Path, rows: list[dict], results: list[SceneResult], settin
         if "predicted semantics" not in r["method"]:
             continue
         # the upper bound of the same geometry (ground-truth labels), else classic fusion's
-        twin = by_name.get(r["method"].replace("predicted semantics", "GT semantics"), by_name.get(UPPER_BOUND))
+        twin_name = r["method"].replace("predicted semantics", "GT semantics")
+        twin = by_name.get(twin_name, by_name.get(twin_name.replace(" (vote rule)", ""), by_name.get(UPPER_BOUND)))
         slug = "_".join("".join(ch if ch.isalnum() else " " for ch in r["method"]).split())
         plot_iou_bars(label_map.names, tuple(r["per_class_iou"]), out / f"iou_{slug}.png",
                       tuple(twin["per_class_iou"]) if twin else None, label_map.palette())

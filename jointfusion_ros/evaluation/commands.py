@@ -91,7 +91,8 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
         logging.getLogger("jointfusion").warning("seeds below 100 are training scenes: not a fair test")
     settings = ab.BenchSettings(n_frames=args.frames, size=args.size, noise=args.noise, voxel_size_m=args.voxel_size,
                                 min_weight=args.min_weight, sweep=tuple(args.sweep), samples=args.samples,
-                                device=args.device, max_depth_m=args.max_depth, seg_weights=args.seg_weights)
+                                device=args.device, max_depth_m=args.max_depth, seg_weights=args.seg_weights,
+                                seg_flip=args.seg_flip)
     out = Path(args.out)
     fps_path = out / "fps.json"
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
@@ -168,16 +169,18 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
     from jointfusion_ros.training.seg_trainer import SegTrainConfig, validation_images
 
     rows = []
-    for source in args.nets:
+    flips = {"on": (True,), "off": (False,), "both": (True, False)}[args.flip]
+    for source, flip in [(n, f) for n in args.nets for f in flips]:
         try:
             if source.startswith("untrained:"):
-                seg = Segmenter(SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval(), device=args.device)
+                seg = Segmenter(SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval(), device=args.device,
+                                flip=flip)
             else:
-                seg = Segmenter(source=source, device=args.device)
+                seg = Segmenter(source=source, device=args.device, flip=flip)
         except CheckpointError as exc:
             raise CliError(str(exc)) from None
         net = seg.net
-        row = {"net": source, "size": net.config.size, "parameters": sum(p.numel() for p in net.parameters()),
+        row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size, "parameters": sum(p.numel() for p in net.parameters()),
                "focal_px": seg.focal_px, "miou": {}, "per_class_iou": {}}
         if not source.startswith("untrained:"):
             for size in args.image_sizes:

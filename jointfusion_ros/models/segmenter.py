@@ -29,10 +29,12 @@ class Segmenter:
         device: where to run it.
         focal_px: the working focal length in pixels; None = the one recorded with the weights
             (images are used as they are when neither gives one).
+        flip: also segment the mirrored image and average the two probability maps (the
+            training saw mirrored images; one batch of two, about 1.4x the time on CPU).
     """
 
     def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu",
-                 focal_px: float | None = None) -> None:
+                 focal_px: float | None = None, flip: bool = True) -> None:
         self.net = net if net is not None else load_seg_net(source, device)
         self.net.eval()
         self.device = device
@@ -41,6 +43,7 @@ class Segmenter:
         if focal_px is not None and not focal_px > 0:
             raise ValueError(f"focal_px must be positive, got {focal_px}")
         self.focal_px = focal_px
+        self.flip = flip
 
     def working_size(self, height: int, width: int, fx_px: float | None) -> tuple[int, int]:
         """The (height, width) an image of this size and focal length is segmented at."""
@@ -67,13 +70,16 @@ class Segmenter:
         x = rgb.to(self.device).permute(2, 0, 1)[None].float() / 255.0
         d = depth_m.to(self.device)[None, None].float()
         size = self.working_size(h, w, fx_px)
-        if size == (h, w):
-            label, conf = self.net.predict(x, d)
-            return label[0].cpu(), conf[0].cpu()
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
-        d = F.interpolate(d, size=size, mode="nearest")
-        prob = torch.softmax(self.net(x, d)[0], dim=1)
-        prob = F.interpolate(prob, size=(h, w), mode="bilinear", align_corners=False)
+        if size != (h, w):
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+            d = F.interpolate(d, size=size, mode="nearest")
+        if self.flip:
+            prob = torch.softmax(self.net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
+            prob = 0.5 * (prob[:1] + prob[1:].flip(-1))
+        else:
+            prob = torch.softmax(self.net(x, d)[0], dim=1)
+        if size != (h, w):
+            prob = F.interpolate(prob, size=(h, w), mode="bilinear", align_corners=False)
         conf, label = prob.max(dim=1)
         return label[0].cpu(), conf[0].cpu()
 

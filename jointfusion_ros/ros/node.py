@@ -75,7 +75,8 @@ class MapperNode(Node):
             if self.p["semantics"] == "net":
                 if not self.p["color_topic"]:
                     raise StartupError("semantics net needs a colour image: set color_topic")
-                self.segmenter = Segmenter(source=str(self.p["seg_checkpoint"]) or "light", device=config.map.device)
+                self.segmenter = Segmenter(source=str(self.p["seg_checkpoint"]) or "light", device=config.map.device,
+                                           flip=bool(self.p["seg_flip"]))
             self.mapper = Mapper(config, label_map, fusion=fusion)
             if self.mapper.fusion_semantics and self.p["semantics"] == "none":
                 self.get_logger().warning(f"fusion {config.integrator.fusion} takes a semantic input, but semantics is "

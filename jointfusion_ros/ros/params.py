@@ -41,6 +41,10 @@ PARAMS: tuple[Param, ...] = (
     Param("semantics", "net", "net (own segmenter, needs color_topic) | topic (label and confidence images from "
           "topics) | none", True),
     Param("seg_checkpoint", "", "segmentation weights for semantics net; empty = the shipped light net", True),
+    Param("seg_flip", True, "semantics net also segments the mirrored image and averages (about 1.4x its time)", True),
+    Param("label_update", "max", "voxel label rule: max (most confident label, published) | vote "
+          "(confidence-weighted running vote)", True),
+    Param("label_score_max", 100.0, "cap of the vote rule's score, so that old labels can be outvoted", True),
     Param("label_map", "scannet20", "label map name (config/labels/NAME.yaml) or path", True),
     # meshing and outputs
     Param("min_weight", 2.0, "outlier filter: voxels with less accumulated weight are not meshed"),
@@ -99,6 +103,8 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             classic_back_m=float(v["classic_back_m"]),
             min_depth_m=float(v["min_depth_m"]),
             max_depth_m=float(v["max_depth_m"]),
+            label_update=str(v["label_update"]),
+            label_score_max=float(v["label_score_max"]),
         ),
         mesh=MeshConfig(
             min_weight=float(v["min_weight"]),

@@ -96,6 +96,9 @@ def add_train_seg(sub: argparse._SubParsersAction) -> None:
                    help="rgb / depth: the unimodal first stage; rgbd: the fused model (default)")
     p.add_argument("--init-rgb", default=None, help="stage-1 RGB run's state.pt to initialise the RGB encoder")
     p.add_argument("--init-depth", default=None, help="stage-1 depth run's state.pt to initialise the depth encoder")
+    p.add_argument("--init", default=None,
+                   help="an earlier run's state.pt (same network) to start the whole network from: a fine-tuning "
+                        "stage with a fresh optimizer and schedule")
     p.add_argument("--steps", type=int, default=d.steps, help=f"optimizer steps (default: {d.steps})")
     p.add_argument("--batch", type=int, default=d.batch, help=f"images per step (default: {d.batch})")
     p.add_argument("--image-size", type=int, default=d.size, help=f"image width and height (default: {d.size})")
@@ -128,7 +131,8 @@ def cmd_train_seg(args: argparse.Namespace) -> int:
                      optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
                      val_every=args.val_every, seed=args.seed)
     summary = train_seg(config, args.out, device=args.device, resume=args.resume, init_rgb=args.init_rgb,
-                        init_depth=args.init_depth, max_minutes=args.max_minutes, progress=not args.quiet)
+                        init_depth=args.init_depth, max_minutes=args.max_minutes, progress=not args.quiet,
+                        init=args.init)
     if int(os.environ.get("RANK", 0)) == 0:
         print(json.dumps(summary))
     return 0

@@ -178,8 +178,13 @@ def validation_images(config: SegTrainConfig, per_scene: int = 6) -> list[tuple[
 
 def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", resume: bool = False,
               init_rgb: str | None = None, init_depth: str | None = None, max_minutes: float | None = None,
-              progress: bool = True) -> dict:
-    """Train a segmentation network; writes state.pt, log.csv, curves.png, seg_<size>.safetensors."""
+              progress: bool = True, init: str | None = None) -> dict:
+    """Train a segmentation network; writes state.pt, log.csv, curves.png, seg_<size>.safetensors.
+
+    `init_rgb` / `init_depth` start the fused model's encoders from the unimodal stage-1 runs;
+    `init` starts the whole network from an earlier run of the same network (a fine-tuning stage
+    with a fresh optimizer and schedule).
+    """
     from tqdm import tqdm
 
     from jointfusion_ros.models.seg_checkpoint import save_seg_net
@@ -198,6 +203,11 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
             st = torch.load(path, map_location=device, weights_only=True)
             missing = net.load_state_dict(encoder_state(_net_from_state(st), modality), strict=False)
             assert not missing.unexpected_keys
+    if init:
+        st = torch.load(init, map_location=device, weights_only=True)
+        if SegTrainConfig.from_json(st["config"]).net != config.net:
+            raise ValueError(f"{init}: the checkpoint's network differs from the one asked for")
+        net.load_state_dict(st["model"])
     params = [p for p in net.parameters() if p.requires_grad]
     opt = make_optimizer(config, params)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1 - u / config.steps) ** config.poly_power)
@@ -269,6 +279,7 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
         save_seg_net(out / f"seg_{config.net.size}_{config.net.modality}.safetensors", net,
                      {"steps": step, "seconds": round(seconds, 1), "device": summary["device"],
                       "focal_px": float(data.K[0, 0]),
+                      "init": {"model": init, "rgb": init_rgb, "depth": init_depth},
                       "train_config": json.loads(config.to_json())})
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
     distributed_run.finish(run)

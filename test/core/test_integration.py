@@ -1,9 +1,12 @@
-"""Extraction and integration: adjointness, agreement with the slow reference, weights."""
+"""Extraction and integration: adjointness, agreement with the slow reference, weights, labels."""
+
+import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
-from jointfusion_ros.core import Frame, MapConfig, Mapper, MapperConfig
+from jointfusion_ros.core import Frame, IntegratorConfig, MapConfig, Mapper, MapperConfig
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.fusion import ClassicFusion, NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.core.geometry import rays_from_depth
@@ -66,22 +69,32 @@ def _tiny_frame():
     return Frame(depth, K, T, labels=labels, confidence=conf)
 
 
-def test_fast_integration_matches_the_reference_implementation():
-    frame = _tiny_frame()
+def _relabelled(frame: Frame, old: int, new: int, conf_scale: float) -> Frame:
+    labels = frame.labels.clone()
+    labels[labels == old] = new
+    return dataclasses.replace(frame, labels=labels, confidence=frame.confidence * conf_scale)
+
+
+@pytest.mark.parametrize("label_update", ["max", "vote"])
+def test_fast_integration_matches_the_reference_implementation(label_update):
+    first = _tiny_frame()
+    # the sphere (label 5) is then seen twice as label 3, less confidently: labels flip or not
+    frames = [first, _relabelled(first, 5, 3, 0.7), _relabelled(first, 5, 3, 0.7)]
     vs, trunc = 0.02, 0.08
-    cfg = MapperConfig(map=MapConfig(voxel_size_m=vs, truncation_m=trunc, block_size=4, storage_dtype="float32"))
+    cfg = MapperConfig(map=MapConfig(voxel_size_m=vs, truncation_m=trunc, block_size=4, storage_dtype="float32"),
+                       integrator=IntegratorConfig(label_update=label_update, label_score_max=1.5))
     mapper = Mapper(cfg, label_map=LM)
-    for _ in range(2):
+    for frame in frames:
         mapper.integrate(frame)
     fusion = mapper.fusion
-    rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, 0.05, 5.0)
+    rays = rays_from_depth(first.depth_m, first.K, first.T_W_C, 0.05, 5.0)
     ref = ReferenceMap(vs, trunc, cfg.map.max_weight)
     obs = fusion.observations(rays.n, None, None).numpy()
-    labels = frame.labels.reshape(-1)[rays.pixel_index].numpy()
-    conf = frame.confidence.reshape(-1)[rays.pixel_index].numpy()
-    for _ in range(2):
+    for frame in frames:
+        labels = frame.labels.reshape(-1)[rays.pixel_index].numpy()
+        conf = frame.confidence.reshape(-1)[rays.pixel_index].numpy()
         ref.integrate(rays.points_W.numpy().astype(np.float64), rays.dirs_W.numpy().astype(np.float64),
-                      fusion.offsets_vox.numpy(), obs, labels, conf)
+                      fusion.offsets_vox.numpy(), obs, labels, conf, label_update=label_update, label_score_max=1.5)
     # voxels whose reference weight is a float64 rounding residue (< 1e-4) read 0 in float32
     voxels = torch.tensor([v for v, w in ref.weights.items() if w > 1e-4])
     got = mapper.map.read_voxels(voxels)
@@ -92,6 +105,33 @@ def test_fast_integration_matches_the_reference_implementation():
     assert got.labels.tolist() == [ref.labels[tuple(v)] for v in lab_voxels.tolist()]
     assert torch.allclose(got.scores, torch.tensor([ref.scores[tuple(v)] for v in lab_voxels.tolist()]), atol=1e-5)
     assert mapper.map.n_blocks > 1  # the frame spans several blocks, so seams were crossed
+    assert float(got.scores.max()) <= (1.5 if label_update == "vote" else 1.0) + 1e-6
+    # max keeps the first, more confident sphere label; the vote lets two later frames outvote it
+    n3, n5 = int((got.labels == 3).sum()), int((got.labels == 5).sum())
+    if label_update == "max":
+        assert n3 == 0 and n5 > 0
+    else:
+        assert n3 > 0 and n5 < n3
+
+
+def test_vote_outvotes_a_confident_wrong_label_that_max_keeps():
+    frame = _tiny_frame()
+    wrong = dataclasses.replace(frame, labels=torch.full_like(frame.labels, 7),
+                                confidence=torch.full_like(frame.confidence, 0.95))
+    right = dataclasses.replace(frame, confidence=torch.full_like(frame.confidence, 0.6))
+    got = {}
+    for rule in ("max", "vote"):
+        cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=4),
+                           integrator=IntegratorConfig(label_update=rule))
+        mapper = Mapper(cfg, label_map=LM)
+        for f in (wrong, right, right):  # 0.95 wrong, then 2 x 0.6 right: the vote is 1.2 against 0.95
+            mapper.integrate(f)
+        vox = mapper.map.all_voxels()
+        got[rule] = vox.labels[vox.scores > 0]
+    assert bool((got["max"] == 7).all())
+    assert float((got["vote"] == 7).float().mean()) < 0.02
+    with pytest.raises(ValueError, match="label_update"):
+        IntegratorConfig(label_update="median")
 
 
 def test_network_path_with_the_classic_observation_matches_classic_fusion():

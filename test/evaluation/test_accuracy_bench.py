@@ -15,20 +15,25 @@ def test_method_strings():
     assert Method.parse("v1+gt@/w.safetensors") == Method("v1", "gt", "/w.safetensors")
     assert Method.parse("v3+net") == Method("v3", "net")
     assert Method.parse("v3+net").label == "v3 + predicted semantics"
-    with pytest.raises(ValueError, match="bad method"):
-        Method.parse("v4")
+    assert Method.parse("tsdf+net/vote") == Method("tsdf", "net", None, "vote")
+    assert Method.parse("tsdf+net/vote").label == "tsdf + predicted semantics (vote rule)"
+    assert Method.parse("v1+gt/max@/w.safetensors") == Method("v1", "gt", "/w.safetensors")
+    for bad in ("v4", "tsdf+net/median", "tsdf+pred"):
+        with pytest.raises(ValueError, match="bad method"):
+            Method.parse(bad)
 
 
 def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
     out = tmp_path / "bench"
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--out", str(out),
-                        "--methods", "tsdf", "tsdf+gt", "v1+gt", "tsdf+net", "--seeds", "100", "--frames", "6", "--size", "64",
+                        "--methods", "tsdf", "tsdf+gt", "v1+gt", "tsdf+net", "tsdf+net/vote", "--seeds", "100", "--frames", "6", "--size", "64",
                         "--voxel-size", "0.02", "--min-weight", "1", "--samples", "5000", "--fps-sizes", "32",
                         "--fps-frames", "1", "--sweep", "0.5", "1"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     data = json.loads((out / "accuracy.json").read_text())
     rows = {row["method"]: row for row in data["summary"]}
-    assert set(rows) == {"tsdf", "tsdf + GT semantics", "v1 + GT semantics", "tsdf + predicted semantics"}
+    assert set(rows) == {"tsdf", "tsdf + GT semantics", "v1 + GT semantics", "tsdf + predicted semantics",
+                         "tsdf + predicted semantics (vote rule)"}
     assert rows["v1 + GT semantics"]["parameters"] > 70_000 and rows["tsdf"]["parameters"] == 0
     for row in rows.values():
         assert 0 < row["precision_1cm"] <= 100 and row["scenes"] == [100] and set(row["sweep"]) == {"0.5", "1"}
@@ -41,5 +46,9 @@ def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
     pred = rows["tsdf + predicted semantics"]
     assert pred["miou"] > rows["tsdf"]["miou"] and pred["fscore_1cm"] == pytest.approx(rows["tsdf"]["fscore_1cm"])
     assert len(pred["per_class_iou"]) == 21
+    # the label rule changes labels, never geometry
+    vote = rows["tsdf + predicted semantics (vote rule)"]
+    assert vote["fscore_1cm"] == pytest.approx(pred["fscore_1cm"]) and vote["miou"] > rows["tsdf"]["miou"]
+    assert (out / "iou_tsdf_predicted_semantics_vote_rule.png").is_file()
     assert "| tsdf + GT semantics |" in (out / "accuracy.md").read_text()
     assert mpimg.imread(out / "outlier_sweep.png").std() > 0.05

@@ -33,7 +33,7 @@ def test_segmenting_at_the_working_size_is_segmenting_the_resized_image(net):
     rng = np.random.default_rng(0)
     rgb = torch.from_numpy(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8))
     depth = torch.from_numpy(rng.uniform(0.5, 3.0, (96, 128)).astype(np.float32))
-    seg = Segmenter(net, focal_px=32.0)
+    seg = Segmenter(net, focal_px=32.0, flip=False)
     label, conf = seg.segment(rgb, depth, fx_px=64.0)
     assert label.shape == (96, 128) and conf.shape == (96, 128) and label.dtype == torch.int64
     # by hand: half size, probabilities back to full size
@@ -43,10 +43,16 @@ def test_segmenting_at_the_working_size_is_segmenting_the_resized_image(net):
         prob = F.interpolate(torch.softmax(net(x, d)[0], 1), size=(96, 128), mode="bilinear")
     assert torch.equal(label, prob.max(1)[1][0]) and torch.allclose(conf, prob.max(1)[0][0])
     # without a focal length the image is segmented as it is
-    assert torch.equal(seg.segment(rgb, depth)[0], net.predict(rgb.permute(2, 0, 1)[None].float() / 255,
+    assert torch.equal(Segmenter(net, flip=False).segment(rgb, depth)[0], net.predict(rgb.permute(2, 0, 1)[None].float() / 255,
                                                                depth[None, None])[0][0])
     with pytest.raises(ValueError, match="rgb must be"):
         seg.segment(rgb[:, :, :2], depth)
+    # flip (the default): the mean of the image's and the mirrored image's probabilities
+    label, conf = Segmenter(net, focal_px=32.0).segment(rgb, depth, fx_px=64.0)
+    with torch.no_grad():
+        mirrored = torch.softmax(net(x.flip(-1), d.flip(-1))[0], 1).flip(-1)
+        prob = F.interpolate(0.5 * (torch.softmax(net(x, d)[0], 1) + mirrored), size=(96, 128), mode="bilinear")
+    assert torch.equal(label, prob.max(1)[1][0]) and torch.allclose(conf, prob.max(1)[0][0], atol=1e-6)
 
 
 def test_label_frame_uses_the_frame_intrinsics_and_the_weights_focal(net, tmp_path):

@@ -111,8 +111,9 @@ def test_bag_replay_drives_the_node(room, tmp_path):
 
 
 def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
-    """semantics:=net with the shipped light weights: a generated test scene without label images
-    comes out as a labelled mesh and point cloud, mostly with the right classes."""
+    """semantics:=net with the shipped light weights (and label_update:=vote): a generated test
+    scene without label images comes out as a labelled mesh and point cloud, mostly with the right
+    classes."""
     from scipy.spatial import cKDTree
 
     from jointfusion_ros.data.bags import write_bag
@@ -120,7 +121,7 @@ def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
 
     frames, gt = scene_frames(seed=100, n=10, size=128)
     bag = write_bag(tmp_path / "scene", frames)
-    params = dict(BASE, queue_policy="all", semantics="net")
+    params = dict(BASE, queue_policy="all", semantics="net", label_update="vote")  # the other rule than the tests above
     with _node_playing(tmp_path, params, bag, 1.0) as (_, node, listener):
         assert _wait_integrated(listener, 10), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
         listener.points = None
@@ -276,6 +277,10 @@ def test_help_and_bad_parameters_exit_cleanly(tmp_path):
     node.proc.wait(60)
     log = node.stop()
     assert node.proc.returncode == 1 and "mapper: error: bad parameter" in log and "Traceback" not in log
+    node = NodeProcess(domain, {"label_update": "median"}, tmp_path / "bad_rule.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and "label_update must be one of" in log and "Traceback" not in log
     node = NodeProcess(domain, {"load_map_path": str(tmp_path / "missing.npz")}, tmp_path / "bad2.log")
     node.proc.wait(60)
     log = node.stop()

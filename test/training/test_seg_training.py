@@ -56,3 +56,20 @@ def test_two_stage_training_initialises_the_fused_encoders(tmp_path):
     # a bad initialisation file is a one-line error
     r = _cli("train-seg", "--out", tmp_path / "x", *TINY, "--init-rgb", tmp_path / "missing.pt")
     assert r.returncode == 2 and r.stderr.count("\n") == 1
+
+
+def test_a_fine_tuning_stage_starts_from_the_whole_earlier_network(tmp_path):
+    r = _cli("train-seg", "--out", tmp_path / "a", *TINY)
+    assert r.returncode == 0, r.stderr
+    # lr 0: the parameters stay those of the earlier run (batch-norm statistics still move)
+    r = _cli("train-seg", "--out", tmp_path / "b", *TINY, "--init", tmp_path / "a" / "state.pt", "--optimizer",
+             "adamw", "--lr", "0", "--seed", "1")
+    assert r.returncode == 0, r.stderr
+    a = load_seg_net(tmp_path / "a" / "seg_light_rgbd.safetensors")
+    b = load_seg_net(tmp_path / "b" / "seg_light_rgbd.safetensors")
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    fresh = SegNet(SegNetConfig())
+    assert not all(torch.equal(p, q) for p, q in zip(a.parameters(), fresh.parameters()))
+    # another network's checkpoint is a one-line error
+    r = _cli("train-seg", "--out", tmp_path / "c", *TINY, "--init", tmp_path / "a" / "state.pt", "--modality", "rgb")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "differs" in r.stderr
