@@ -93,8 +93,8 @@ class IntegratorConfig:
             the stored one when its confidence is at least the stored score, and the score
             becomes the larger of both. "vote": a confidence-weighted running vote in the same
             two fields: a frame that agrees adds its confidence to the score, one that disagrees
-            subtracts it, and the label flips when the score would go negative (the weighted
-            majority of a sequence whenever one label holds more than half of the weight).
+            subtracts it, and the label flips when the score would go negative (uncapped, this
+            ends on the weighted majority whenever one label holds more than half the weight).
         label_score_max: the vote score is clamped here, so that old evidence can be outvoted.
     """
 

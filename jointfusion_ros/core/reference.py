@@ -87,10 +87,7 @@ class ReferenceMap:
             stored, stored_label = self.scores.get(voxel, 0.0), self.labels.get(voxel, 0)
             if label_update == "vote":
                 signed = stored + score if -neg_label == stored_label else stored - score
-                if signed < 0:
-                    self.labels[voxel] = -neg_label
-                else:
-                    self.labels[voxel] = stored_label
+                self.labels[voxel] = -neg_label if signed < 0 else stored_label
                 self.scores[voxel] = min(abs(signed), label_score_max)
                 continue
             if score >= stored:

@@ -140,8 +140,7 @@ class _FrameSets:
     """The frames each semantic source feeds the mapper (segmented once, shared by methods)."""
 
     def __init__(self, frames: list[Frame], settings: BenchSettings) -> None:
-        self.frames, self.seg_weights, self.device, self.flip = frames, settings.seg_weights, settings.device, \
-            settings.seg_flip
+        self.frames, self.settings = frames, settings
         self._sets: dict[str, list[Frame]] = {"gt": frames}
 
     def get(self, semantics: str) -> list[Frame]:
@@ -151,7 +150,8 @@ class _FrameSets:
             else:
                 from jointfusion_ros.models.segmenter import Segmenter
 
-                seg = Segmenter(source=self.seg_weights, device=self.device, flip=self.flip)
+                st = self.settings
+                seg = Segmenter(source=st.seg_weights, device=st.device, flip=st.seg_flip)
                 self._sets[semantics] = [seg.label_frame(_strip_labels(f)) for f in self.frames]
         return self._sets[semantics]
 

@@ -30,7 +30,7 @@ class Segmenter:
         focal_px: the working focal length in pixels; None = the one recorded with the weights
             (images are used as they are when neither gives one).
         flip: also segment the mirrored image and average the two probability maps (the
-            training saw mirrored images; one batch of two, about 1.4x the time on CPU).
+            training saw mirrored images; one batch of two, about twice the time on CPU).
     """
 
     def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu",
