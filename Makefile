@@ -53,8 +53,9 @@ weights: $(STAMP)
 
 # The recipe of the shipped light segmentation weights: two unimodal stages (96x96 renders of
 # scenes 0-99, SGD with Nesterov momentum as published), then the fused model (128x128 renders,
-# AdamW, which from scratch converges faster than SGD; see the README), then a fine-tuning stage
-# of the whole fused model at half the learning rate on fresh samples. About 1 h 55 min on 1 core.
+# AdamW, which from scratch converges faster than SGD; see the README), then two fine-tuning
+# stages of the whole fused model at lower learning rates on fresh samples (--seed). About
+# 2 h 26 min on 1 core.
 SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --quiet
 seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100 --image-size 96
@@ -64,7 +65,9 @@ seg-weights: $(STAMP)
 		--init-rgb runs/seg_rgb/state.pt --init-depth runs/seg_depth/state.pt
 	$(SEG) --out runs/seg_light_ft --modality rgbd --steps 4000 --val-every 500 --image-size 128 \
 		--optimizer adamw --lr 1e-3 --weight-decay 1e-2 --seed 1 --init runs/seg_light/state.pt
-	cp runs/seg_light_ft/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
+	$(SEG) --out runs/seg_light_ft2 --modality rgbd --steps 3000 --val-every 500 --image-size 128 \
+		--optimizer adamw --lr 7e-4 --weight-decay 1e-2 --seed 2 --init runs/seg_light_ft/state.pt
+	cp runs/seg_light_ft2/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
 
 clean:
 	rm -rf $(VENV) out build install log

@@ -96,6 +96,8 @@ class IntegratorConfig:
             subtracts it, and the label flips when the score would go negative (uncapped, this
             ends on the weighted majority whenever one label holds more than half the weight).
         label_score_max: the vote score is clamped here, so that old evidence can be outvoted.
+            Under "vote" the stored score (the confidence of meshes and points) is the vote
+            margin, not a probability.
     """
 
     fusion: str = "tsdf"

@@ -134,6 +134,16 @@ def test_replay_with_the_segmenter_labels_the_map(bags, tmp_path):
     assert r.returncode == 0, r.stderr
     mesh = read_labelled_ply(out / "mesh.ply")
     assert mesh.n_faces > 100 and (mesh.labels > 0).mean() > 0.5 and (mesh.confidence > 0).all()
+    assert mesh.confidence.max() <= 1.0  # max rule: a softmax confidence
+    # the vote rule, one forward pass per image: same geometry, labels present, and the stored
+    # score is a vote margin (agreeing minus disagreeing confidences over 10 frames)
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "vote", "--fusion", "tsdf", "--semantics", "net",
+           "--seg-checkpoint", weights, "--voxel-size", "0.04", "--min-weight", "0.5", "--label-update", "vote",
+           "--no-seg-flip", "--quiet")
+    assert r.returncode == 0, r.stderr
+    vote = read_labelled_ply(tmp_path / "vote" / "mesh.ply")
+    assert np.array_equal(vote.vertices, mesh.vertices) and (vote.labels > 0).mean() > 0.5
+    assert vote.confidence.max() > 1.5
     r = jf("replay", bags["mcap"], "--out", tmp_path / "o5", "--semantics", "net", "--seg-checkpoint",
            tmp_path / "none.safetensors", "--quiet")
     assert r.returncode == 2 and "segmentation weights not found" in r.stderr and r.stderr.count("\n") == 1
