@@ -20,7 +20,7 @@ mapper:
     max_depth_m: 5.0  # depths above are invalid [m] [ro]
     semantics: "net"  # net (own segmenter, needs color_topic) | topic (label and confidence images from topics) | none [ro]
     seg_checkpoint: ""  # segmentation weights for semantics net; empty = the shipped light net [ro]
-    seg_flip: true  # semantics net also segments the mirrored image and averages (+1 to 3 points 2D mIoU, about 2x its time) [ro]
+    seg_flip: true  # semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of 2D mIoU here; about 2x its time) [ro]
     label_update: "max"  # voxel label rule: max (most confident label, published) | vote (confidence-weighted running vote) [ro]
     label_score_max: 100.0  # cap of the vote rule's score, so that old labels can be outvoted [ro]
     label_map: "scannet20"  # label map name (config/labels/NAME.yaml) or path [ro]

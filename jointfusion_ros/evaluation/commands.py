@@ -180,8 +180,9 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
         except CheckpointError as exc:
             raise CliError(str(exc)) from None
         net = seg.net
-        row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size, "parameters": sum(p.numel() for p in net.parameters()),
-               "focal_px": seg.focal_px, "miou": {}, "per_class_iou": {}}
+        row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size,
+               "parameters": sum(p.numel() for p in net.parameters()), "focal_px": seg.focal_px, "miou": {},
+               "per_class_iou": {}}
         if not source.startswith("untrained:"):
             for size in args.image_sizes:
                 images = validation_images(SegTrainConfig(size=size), per_scene=args.per_scene)

@@ -41,7 +41,8 @@ PARAMS: tuple[Param, ...] = (
     Param("semantics", "net", "net (own segmenter, needs color_topic) | topic (label and confidence images from "
           "topics) | none", True),
     Param("seg_checkpoint", "", "segmentation weights for semantics net; empty = the shipped light net", True),
-    Param("seg_flip", True, "semantics net also segments the mirrored image and averages (+1 to 3 points 2D mIoU, about 2x its time)", True),
+    Param("seg_flip", True, "semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of "
+          "2D mIoU here; about 2x its time)", True),
     Param("label_update", "max", "voxel label rule: max (most confident label, published) | vote "
           "(confidence-weighted running vote)", True),
     Param("label_score_max", 100.0, "cap of the vote rule's score, so that old labels can be outvoted", True),

@@ -204,18 +204,13 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
             missing = net.load_state_dict(encoder_state(_net_from_state(st), modality), strict=False)
             assert not missing.unexpected_keys
     if init:
-        st = torch.load(init, map_location=device, weights_only=True)
-        if SegTrainConfig.from_json(st["config"]).net != config.net:
-            raise ValueError(f"{init}: the checkpoint's network differs from the one asked for")
-        net.load_state_dict(st["model"])
+        net.load_state_dict(_same_net_state(init, config, device)["model"])
     params = [p for p in net.parameters() if p.requires_grad]
     opt = make_optimizer(config, params)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1 - u / config.steps) ** config.poly_power)
     step, seconds = 0, 0.0
     if resume and state_path.is_file():
-        st = torch.load(state_path, map_location=device, weights_only=True)
-        if SegTrainConfig.from_json(st["config"]).net != config.net:
-            raise ValueError(f"{state_path}: the checkpoint's network differs from the one asked for")
+        st = _same_net_state(state_path, config, device)
         net.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
@@ -294,6 +289,14 @@ def make_optimizer(config: SegTrainConfig, params: list[nn.Parameter]) -> torch.
     if config.optimizer == "adamw":
         return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     raise ValueError(f"optimizer must be sgd or adamw, got {config.optimizer!r}")
+
+
+def _same_net_state(path: str | Path, config: SegTrainConfig, device: str) -> dict:
+    """A run's state.pt, checked to hold the network that `config` asks for."""
+    st = torch.load(path, map_location=device, weights_only=True)
+    if SegTrainConfig.from_json(st["config"]).net != config.net:
+        raise ValueError(f"{path}: the checkpoint's network differs from the one asked for")
+    return st
 
 
 def _net_from_state(state: dict) -> SegNet:

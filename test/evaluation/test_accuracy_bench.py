@@ -26,7 +26,8 @@ def test_method_strings():
 def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
     out = tmp_path / "bench"
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--out", str(out),
-                        "--methods", "tsdf", "tsdf+gt", "v1+gt", "tsdf+net", "tsdf+net/vote", "--seeds", "100", "--frames", "6", "--size", "64",
+                        "--methods", "tsdf", "tsdf+gt", "v1+gt", "tsdf+net", "tsdf+net/vote", "--seeds", "100",
+                        "--frames", "6", "--size", "64",
                         "--voxel-size", "0.02", "--min-weight", "1", "--samples", "5000", "--fps-sizes", "32",
                         "--fps-frames", "1", "--sweep", "0.5", "1"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr

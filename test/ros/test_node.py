@@ -121,7 +121,7 @@ def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
 
     frames, gt = scene_frames(seed=100, n=10, size=128)
     bag = write_bag(tmp_path / "scene", frames)
-    params = dict(BASE, queue_policy="all", semantics="net", label_update="vote")  # the other rule than the tests above
+    params = dict(BASE, queue_policy="all", semantics="net", label_update="vote")  # the rule the others do not use
     with _node_playing(tmp_path, params, bag, 1.0) as (_, node, listener):
         assert _wait_integrated(listener, 10), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
         listener.points = None
