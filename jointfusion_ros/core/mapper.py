@@ -34,6 +34,7 @@ class MeshJob:
     generation: int
     volumes: list
     removed: list[ChunkKey]
+    seq: int = 0  # order of the copies: a later job holds newer voxel data
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class Mapper:
         self._removed_version: dict[ChunkKey, int] = {}
         self._update_version = 0
         self._generation = 0
+        self._job_seq = 0
+        self._chunk_seq: dict[ChunkKey, int] = {}  # the job whose mesh (or removal) of a chunk is installed
         self.n_frames = 0
 
     @property
@@ -106,15 +109,23 @@ class Mapper:
         chunks = self.mesher.chunks_of_blocks(torch.cat(coords))
         removed = list(self._pending_removed)
         self._pending_removed = []
-        return MeshJob(self._generation, self.mesher.volumes(chunks), removed)
+        self._job_seq += 1
+        return MeshJob(self._generation, self.mesher.volumes(chunks), removed, self._job_seq)
 
     def finish_mesh_refresh(self, job: MeshJob, meshes: dict[ChunkKey, Mesh]) -> int:
         """Install the meshes of a job; returns the mesh version. A job from before a `reset`,
-        `load` or mesh-config change is dropped."""
+        `load` or mesh-config change is dropped, and so is a chunk that a later job (one that
+        copied newer voxel data, from another thread) has already installed: two refreshes may
+        run at once and finish in either order."""
         if job.generation != self._generation or (not meshes and not job.removed):
             return self._mesh_version
+        newer = {k for k in (*meshes, *job.removed) if self._chunk_seq.get(k, -1) > job.seq}
+        for k in (*meshes, *job.removed):
+            if k not in newer:
+                self._chunk_seq[k] = job.seq
+        meshes = {k: m for k, m in meshes.items() if k not in newer}
         self._mesh_version += 1
-        removed = set(job.removed)
+        removed = set(job.removed) - newer
         for key, mesh in meshes.items():
             if mesh.n_faces:
                 self._chunk_meshes[key] = mesh

@@ -116,6 +116,34 @@ def test_incremental_meshing_touches_only_changed_chunks(label_map, frames):
     assert m.map.n_blocks == 0 and m.extract_mesh().n_vertices == 0
 
 
+def test_two_refreshes_finishing_out_of_order_keep_the_newer_chunks(label_map, frames):
+    """The node re-meshes from two threads (mesh and point timers): a slow refresh that copied
+    older voxels and finishes last must not put its stale chunks back over the newer ones."""
+    m = make_mapper(label_map)
+    m.integrate(frames[0])
+    slow = m.begin_mesh_refresh()  # copies the one-frame volumes
+    m.integrate(frames[1])  # touches the same chunks again
+    fast = m.begin_mesh_refresh()
+    m.finish_mesh_refresh(fast, m.mesher.mesh_volumes(fast.volumes))
+    m.finish_mesh_refresh(slow, m.mesher.mesh_volumes(slow.volumes))  # finishes last
+    ref = make_mapper(label_map)
+    for f in frames[:2]:
+        ref.integrate(f)
+    got, want = _mesh_key(m.extract_mesh()), _mesh_key(ref.extract_mesh())
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    # the other order installs both, the newer last
+    m.integrate(frames[2])
+    first = m.begin_mesh_refresh()
+    m.integrate(frames[3])
+    second = m.begin_mesh_refresh()
+    m.finish_mesh_refresh(first, m.mesher.mesh_volumes(first.volumes))
+    m.finish_mesh_refresh(second, m.mesher.mesh_volumes(second.volumes))
+    for f in frames[2:4]:
+        ref.integrate(f)
+    got, want = _mesh_key(m.extract_mesh()), _mesh_key(ref.extract_mesh())
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
 def test_skimage_mask_marks_the_upper_corner_of_a_cube():
     # ChunkMesher relies on this: the cube [i, i+1] is evaluated where mask[i + 1] is True
     from skimage.measure import marching_cubes

@@ -135,15 +135,23 @@ def test_replay_with_the_segmenter_labels_the_map(bags, tmp_path):
     mesh = read_labelled_ply(out / "mesh.ply")
     assert mesh.n_faces > 100 and (mesh.labels > 0).mean() > 0.5 and (mesh.confidence > 0).all()
     assert mesh.confidence.max() <= 1.0  # max rule: a softmax confidence
-    # the vote rule, one forward pass per image: same geometry, labels present, and the stored
-    # score is a vote margin (agreeing minus disagreeing confidences over 10 frames)
-    r = jf("replay", bags["mcap"], "--out", tmp_path / "vote", "--fusion", "tsdf", "--semantics", "net",
-           "--seg-checkpoint", weights, "--voxel-size", "0.04", "--min-weight", "0.5", "--label-update", "vote",
-           "--no-seg-flip", "--quiet")
+    # one forward pass per image: same geometry, labels present
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "noflip", "--fusion", "tsdf", "--semantics", "net",
+           "--seg-checkpoint", weights, "--voxel-size", "0.04", "--min-weight", "0.5", "--no-seg-flip", "--quiet")
     assert r.returncode == 0, r.stderr
-    vote = read_labelled_ply(tmp_path / "vote" / "mesh.ply")
-    assert np.array_equal(vote.vertices, mesh.vertices) and (vote.labels > 0).mean() > 0.5
-    assert vote.confidence.max() > 1.5
+    noflip = read_labelled_ply(tmp_path / "noflip" / "mesh.ply")
+    assert np.array_equal(noflip.vertices, mesh.vertices) and (noflip.labels > 0).mean() > 0.5
+    # the vote rule on the bag's consistent ground-truth labels (confidence 1): the same labels as
+    # the max rule, and the stored score is the vote margin, about one per frame that saw a voxel
+    runs = {}
+    for rule in ("max", "vote"):
+        r = jf("replay", bags["mcap"], "--out", tmp_path / rule, "--fusion", "tsdf", "--semantics", "topic",
+               "--voxel-size", "0.04", "--min-weight", "0.5", "--label-update", rule, "--quiet")
+        assert r.returncode == 0, r.stderr
+        runs[rule] = read_labelled_ply(tmp_path / rule / "mesh.ply")
+    assert np.array_equal(runs["vote"].vertices, runs["max"].vertices)
+    assert np.mean(runs["vote"].labels == runs["max"].labels) > 0.97
+    assert runs["max"].confidence.max() <= 1.0 and runs["vote"].confidence.max() > 3.0
     r = jf("replay", bags["mcap"], "--out", tmp_path / "o5", "--semantics", "net", "--seg-checkpoint",
            tmp_path / "none.safetensors", "--quiet")
     assert r.returncode == 2 and "segmentation weights not found" in r.stderr and r.stderr.count("\n") == 1
