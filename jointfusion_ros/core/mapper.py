@@ -34,7 +34,7 @@ class MeshJob:
     generation: int
     volumes: list
     removed: list[ChunkKey]
-    seq: int = 0  # order of the copies: a later job holds newer voxel data
+    seq: int  # order of the copies: a later job holds newer voxel data
 
 
 @dataclass(frozen=True)
@@ -120,10 +120,8 @@ class Mapper:
         if job.generation != self._generation or (not meshes and not job.removed):
             return self._mesh_version
         newer = {k for k in (*meshes, *job.removed) if self._chunk_seq.get(k, -1) > job.seq}
-        for k in (*meshes, *job.removed):
-            if k not in newer:
-                self._chunk_seq[k] = job.seq
         meshes = {k: m for k, m in meshes.items() if k not in newer}
+        self._chunk_seq.update(dict.fromkeys((*meshes, *(set(job.removed) - newer)), job.seq))
         self._mesh_version += 1
         removed = set(job.removed) - newer
         for key, mesh in meshes.items():

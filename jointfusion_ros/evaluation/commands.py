@@ -170,29 +170,31 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
 
     rows = []
     flips = {"on": (True,), "off": (False,), "both": (True, False)}[args.flip]
-    for source, flip in [(n, f) for n in args.nets for f in flips]:
+    images: dict[int, list] = {}  # held-out renders per size, shared by every net
+    for source in args.nets:
+        untrained = source.startswith("untrained:")
         try:
-            if source.startswith("untrained:"):
-                seg = Segmenter(SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval(), device=args.device,
-                                flip=flip)
-            else:
-                seg = Segmenter(source=source, device=args.device, flip=flip)
+            seg = Segmenter(SegNet(SegNetConfig(size=source.split(":", 1)[1])).eval() if untrained else None,
+                            source=source, device=args.device)
         except CheckpointError as exc:
             raise CliError(str(exc)) from None
         net = seg.net
-        row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size,
-               "parameters": sum(p.numel() for p in net.parameters()), "focal_px": seg.focal_px, "miou": {},
-               "per_class_iou": {}}
-        if not source.startswith("untrained:"):
-            for size in args.image_sizes:
-                images = validation_images(SegTrainConfig(size=size), per_scene=args.per_scene)
-                ious, miou = _segmenter_miou(seg, images, size / 2.0, net.config.n_classes)  # 90 degree renders
-                row["miou"][str(size)] = miou
-                row["per_class_iou"][str(size)] = ious
-        for w, h, fx in TIMED_CAMERAS:
-            row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device)
-            row[f"fps_{w}x{h}_full_res"] = _segment_fps(seg, w, h, None, args.frames, args.device)
-        rows.append(row)
+        for flip in flips:
+            seg.flip = flip
+            row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size,
+                   "parameters": sum(p.numel() for p in net.parameters()), "focal_px": seg.focal_px, "miou": {},
+                   "per_class_iou": {}}
+            if not untrained:
+                for size in args.image_sizes:
+                    if size not in images:
+                        images[size] = validation_images(SegTrainConfig(size=size), per_scene=args.per_scene)
+                    ious, miou = _segmenter_miou(seg, images[size], size / 2.0, net.config.n_classes)  # 90 deg renders
+                    row["miou"][str(size)] = miou
+                    row["per_class_iou"][str(size)] = ious
+            for w, h, fx in TIMED_CAMERAS:
+                row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device)
+                row[f"fps_{w}x{h}_full_res"] = _segment_fps(seg, w, h, None, args.frames, args.device)
+            rows.append(row)
     sizes = [str(s) for s in args.image_sizes]
     print(f"device {args.device}, torch threads {torch.get_num_threads()}; fps at the working focal length "
           "(full resolution in brackets)")

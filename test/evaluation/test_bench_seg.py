@@ -46,3 +46,16 @@ def test_bench_seg_reports_miou_and_fps(tmp_path):
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", str(tmp_path / "x.st")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "not found" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_bench_seg_measures_with_and_without_flip_averaging(tmp_path):
+    out = tmp_path / "seg.json"
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--image-sizes",
+                        "64", "--per-scene", "1", "--frames", "1", "--flip", "both", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = {row["net"]: row for row in json.loads(out.read_text())}
+    assert set(rows) == {"light", "light (no flip)"}
+    assert rows["light"]["flip"] is True and rows["light (no flip)"]["flip"] is False
+    for row in rows.values():
+        assert 0 < row["miou"]["64"] <= 100 and row["fps_256x256"] > 0
