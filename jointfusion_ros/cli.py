@@ -62,8 +62,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     arrays = []
     for i, T in enumerate(scene.poses):
         depth, rgb, labels = scene.render(K, T, args.size, args.size)
-        arrays.append(FrameArrays(1_700_000_000_000_000_000 + i * 100_000_000, noise.apply(depth, K, rng), K, T, rgb,
-                                  labels, None))
+        noisy = noise.apply(depth, K, rng, labels)
+        arrays.append(FrameArrays(1_700_000_000_000_000_000 + i * 100_000_000, noisy, K, T, rgb, labels, None))
     bag = out / "demo_bag"
     if bag.exists():
         shutil.rmtree(bag)
@@ -137,7 +137,7 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     def frames():
         for i, T in enumerate(tqdm(scene.poses, desc="rendering", unit="frame", disable=not tty)):
             depth, rgb, labels = scene.render(K, T, args.size, args.size)
-            f = FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), model.apply(depth, K, rng), K, T,
+            f = FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), model.apply(depth, K, rng, labels), K, T,
                             rgb, labels, np.ones(depth.shape, np.float32))
             if args.dataset:
                 dataset.write_frame(out, i, depth, f)
@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--size", type=int, default=256, help="image width and height (default: 256)")
     ms.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view in degrees (default: 90)")
     ms.add_argument("--fps", type=float, default=10.0, help="frame rate of the bag (default: 10)")
-    ms.add_argument("--noise", default="harsh", help="noise preset: clean, kinect, tof, routedfusion, harsh")
+    ms.add_argument("--noise", default="harsh", help="noise preset: clean, kinect, tof, routedfusion, harsh, material")
     ms.add_argument("--depth-encoding", default="16UC1", choices=["16UC1", "32FC1"], help="depth encoding")
     ms.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="bag storage (default: mcap)")
     ms.add_argument("--gt-step", type=float, default=0.02, help="ground-truth mesh step in metres (default: 0.02)")

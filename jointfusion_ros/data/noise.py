@@ -8,6 +8,14 @@ Constants from the literature (see ../shared/reference/datasets.md §4):
 - Project choices (no canonical constants exist): time-of-flight-like noise growing with range and
   incidence, a multipath bias in concave corners, dropout at grazing angles, random holes,
   flying pixels at depth edges, outlier pixels.
+- Surface-dependent errors (`SurfaceEffect`, the `material` preset): real sensors misread some
+  materials in a consistent way, which no depth-only model captures. Glass transmits, so a window
+  reads what lies behind it or nothing (Replica annotates its glass and mirror surfaces for this
+  reason, `glass.sur`); specular metal and glossy ceramic lose returns; translucent and fabric
+  surfaces read too far (subsurface scattering in structured light, the intensity-related
+  distance error of time-of-flight, Lindner & Kolb 2006: several millimetres to centimetres).
+  The generated scenes give materials per part at random, so the effects are keyed on the
+  surface class, the class standing for its usual material; the magnitudes are project choices.
 
 Every function takes and returns (H, W) float32 depth in metres with 0 = invalid, and draws its
 randomness from the `numpy.random.Generator` it is given, so a seed fixes the result.
@@ -20,7 +28,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-NOISE_PRESETS = ("clean", "kinect", "tof", "routedfusion", "harsh")
+from jointfusion_ros.data.scenes import BATHTUB, BED, CURTAIN, FRIDGE, PICTURE, SINK, SOFA, TOILET, WINDOW
+
+NOISE_PRESETS = ("clean", "kinect", "tof", "routedfusion", "harsh", "material")
 
 
 def incidence_angles(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -126,6 +136,62 @@ def outlier_pixels(depth: np.ndarray, fraction: float, scale_m: float, rng: np.r
 
 
 @dataclass(frozen=True)
+class SurfaceEffect:
+    """How a sensor misreads the surfaces of one class.
+
+    Attributes:
+        label: the class id the effect applies to.
+        bias_m: the range reads this much too far (along the viewing ray).
+        sigma_m: extra axial noise, standard deviation in metres.
+        dropout: fraction of the class's pixels with no return.
+    """
+
+    label: int
+    bias_m: float = 0.0
+    sigma_m: float = 0.0
+    dropout: float = 0.0
+
+
+def surface_effects(depth: np.ndarray, labels: np.ndarray, K: np.ndarray, effects: tuple[SurfaceEffect, ...],
+                    rng: np.random.Generator) -> np.ndarray:
+    """Apply each class's effect to the pixels of that class in (H, W) `labels`."""
+    if labels.shape != depth.shape:
+        raise ValueError(f"labels {labels.shape} do not match depth {depth.shape}")
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    # depth per metre of range along each pixel's ray
+    z_per_range = 1.0 / np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
+    out = depth.astype(np.float64)
+    valid = _valid(depth)
+    for e in effects:
+        sel = valid & (labels == e.label)
+        if not sel.any():
+            continue
+        z = out[sel] + e.bias_m * z_per_range[sel]
+        if e.sigma_m > 0:
+            z = z + e.sigma_m * rng.standard_normal(z.shape)
+        if e.dropout > 0:
+            z = np.where(rng.random(z.shape) < e.dropout, 0.0, z)
+        out[sel] = np.maximum(z, 0.0)
+    return out.astype(np.float32)
+
+
+# The classes whose usual material misleads a depth sensor, and how (project choices; see the
+# module docstring)
+MATERIAL_EFFECTS = (
+    SurfaceEffect(WINDOW, bias_m=0.03, sigma_m=0.005, dropout=0.4),   # window: glass, reads the wall behind
+    SurfaceEffect(PICTURE, bias_m=0.01, dropout=0.2),                 # picture: glass-covered, specular
+    SurfaceEffect(CURTAIN, bias_m=0.015, sigma_m=0.006),              # curtain: translucent fabric
+    SurfaceEffect(BED, bias_m=0.008, sigma_m=0.003),                  # bed: fabric
+    SurfaceEffect(SOFA, bias_m=0.008, sigma_m=0.003),                 # sofa: fabric
+    SurfaceEffect(FRIDGE, sigma_m=0.008, dropout=0.2),                # refrigerator: specular metal
+    SurfaceEffect(TOILET, bias_m=0.005, dropout=0.2),                 # toilet: glossy ceramic
+    SurfaceEffect(SINK, bias_m=0.005, dropout=0.2),                   # sink: glossy ceramic
+    SurfaceEffect(BATHTUB, bias_m=0.005, dropout=0.2),                # bathtub: glossy ceramic
+)
+
+
+@dataclass(frozen=True)
 class NoiseModel:
     """A composition of the effects above; zero / None switches an effect off.
 
@@ -151,10 +217,25 @@ class NoiseModel:
     flying_probability: float = 0.0
     outlier_fraction: float = 0.0
     outlier_scale_m: float = 0.01
+    surface: tuple[SurfaceEffect, ...] = ()
 
-    def apply(self, depth_m: np.ndarray, K: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Noisy copy of (H, W) depth; K (3, 3) gives the focal length and the normals."""
+    @property
+    def needs_labels(self) -> bool:
+        """Whether `apply` needs the label image (the model has surface effects)."""
+        return bool(self.surface)
+
+    def apply(self, depth_m: np.ndarray, K: np.ndarray, rng: np.random.Generator,
+              labels: np.ndarray | None = None) -> np.ndarray:
+        """Noisy copy of (H, W) depth; K (3, 3) gives the focal length and the normals.
+
+        `labels` (H, W) integer class ids are required when the model has surface effects and
+        ignored otherwise. The surface effects act first, on the pixels the labels describe.
+        """
         depth = np.where(_valid(depth_m), depth_m, 0.0).astype(np.float32)
+        if self.surface:
+            if labels is None:
+                raise ValueError("this noise model has surface effects: it needs the label image")
+            depth = surface_effects(depth, np.asarray(labels), K, self.surface, rng)
         theta = incidence_angles(depth, K)
         if self.kinect_lateral:
             t = np.clip(np.nan_to_num(theta, nan=0.0), 0.0, np.radians(89.0))
@@ -186,7 +267,8 @@ class NoiseModel:
 
 
 def noise_preset(name: str) -> NoiseModel:
-    """clean | kinect | tof | routedfusion | harsh (harsh enough that classic TSDF fusion suffers)."""
+    """clean | kinect | tof | routedfusion | harsh (harsh enough that classic TSDF fusion suffers) | material
+    (tof plus the surface effects of `MATERIAL_EFFECTS`; needs the label image)."""
     presets = {
         "clean": NoiseModel(),
         # disparity is quantised at the sensor's native focal length (Kinect v1 IR camera: 580 px),
@@ -198,10 +280,13 @@ def noise_preset(name: str) -> NoiseModel:
         "routedfusion": NoiseModel(multiplicative_sigma=0.005, outlier_fraction=0.01, outlier_scale_m=0.01),
         "harsh": NoiseModel(tof_sigma_m=0.005, tof_sigma_per_m2=0.004, multipath_strength=2.0, grazing_max_deg=75.0,
                             hole_fraction=0.03, flying_probability=0.8, outlier_fraction=0.02, outlier_scale_m=0.1),
+        # the tof preset plus the surface effects of the classes' usual materials
+        "material": NoiseModel(tof_sigma_m=0.002, tof_sigma_per_m2=0.0015, multipath_strength=1.0, grazing_max_deg=82.0,
+                               flying_probability=0.5, surface=MATERIAL_EFFECTS),
     }
     if name not in presets:
         raise ValueError(f"unknown noise preset {name!r} (one of {', '.join(NOISE_PRESETS)})")
     return presets[name]
 
 
-__all__ = ["NOISE_PRESETS", "NoiseModel", "noise_preset"]
+__all__ = ["MATERIAL_EFFECTS", "NOISE_PRESETS", "NoiseModel", "SurfaceEffect", "noise_preset", "surface_effects"]

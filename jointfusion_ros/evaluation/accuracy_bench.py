@@ -116,7 +116,7 @@ def render_frames(seed: int, n_frames: int, size: int, noise: str) -> TestScene:
     for i, T in enumerate(scene.poses):
         depth, rgb, labels = scene.render(K, T, size, size)
         clean.append(depth)
-        frames.append(Frame(model.apply(depth, K, rng), K, T, stamp_ns=i * 100_000_000, rgb=rgb, labels=labels))
+        frames.append(Frame(model.apply(depth, K, rng, labels), K, T, stamp_ns=i * 100_000_000, rgb=rgb, labels=labels))
     return TestScene(scene, frames, clean)
 
 

@@ -81,7 +81,7 @@ class SceneStream:
         assert self.scene is not None
         T = self.scene.poses[self.index]
         depth, rgb, labels = self.scene.render(self.K, T, self.size, self.size)
-        noisy = self.noise.apply(depth, self.K, self.rng)
+        noisy = self.noise.apply(depth, self.K, self.rng, labels)
         frame = Frame(noisy, self.K, T, stamp_ns=self.index * 100_000_000, rgb=rgb,
                       labels=labels if self.semantics else None)
         self.index += 1

@@ -89,7 +89,7 @@ class SegBatches:
         index = int(rng.integers(len(scene.poses))) if index is None else index
         depth, rgb, labels = scene.render(self.K, scene.poses[index], self.size, self.size)
         noise = self.noises[int(rng.integers(len(self.noises)))] if self.augment else self.noises[0]
-        depth = noise.apply(depth, self.K, rng)
+        depth = noise.apply(depth, self.K, rng, labels)
         if not self.augment:
             return rgb, depth, labels
         if rng.random() < 0.5:

@@ -105,3 +105,47 @@ def test_holes_flying_pixels_and_seeds():
     assert between.sum() > 50
     with pytest.raises(ValueError, match="unknown noise preset"):
         noise.noise_preset("nope")
+
+
+def _ranges(depth):
+    v, u = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    return depth * np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0)
+
+
+def test_surface_effects_bias_noise_and_dropout_act_on_their_class_only():
+    depth = _plane_depth(2.0, tilt_deg=30.0)
+    labels = np.zeros(depth.shape, np.int64)
+    labels[:, : SIZE // 2] = 9  # left half: window
+    labels[:, SIZE // 2:] = 6  # right half: sofa
+    window_bias = noise.NoiseModel(surface=(noise.SurfaceEffect(9, bias_m=0.03),))
+    out = window_bias.apply(depth, K, np.random.default_rng(0), labels)
+    extra = _ranges(out) - _ranges(depth)  # the bias is along the viewing ray
+    assert np.allclose(extra[:, : SIZE // 2], 0.03, atol=2e-5)
+    assert np.array_equal(out[:, SIZE // 2:], depth[:, SIZE // 2:])
+    sofa = noise.NoiseModel(surface=(noise.SurfaceEffect(6, sigma_m=0.004, dropout=0.25),))
+    out = sofa.apply(depth, K, np.random.default_rng(1), labels)
+    right, left = out[:, SIZE // 2:], out[:, : SIZE // 2]
+    assert np.array_equal(left, depth[:, : SIZE // 2])
+    assert (right == 0).mean() == pytest.approx(0.25, abs=0.02)
+    kept = right > 0
+    assert (right - depth[:, SIZE // 2:])[kept].std() == pytest.approx(0.004, rel=0.05)
+
+
+def test_material_preset_needs_labels_and_other_presets_ignore_them():
+    depth = _plane_depth(2.0)
+    labels = np.full(depth.shape, 9, np.int64)
+    material = noise.noise_preset("material")
+    assert material.needs_labels and not noise.noise_preset("harsh").needs_labels
+    with pytest.raises(ValueError, match="needs the label image"):
+        material.apply(depth, K, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="do not match"):
+        material.apply(depth, K, np.random.default_rng(0), labels[:-1])
+    noisy = material.apply(depth, K, np.random.default_rng(0), labels)
+    window = _centre(noisy)[_centre(noisy) > 0]
+    assert 0.3 < (_centre(noisy) == 0).mean() < 0.5  # the window's 40 % dropout
+    assert float(np.median(window - _centre(depth)[_centre(noisy) > 0])) == pytest.approx(0.03, abs=0.004)
+    # presets without surface effects draw the same noise whether or not labels are passed, so
+    # their figures do not move
+    harsh = noise.noise_preset("harsh")
+    assert np.array_equal(harsh.apply(depth, K, np.random.default_rng(7)),
+                          harsh.apply(depth, K, np.random.default_rng(7), labels))
