@@ -5,9 +5,10 @@ import subprocess
 import sys
 
 import matplotlib.image as mpimg
+import numpy as np
 import pytest
 
-from jointfusion_ros.evaluation.accuracy_bench import Method
+from jointfusion_ros.evaluation.accuracy_bench import Method, render_frames
 
 
 def test_method_strings():
@@ -53,3 +54,14 @@ def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
     assert (out / "iou_tsdf_predicted_semantics_vote_rule.png").is_file()
     assert "| tsdf + GT semantics |" in (out / "accuracy.md").read_text()
     assert mpimg.imread(out / "outlier_sweep.png").std() > 0.05
+
+
+def test_test_scenes_render_with_the_material_noise_of_their_labels():
+    test = render_frames(100, 12, 96, "material")
+    curtain = []
+    for frame, clean in zip(test.frames, test.clean_depths):
+        noisy, labels = frame.depth_m.numpy(), frame.labels.numpy()
+        sel = (labels == 14) & (noisy > 0) & (clean > 0)
+        curtain += list((noisy - clean)[sel])
+    assert len(curtain) > 500
+    assert 0.01 < float(np.median(curtain)) < 0.025  # curtains read 1.5 cm too far

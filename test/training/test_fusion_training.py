@@ -55,6 +55,21 @@ def test_stream_is_seeded_keeps_test_seeds_out_and_parses_ranges():
     assert parse_seeds("0-3,7") == (0, 1, 2, 3, 7)
 
 
+def test_stream_applies_the_material_noise_with_the_rendered_labels_even_without_semantic_input():
+    stream = SceneStream((1,), 20, 96, ("material",), rng_seed=3)
+    biases = []
+    for _ in range(20):
+        item = stream.next()
+        assert item.frame.labels is None  # the net gets no labels, the noise still used them
+        T = item.frame.T_W_C.numpy()
+        depth, _, labels = item.scene.render(stream.K, T, 96, 96)
+        noisy = item.frame.depth_m.numpy()
+        window = (labels == 9) & (depth > 0) & (noisy > 0)
+        biases += list((noisy - depth)[window])
+    assert len(biases) > 1000
+    assert 0.025 < float(np.median(biases)) < 0.045  # windows read about 3 cm too far (tof alone: 0.8 cm)
+
+
 def test_a_short_run_learns_and_resumes(tmp_path):
     out = tmp_path / "run"
     r = _cli("train-fusion", "--out", str(out), "--steps", "24", "--lr", "3e-3", "--checkpoint-every", "8", *TINY)
