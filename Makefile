@@ -13,7 +13,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import random; print(random.randin
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 unexport _ROS_WHEELS_BOOTSTRAP_COMPLETE
 
-.PHONY: demo test venv clean bench weights seg-weights
+.PHONY: demo test venv clean bench weights seg-weights material-ablation
 
 venv: $(STAMP)
 
@@ -68,6 +68,27 @@ seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_light_ft2 --modality rgbd --steps 3000 --val-every 500 --image-size 128 \
 		--optimizer adamw --lr 7e-4 --weight-decay 1e-2 --seed 2 --init runs/seg_light_ft/state.pt
 	cp runs/seg_light_ft2/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
+
+# The fusion ablation under the material noise (README, "Semantics and fusion"): v1 trained on
+# that preset without semantics and with the scalar, one-hot and embedding semantic inputs (the
+# same frames in each run), then the benchmark on the test scenes with the same noise; about
+# 2 x 14 min of training and 30 min of benchmark on 2 cores. Not shipped weights.
+MAT := runs/material_weights
+MAT_METHODS := tsdf+gt tsdf+net v1+net v1@$(MAT)/fusion_v1_mat_none.safetensors \
+	$(foreach s,scalar onehot embedding,v1+gt@$(MAT)/fusion_v1_mat_$(s).safetensors v1+net@$(MAT)/fusion_v1_mat_$(s).safetensors)
+material-ablation: $(STAMP)
+	$(TRAIN) --out runs/mat_v1_none --variant v1 --semantics none --steps 900 --tail 9 --noise material & \
+	$(TRAIN) --out runs/mat_v1_scalar --variant v1 --semantics scalar --steps 900 --tail 9 --noise material & \
+	wait
+	$(TRAIN) --out runs/mat_v1_onehot --variant v1 --semantics onehot --steps 900 --tail 9 --noise material & \
+	$(TRAIN) --out runs/mat_v1_embedding --variant v1 --semantics embedding --steps 900 --tail 9 --noise material & \
+	wait
+	mkdir -p $(MAT)
+	for s in none scalar onehot embedding; do \
+		cp runs/mat_v1_$$s/fusion_v1.safetensors $(MAT)/fusion_v1_mat_$$s.safetensors; done
+	$(VENV)/bin/jointfusion bench accuracy --out runs/bench_material --noise material --methods $(MAT_METHODS) \
+		--seeds 100 101 102 103 104 --frames 24 --size 256 --max-depth 4 --jobs 2 --sweep 2 \
+		--samples 30000 --fps-sizes 128 --fps-frames 3
 
 clean:
 	rm -rf $(VENV) out build install log

@@ -82,8 +82,20 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     from jointfusion_ros.evaluation import accuracy_bench as ab
     from jointfusion_ros.models.checkpoint import CheckpointError
 
+    from jointfusion_ros.data.noise import noise_preset
+
     try:
+        noise_preset(args.noise)
         methods = [ab.Method.parse(m) for m in args.methods]
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    labels = [m.label for m in methods]
+    for label in labels:
+        if labels.count(label) > 1:
+            same = [t for t, m in zip(args.methods, methods) if m.label == label]
+            raise CliError(f"methods {' and '.join(same)} would share the row {label!r}; give their weights files "
+                           "different names")
+    try:
         params = {m.label: ab.method_parameters(m, args.device) for m in methods}
     except CheckpointError as exc:
         raise CliError(str(exc)) from None

@@ -65,3 +65,15 @@ def test_test_scenes_render_with_the_material_noise_of_their_labels():
         curtain += list((noisy - clean)[sel])
     assert len(curtain) > 500
     assert 0.01 < float(np.median(curtain)) < 0.025  # curtains read 1.5 cm too far
+
+
+def test_bench_accuracy_refuses_an_unknown_noise_and_two_methods_with_one_row(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--out",
+                               str(tmp_path / "b"), "--seeds", "100", *args], capture_output=True, text=True,
+                              timeout=300)
+    r = run("--noise", "fog", "--methods", "tsdf")
+    assert r.returncode != 0 and "unknown noise preset 'fog'" in r.stderr and "Traceback" not in r.stderr
+    r = run("--methods", "v1@a/fusion_v1.safetensors", "v1@b/fusion_v1.safetensors")
+    assert r.returncode != 0 and "would share the row" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "b").exists()
