@@ -137,8 +137,9 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     def frames():
         for i, T in enumerate(tqdm(scene.poses, desc="rendering", unit="frame", disable=not tty)):
             depth, rgb, labels = scene.render(K, T, args.size, args.size)
-            f = FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), model.apply(depth, K, rng, labels), K, T,
-                            rgb, labels, np.ones(depth.shape, np.float32))
+            noisy = model.apply(depth, K, rng, labels)
+            f = FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), noisy, K, T, rgb, labels,
+                            np.ones(depth.shape, np.float32))
             if args.dataset:
                 dataset.write_frame(out, i, depth, f)
             yield f

@@ -268,9 +268,15 @@ def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings,
 
 def summarise(results: list[SceneResult], methods: list[Method], params: dict[str, int],
               fps: dict[str, dict[int, float]]) -> list[dict]:
-    """Mean over scenes per method."""
+    """Mean over scenes per method; a predicted-semantics row names its upper bound: the same fusion
+    with ground-truth labels (`max` rule) when that method ran, else classic fusion with them."""
     rows = []
+    labels = {m.label for m in methods}
     for m in methods:
+        upper = None
+        if m.semantics == "net":
+            same_geometry = Method(m.fusion, "gt", m.checkpoint).label
+            upper = same_geometry if same_geometry in labels else UPPER_BOUND if UPPER_BOUND in labels else None
         rs = [r for r in results if r.method == m.label]
         mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         miou = [r.miou for r in rs if r.miou is not None]
@@ -284,7 +290,7 @@ def summarise(results: list[SceneResult], methods: list[Method], params: dict[st
                      "thin_recall_1cm": mean([r.thin_recall for r in rs]), "miou": mean(miou) if miou else None,
                      "per_class_iou": _mean_per_class([r.per_class_iou for r in rs if r.per_class_iou]),
                      "fps": {str(k): v for k, v in fps.get(m.label, {}).items()}, "sweep": sweep,
-                     "scenes": [r.seed for r in rs]})
+                     "scenes": [r.seed for r in rs], "semantics": m.semantics, "upper_bound": upper})
     return rows
 
 
@@ -368,11 +374,9 @@ def write_report(out: Path, rows: list[dict], results: list[SceneResult], settin
     plot_sweep(rows, out / "outlier_sweep.png")
     by_name = {r["method"]: r for r in rows if r.get("per_class_iou")}
     for r in by_name.values():
-        if "predicted semantics" not in r["method"]:
+        if r["semantics"] != "net":
             continue
-        # the upper bound of the same geometry (ground-truth labels), else classic fusion's
-        twin_name = r["method"].replace("predicted semantics", "GT semantics")
-        twin = by_name.get(twin_name, by_name.get(twin_name.replace(" (vote rule)", ""), by_name.get(UPPER_BOUND)))
+        twin = by_name.get(r["upper_bound"] or "")
         slug = "_".join("".join(ch if ch.isalnum() else " " for ch in r["method"]).split())
         plot_iou_bars(label_map.names, tuple(r["per_class_iou"]), out / f"iou_{slug}.png",
                       tuple(twin["per_class_iou"]) if twin else None, label_map.palette())

@@ -52,6 +52,9 @@ def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
     vote = rows["tsdf + predicted semantics (vote rule)"]
     assert vote["fscore_1cm"] == pytest.approx(pred["fscore_1cm"]) and vote["miou"] > rows["tsdf"]["miou"]
     assert (out / "iou_tsdf_predicted_semantics_vote_rule.png").is_file()
+    # each predicted-semantics row names the ground-truth row of its geometry as its upper bound
+    assert pred["upper_bound"] == vote["upper_bound"] == "tsdf + GT semantics"
+    assert rows["tsdf + GT semantics"]["upper_bound"] is None
     assert "| tsdf + GT semantics |" in (out / "accuracy.md").read_text()
     assert mpimg.imread(out / "outlier_sweep.png").std() > 0.05
 
@@ -77,3 +80,16 @@ def test_bench_accuracy_refuses_an_unknown_noise_and_two_methods_with_one_row(tm
     r = run("--methods", "v1@a/fusion_v1.safetensors", "v1@b/fusion_v1.safetensors")
     assert r.returncode != 0 and "would share the row" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_upper_bound_of_a_predicted_row_is_its_own_geometry_with_ground_truth_labels():
+    from jointfusion_ros.evaluation.accuracy_bench import summarise
+    methods = [Method.parse(m) for m in ("tsdf+gt", "v1+gt@w/a.safetensors", "v1+net@w/a.safetensors",
+                                         "v1+net/vote@w/a.safetensors", "v1+net", "v1")]
+    rows = {r["method"]: r for r in summarise([], methods, {}, {})}
+    assert rows["v1 + predicted semantics (a.safetensors)"]["upper_bound"] == "v1 + GT semantics (a.safetensors)"
+    assert rows["v1 + predicted semantics (vote rule) (a.safetensors)"]["upper_bound"] == \
+        "v1 + GT semantics (a.safetensors)"
+    assert rows["v1 + predicted semantics"]["upper_bound"] == "tsdf + GT semantics"  # no v1+gt row: classic's
+    assert rows["v1"]["upper_bound"] is None
+    assert summarise([], [Method.parse("v1+net")], {}, {})[0]["upper_bound"] is None
