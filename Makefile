@@ -71,8 +71,9 @@ seg-weights: $(STAMP)
 
 # The fusion ablation under the material noise (README, "Semantics and fusion"): v1 trained on
 # that preset without semantics and with the scalar, one-hot and embedding semantic inputs (the
-# same frames in each run), then the benchmark on the test scenes with the same noise; about
-# 2 x 14 min of training and 30 min of benchmark on 2 cores. Not shipped weights.
+# same frames in each run), then the benchmark on the test scenes with the same noise, then the
+# same without and with the scalar input on 2400 frames; about 2 x 13 + 35 min of training and
+# 26 + 10 min of benchmark on 2 cores. Not shipped weights.
 MAT := runs/material_weights
 MAT_METHODS := tsdf+gt tsdf+net v1+net v1@$(MAT)/fusion_v1_mat_none.safetensors \
 	$(foreach s,scalar onehot embedding,v1+gt@$(MAT)/fusion_v1_mat_$(s).safetensors v1+net@$(MAT)/fusion_v1_mat_$(s).safetensors)
@@ -87,6 +88,16 @@ material-ablation: $(STAMP)
 	for s in none scalar onehot embedding; do \
 		cp runs/mat_v1_$$s/fusion_v1.safetensors $(MAT)/fusion_v1_mat_$$s.safetensors; done
 	$(VENV)/bin/jointfusion bench accuracy --out runs/bench_material --noise material --methods $(MAT_METHODS) \
+		--seeds 100 101 102 103 104 --frames 24 --size 256 --max-depth 4 --jobs 2 --sweep 2 \
+		--samples 30000 --fps-sizes 128 --fps-frames 3
+	$(TRAIN) --out runs/mat2400_v1_none --variant v1 --semantics none --steps 2400 --tail 9 --noise material & \
+	$(TRAIN) --out runs/mat2400_v1_scalar --variant v1 --semantics scalar --steps 2400 --tail 9 --noise material & \
+	wait
+	for s in none scalar; do \
+		cp runs/mat2400_v1_$$s/fusion_v1.safetensors $(MAT)/fusion_v1_mat2400_$$s.safetensors; done
+	$(VENV)/bin/jointfusion bench accuracy --out runs/bench_material2400 --noise material \
+		--methods v1@$(MAT)/fusion_v1_mat2400_none.safetensors v1+gt@$(MAT)/fusion_v1_mat2400_scalar.safetensors \
+		v1+net@$(MAT)/fusion_v1_mat2400_scalar.safetensors \
 		--seeds 100 101 102 103 104 --frames 24 --size 256 --max-depth 4 --jobs 2 --sweep 2 \
 		--samples 30000 --fps-sizes 128 --fps-frames 3
 
