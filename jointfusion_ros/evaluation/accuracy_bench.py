@@ -116,7 +116,8 @@ def render_frames(seed: int, n_frames: int, size: int, noise: str) -> TestScene:
     for i, T in enumerate(scene.poses):
         depth, rgb, labels = scene.render(K, T, size, size)
         clean.append(depth)
-        frames.append(Frame(model.apply(depth, K, rng, labels), K, T, stamp_ns=i * 100_000_000, rgb=rgb, labels=labels))
+        noisy = model.apply(depth, K, rng, labels)
+        frames.append(Frame(noisy, K, T, stamp_ns=i * 100_000_000, rgb=rgb, labels=labels))
     return TestScene(scene, frames, clean)
 
 
@@ -275,8 +276,8 @@ def summarise(results: list[SceneResult], methods: list[Method], params: dict[st
     for m in methods:
         upper = None
         if m.semantics == "net":
-            same_geometry = Method(m.fusion, "gt", m.checkpoint).label
-            upper = same_geometry if same_geometry in labels else UPPER_BOUND if UPPER_BOUND in labels else None
+            candidates = (Method(m.fusion, "gt", m.checkpoint).label, UPPER_BOUND)
+            upper = next((c for c in candidates if c in labels), None)
         rs = [r for r in results if r.method == m.label]
         mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
         miou = [r.miou for r in rs if r.miou is not None]

@@ -79,10 +79,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from jointfusion_ros.data.noise import noise_preset
     from jointfusion_ros.evaluation import accuracy_bench as ab
     from jointfusion_ros.models.checkpoint import CheckpointError
-
-    from jointfusion_ros.data.noise import noise_preset
 
     try:
         noise_preset(args.noise)
