@@ -77,6 +77,8 @@ seg-weights: $(STAMP)
 MAT := runs/material_weights
 MAT_METHODS := tsdf+gt tsdf+net v1+net v1@$(MAT)/fusion_v1_mat_none.safetensors \
 	$(foreach s,scalar onehot embedding,v1+gt@$(MAT)/fusion_v1_mat_$(s).safetensors v1+net@$(MAT)/fusion_v1_mat_$(s).safetensors)
+MAT_BENCH := --seeds 100 101 102 103 104 --frames 24 --size 256 --max-depth 4 --jobs 2 --sweep 2 \
+	--samples 30000 --fps-sizes 128 --fps-frames 3
 material-ablation: $(STAMP)
 	$(TRAIN) --out runs/mat_v1_none --variant v1 --semantics none --steps 900 --tail 9 --noise material & \
 	$(TRAIN) --out runs/mat_v1_scalar --variant v1 --semantics scalar --steps 900 --tail 9 --noise material & \
@@ -88,8 +90,7 @@ material-ablation: $(STAMP)
 	for s in none scalar onehot embedding; do \
 		cp runs/mat_v1_$$s/fusion_v1.safetensors $(MAT)/fusion_v1_mat_$$s.safetensors; done
 	$(VENV)/bin/jointfusion bench accuracy --out runs/bench_material --noise material --methods $(MAT_METHODS) \
-		--seeds 100 101 102 103 104 --frames 24 --size 256 --max-depth 4 --jobs 2 --sweep 2 \
-		--samples 30000 --fps-sizes 128 --fps-frames 3
+		$(MAT_BENCH)
 	$(TRAIN) --out runs/mat2400_v1_none --variant v1 --semantics none --steps 2400 --tail 9 --noise material & \
 	$(TRAIN) --out runs/mat2400_v1_scalar --variant v1 --semantics scalar --steps 2400 --tail 9 --noise material & \
 	wait
@@ -98,8 +99,7 @@ material-ablation: $(STAMP)
 	$(VENV)/bin/jointfusion bench accuracy --out runs/bench_material2400 --noise material \
 		--methods v1@$(MAT)/fusion_v1_mat2400_none.safetensors v1+gt@$(MAT)/fusion_v1_mat2400_scalar.safetensors \
 		v1+net@$(MAT)/fusion_v1_mat2400_scalar.safetensors \
-		--seeds 100 101 102 103 104 --frames 24 --size 256 --max-depth 4 --jobs 2 --sweep 2 \
-		--samples 30000 --fps-sizes 128 --fps-frames 3
+		$(MAT_BENCH)
 
 clean:
 	rm -rf $(VENV) out build install log

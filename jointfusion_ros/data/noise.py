@@ -23,6 +23,7 @@ randomness from the `numpy.random.Generator` it is given, so a seed fixes the re
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -280,10 +281,9 @@ def noise_preset(name: str) -> NoiseModel:
         "routedfusion": NoiseModel(multiplicative_sigma=0.005, outlier_fraction=0.01, outlier_scale_m=0.01),
         "harsh": NoiseModel(tof_sigma_m=0.005, tof_sigma_per_m2=0.004, multipath_strength=2.0, grazing_max_deg=75.0,
                             hole_fraction=0.03, flying_probability=0.8, outlier_fraction=0.02, outlier_scale_m=0.1),
-        # the tof preset plus the surface effects of the classes' usual materials
-        "material": NoiseModel(tof_sigma_m=0.002, tof_sigma_per_m2=0.0015, multipath_strength=1.0, grazing_max_deg=82.0,
-                               flying_probability=0.5, surface=MATERIAL_EFFECTS),
     }
+    # the tof preset plus the surface effects of the classes' usual materials
+    presets["material"] = dataclasses.replace(presets["tof"], surface=MATERIAL_EFFECTS)
     if name not in presets:
         raise ValueError(f"unknown noise preset {name!r} (one of {', '.join(NOISE_PRESETS)})")
     return presets[name]
