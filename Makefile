@@ -13,7 +13,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import random; print(random.randin
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 unexport _ROS_WHEELS_BOOTSTRAP_COMPLETE
 
-.PHONY: demo test venv clean bench weights seg-weights material-ablation
+.PHONY: demo test venv clean bench bench-peer gpu-check weights seg-weights material-ablation
 
 venv: $(STAMP)
 
@@ -35,6 +35,16 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/jointfusion bench integrate
+
+# The map core against Open3D on the same frames (Open3D is a benchmark-only extra, never a
+# runtime dependency); the figures in the README and docs/benchmarks/integrate.md.
+bench-peer: $(STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check open3d-cpu==0.19.0
+	$(VENV)/bin/jointfusion bench integrate --peer open3d --eager --out docs/benchmarks
+
+# On a machine with a CUDA GPU only (under 8 minutes): the CUDA tests and the GPU timings, one table.
+gpu-check: $(STAMP)
+	$(PY) test/benchmarks/gpu_check.py --out out/gpu_check
 
 # The recipe of the shipped fusion weights (jointfusion_ros/models/weights/): four online runs on
 # generated scenes 0-99, run side by side on 2 CPU cores (about 30 minutes); resumable with --resume.

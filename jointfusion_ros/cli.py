@@ -6,7 +6,6 @@ import argparse
 import json
 import logging
 import shutil
-import statistics
 import sys
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import numpy as np
 
 from jointfusion_ros.core.config import LABEL_UPDATES, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
 from jointfusion_ros.core.frame import Frame
-from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
+from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.data import analytic
@@ -187,7 +186,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 logging.getLogger("jointfusion").info("no colour image topic: mapping without semantics")
         config = MapperConfig(
             map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
-            integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update),
+            integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update,
+                                        classic_mode=args.classic_mode, kernels=args.kernels),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
@@ -227,38 +227,40 @@ def cmd_play(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_integrate(args: argparse.Namespace) -> int:
-    label_map = load_label_map()
-    rows = []
+    from jointfusion_ros.evaluation.integrate_bench import IntegrateBenchSettings, markdown, run_integrate_bench
+
+    sizes = []
     for size in args.sizes:
         try:
             width, height = (int(v) for v in size.lower().split("x"))
         except ValueError:
             raise CliError(f"bad size {size!r}: use WIDTHxHEIGHT, e.g. 640x480") from None
-        _, frames = _demo_frames(args.frames + args.warmup, width, height, label_map.palette())
-        for mode in ("tsdf", "extract+integrate"):
-            config = MapperConfig(map=MapConfig(voxel_size_m=args.voxel_size, device=args.device),
-                                  integrator=IntegratorConfig())
-            fusion = None
-            if mode != "tsdf":
-                net = ProjectiveSdfNet(config.integrator.n_samples, args.voxel_size, config.map.truncation_m)
-                fusion = NetworkFusion(net.to(args.device), config.integrator.n_samples, config.integrator.n_tail)
-            mapper = Mapper(config, label_map, fusion=fusion)
-            results = [mapper.integrate(f) for f in frames]
-            timed = results[args.warmup:]
-            med = {k: statistics.median(getattr(r.timings, k) for r in timed)
-                   for k in ("prepare_ms", "allocate_ms", "extract_ms", "integrate_ms", "total_ms")}
-            rows.append((f"{width}x{height}", mode, med))
-    print(f"| input | mode | prepare | allocate | extract | integrate | total ms | fps |  (device {args.device}, "
-          f"{args.voxel_size * 100:.0f} cm voxels, median of {args.frames} frames)")
-    print("|---|---|---|---|---|---|---|---|")
-    for size, mode, m in rows:
-        print(f"| {size} | {mode} | {m['prepare_ms']:.1f} | {m['allocate_ms']:.1f} | {m['extract_ms']:.1f} | "
-              f"{m['integrate_ms']:.1f} | {m['total_ms']:.1f} | {1000.0 / m['total_ms']:.2f} |")
+        sizes.append((width, height))
+    settings = IntegrateBenchSettings(
+        sizes=tuple(sizes), n_frames=args.frames, warmup=args.warmup, seed=args.seed, noise=args.noise,
+        voxel_size_m=args.voxel_size, truncation_m=args.truncation, max_depth_m=args.max_depth,
+        min_weight=args.min_weight, device=args.device, storage=args.storage, modes=tuple(args.modes), eager=args.eager, peer=args.peer,
+        accuracy=not args.no_accuracy, samples=args.samples)
+    try:
+        rows = run_integrate_bench(settings, progress=None if args.quiet else
+                                   (lambda r: print(f"  {r.size} {r.mode}: {r.stage_ms['total_ms']:.1f} ms/frame",
+                                                    file=sys.stderr)))
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from None
+    table = markdown(rows, settings)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "integrate.md").write_text(table + "\n")
+        (out / "integrate.json").write_text(json.dumps({"settings": vars(args) | {"func": None},
+                                                        "rows": [r.to_dict() for r in rows]}, indent=1, default=str))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     from jointfusion_ros.evaluation import commands as evaluation_commands
+    from jointfusion_ros.evaluation.integrate_bench import MODES as INTEGRATE_MODES
 
     parser = argparse.ArgumentParser(prog="jointfusion", description="Joint 3D reconstruction and semantic mapping.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -272,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "test scene)")
     demo.add_argument("--noise", default="kinect", help="depth noise preset (default: kinect)")
     demo.add_argument("--fusion", default="tsdf", choices=["tsdf", "v1", "v2", "v3"], help="fusion (default: tsdf)")
-    demo.add_argument("--min-weight", type=float, default=1.0, help="outlier threshold (default: 1)")
+    demo.add_argument("--min-weight", type=float, default=2.0, help="outlier threshold (default: 2, as the node)")
     demo.set_defaults(func=cmd_demo)
 
     rep = sub.add_parser("replay", help="map every frame of a rosbag2 bag (MCAP or sqlite3), deterministically")
@@ -280,6 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", required=True, help="output directory")
     rep.add_argument("--fusion", default="v1", choices=["tsdf", "v1", "v2", "v3"],
                      help="fusion: tsdf (classic) or a learned network (default: v1)")
+    rep.add_argument("--classic-mode", default="projective", choices=["projective", "ray_splat"],
+                     help="classic fusion (--fusion tsdf): projective (voxel-projective, as Open3D; default) or "
+                          "ray_splat (the paper's baseline)")
+    rep.add_argument("--kernels", default="warp", choices=["warp", "eager"],
+                     help="map kernels: warp (compiled; default) or eager (the slow PyTorch reference)")
     rep.add_argument("--checkpoint", default=None,
                      help="fusion network weights (.safetensors); default: the shipped weights of --fusion")
     rep.add_argument("--seg-checkpoint", default=None,
@@ -351,12 +358,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
-    integ = bench_sub.add_parser("integrate", help="per-frame time of extraction and integration")
-    integ.add_argument("--sizes", nargs="+", default=["256x256", "640x480"], help="input sizes WIDTHxHEIGHT")
-    integ.add_argument("--frames", type=int, default=8, help="timed frames per size (default: 8)")
-    integ.add_argument("--warmup", type=int, default=2, help="untimed frames first (default: 2)")
+    integ = bench_sub.add_parser("integrate", help="per-frame cost of the map core, with Open3D as a peer on the "
+                                                   "same frames (--peer open3d)")
+    integ.add_argument("--sizes", nargs="+", default=["320x240"], help="input sizes WIDTHxHEIGHT (default: 320x240)")
+    integ.add_argument("--frames", type=int, default=50, help="frames of the test scene (default: 50)")
+    integ.add_argument("--warmup", type=int, default=2, help="frames left out of the timing medians (default: 2)")
+    integ.add_argument("--seed", type=int, default=100, help="test scene seed (default: 100, not a training scene)")
+    integ.add_argument("--noise", default="tof", help="depth noise preset (default: tof)")
     integ.add_argument("--voxel-size", type=float, default=0.01, help="voxel size in metres (default: 0.01)")
+    integ.add_argument("--truncation", type=float, default=0.1, help="truncation in metres (default: 0.1)")
+    integ.add_argument("--max-depth", type=float, default=5.0, help="depth range in metres (default: 5)")
+    integ.add_argument("--min-weight", type=float, default=2.0, help="outlier threshold of the meshes (default: 2)")
+    integ.add_argument("--modes", nargs="+", default=list(INTEGRATE_MODES), choices=list(INTEGRATE_MODES),
+                       help="our modes (default: all; projective_unfiltered: without the depth support filter)")
+    integ.add_argument("--eager", action="store_true", help="also time the eager PyTorch reference of each mode")
+    integ.add_argument("--peer", default=None, choices=["open3d"],
+                       help="also run Open3D's VoxelBlockGrid on the same frames (needs open3d-cpu==0.19.0)")
+    integ.add_argument("--no-accuracy", action="store_true", help="timings only (no meshes scored)")
+    integ.add_argument("--samples", type=int, default=100000, help="surface samples per mesh (default: 100000)")
     integ.add_argument("--device", default="cpu", help="compute device (default: cpu)")
+    integ.add_argument("--storage", default="host", choices=["host", "device"],
+                       help="map storage: host (default) or device (with --device cuda: all on the GPU)")
+    integ.add_argument("--out", default=None, help="write integrate.md and integrate.json here")
+    integ.add_argument("--quiet", action="store_true", help="no progress lines")
     integ.set_defaults(func=cmd_bench_integrate)
     acc = bench_sub.add_parser("accuracy", help="fusion methods on generated test scenes: F-score, thin recall, fps")
     acc.add_argument("--out", default="out/bench_accuracy", help="output directory (default: out/bench_accuracy)")
@@ -408,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (CliError, MapFileError, FileNotFoundError, ValueError) as exc:
+    except (CliError, MapFileError, KernelError, FileNotFoundError, ValueError) as exc:
         print(f"jointfusion {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

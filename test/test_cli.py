@@ -37,9 +37,12 @@ def test_demo_writes_a_mesh_labels_map_metrics_and_report(tmp_path):
         assert data["values"].shape[0] == metrics["blocks_allocated"]
     report = (tmp_path / "report.md").read_text()
     assert "Generated room (seed 200" in report and "kinect depth noise" in report
-    within_1cm = float(re.search(r"within 1 cm / 2 cm of the surface: ([0-9.]+) %", report).group(1))
+    within = re.search(r"within 1 cm / 2 cm of the surface: ([0-9.]+) % / ([0-9.]+) %", report)
+    within_1cm, within_2cm = float(within.group(1)), float(within.group(2))
     labels_ok = float(re.search(r"labels equal to the ground truth: ([0-9.]+) %", report).group(1))
-    assert within_1cm > 90 and labels_ok > 95  # the first 8 frames see walls and floor from ~1-3 m
+    # the first 8 frames see walls and floor from ~1-3 m; projective fusion (the default) of 8 noisy
+    # frames puts 72 % of the vertices within 1 cm and 92 % within one voxel (2 cm)
+    assert within_1cm > 65 and within_2cm > 88 and labels_ok > 95
     raw = mesh.metadata["_ply_raw"]["vertex"]["data"]
     assert set(np.unique(raw["label"])) <= set(range(21)) and len(np.unique(raw["label"])) >= 3
     assert (tmp_path / "demo_bag" / "metadata.yaml").is_file()
@@ -65,7 +68,27 @@ def test_bad_input_is_a_one_line_error(tmp_path):
 
 
 def test_bench_integrate_prints_a_table():
-    r = jf("bench", "integrate", "--sizes", "32x24", "--frames", "1", "--warmup", "0", "--voxel-size", "0.04")
+    r = jf("bench", "integrate", "--sizes", "32x24", "--frames", "3", "--warmup", "0", "--voxel-size", "0.04",
+           "--min-weight", "0.5", "--truncation", "0.16", "--samples", "3000", "--quiet")
     assert r.returncode == 0, r.stderr
-    rows = [line for line in r.stdout.splitlines() if line.startswith("| 32x24")]
-    assert len(rows) == 2 and {"tsdf", "extract+integrate"} == {row.split("|")[2].strip() for row in rows}
+    rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| 32x24")]
+    assert [row[2].strip() for row in rows] == ["projective", "projective_unfiltered", "ray_splat", "extract+integrate"]
+    for row in rows:
+        assert float(row[7]) > 0  # total ms
+    # the classic modes' meshes are scored against the scene's ground truth (F@2cm of 4 cm voxels)
+    assert all(0.0 < float(row[11]) <= 100.0 for row in rows[:3])
+
+
+def test_bench_integrate_peer_open3d_runs_or_says_what_to_install():
+    r = jf("bench", "integrate", "--sizes", "32x24", "--frames", "3", "--warmup", "0", "--voxel-size", "0.04",
+           "--min-weight", "0.5", "--truncation", "0.16", "--samples", "3000", "--modes", "projective", "--peer",
+           "open3d", "--quiet")
+    try:
+        import open3d  # noqa: F401  (a benchmark-only extra, not in requirements.txt)
+    except ImportError:
+        assert r.returncode == 2 and "open3d-cpu==0.19.0" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+        return
+    assert r.returncode == 0, r.stderr
+    rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| 32x24")]
+    assert [row[2].strip() for row in rows] == ["projective", "open3d VoxelBlockGrid"]
+    assert float(rows[0][9]) > 0 and 0.0 < float(rows[1][11]) <= 100.0  # speed ratio, Open3D's F@2cm

@@ -1,6 +1,7 @@
 """ROS-free mapping core: frames, the sparse block map, extraction, integration, meshing.
 
-This package imports only torch, numpy and the standard library (a test enforces it).
+This package imports only torch, numpy, scikit-image, the kernel library (NVIDIA Warp) and the
+standard library (a test enforces it).
 """
 
 from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig

@@ -196,17 +196,23 @@ class BlockMap:
 
     def _init_slots(self, slots: torch.Tensor) -> None:
         idx = slots.to(self.storage_device)
-        self.values[idx] = self.config.truncation_m
-        self.weights[idx] = 0.0
-        self.labels[idx] = 0
-        self.scores[idx] = 0.0
-        self.colors[idx] = 0
+        self.values.index_fill_(0, idx, self.config.truncation_m)
+        for t in (self.weights, self.labels, self.scores, self.colors):
+            t.index_fill_(0, idx, 0)
 
     def _insert_keys(self, keys: torch.Tensor, slots: torch.Tensor) -> None:
-        all_keys = torch.cat([self._keys, keys])
-        all_slots = torch.cat([self._key_slots, slots])
-        order = torch.argsort(all_keys)
-        self._keys, self._key_slots = all_keys[order], all_slots[order]
+        """Merge new keys (absent from the table) into the sorted table: O(n) instead of a sort."""
+        order = torch.argsort(keys)
+        keys, slots = keys[order], slots[order]
+        n_old, n_new = int(self._keys.numel()), int(keys.numel())
+        at = torch.searchsorted(self._keys, keys) + torch.arange(n_new, device=keys.device)
+        old_at = torch.ones(n_old + n_new, dtype=torch.bool, device=keys.device)
+        old_at[at] = False
+        merged_keys = torch.empty(n_old + n_new, dtype=torch.int64, device=keys.device)
+        merged_slots = torch.empty_like(merged_keys)
+        merged_keys[at], merged_slots[at] = keys, slots
+        merged_keys[old_at], merged_slots[old_at] = self._keys, self._key_slots
+        self._keys, self._key_slots = merged_keys, merged_slots
 
     def _evict_farthest(self, n: int, keep: torch.Tensor, camera_W: torch.Tensor) -> int:
         candidates = self._key_slots

@@ -14,6 +14,8 @@ STORAGE_LOCATIONS = ("host", "device")
 LABEL_UPDATES = ("max", "vote")
 FUSION_MODES = ("tsdf", "v1", "v2", "v3")
 COLOR_MODES = ("label", "rgb")
+CLASSIC_MODES = ("projective", "ray_splat")
+KERNEL_BACKENDS = ("warp", "eager")
 
 
 @dataclass(frozen=True)
@@ -23,7 +25,7 @@ class MapConfig:
     Attributes:
         voxel_size_m: edge length of one voxel in metres.
         truncation_m: TSDF truncation distance in metres; unobserved voxels read +truncation.
-        block_size: voxels per block edge (a block holds block_size**3 voxels).
+        block_size: voxels per block edge, a power of two (a block holds block_size**3 voxels).
         storage_dtype: dtype of TSDF values and label scores in storage ("float16" or "float32").
             Weights are always stored in float32: float16 loses increments once the weight
             passes ~2048 (its spacing there is 2), and per-frame increments are often below 1.
@@ -52,8 +54,8 @@ class MapConfig:
             raise ValueError(
                 f"truncation_m ({self.truncation_m}) must be at least voxel_size_m ({self.voxel_size_m})"
             )
-        if not 2 <= self.block_size <= 64:
-            raise ValueError(f"block_size must be in [2, 64], got {self.block_size}")
+        if self.block_size not in (2, 4, 8, 16, 32, 64):
+            raise ValueError(f"block_size must be a power of two in [2, 64], got {self.block_size}")
         if self.storage_dtype not in STORAGE_DTYPES:
             raise ValueError(f"storage_dtype must be one of {STORAGE_DTYPES}, got {self.storage_dtype!r}")
         if self.storage not in STORAGE_LOCATIONS:
@@ -84,8 +86,20 @@ class IntegratorConfig:
         n_tail: number of the T samples (from the camera side) that are integrated (learned).
         classic_front_m: classic fusion integrates from this far in front of the surface ...
         classic_back_m: ... to this far behind it (both rounded to whole voxels).
-        classic_distance: "ray" (projective distance along the ray, the paper's TSDF baseline)
-            or "normal" (distance to the tangent plane from depth-image normals).
+        classic_mode: "projective" (voxel-projective TSDF, as Open3D, voxblox and nvblox; the
+            default) or "ray_splat" (the paper's TSDF baseline: clamped along-ray distances of
+            the ray samples, splatted trilinearly).
+        classic_min_support: projective only: a depth pixel is fused when at least this many of
+            its 8 neighbours are valid and within 3 % of its depth (removes speckles and flying
+            pixels at depth edges, which projective fusion would otherwise turn into surface
+            patches of full weight); 0 = off (as Open3D).
+        classic_distance: ray_splat only: "ray" (distance along the ray) or "normal" (distance
+            to the tangent plane from depth-image normals).
+        kernels: "warp" (compiled kernels, one source for CPU and CUDA; the default) or "eager"
+            (the PyTorch reference they are tested against).
+        kernel_threads: CPU threads of the kernels whose work items are independent (block
+            marking, extraction, the apply pass, projective fusion; the splat runs on one);
+            0 = one per core. Ignored on CUDA.
         min_depth_m: depths below this are invalid.
         max_depth_m: depths above this are invalid (also bounds the per-frame work).
         ray_chunk: rays processed at once (bounds peak memory at large inputs).
@@ -105,7 +119,11 @@ class IntegratorConfig:
     n_tail: int = 7
     classic_front_m: float = 0.1
     classic_back_m: float = 0.04
+    classic_mode: str = "projective"
+    classic_min_support: int = 5
     classic_distance: str = "ray"
+    kernels: str = "warp"
+    kernel_threads: int = 2
     min_depth_m: float = 0.05
     max_depth_m: float = 5.0
     ray_chunk: int = 32768
@@ -121,6 +139,14 @@ class IntegratorConfig:
             raise ValueError(f"n_tail must be in [1, n_samples], got {self.n_tail}")
         if self.classic_distance not in ("ray", "normal"):
             raise ValueError(f"classic_distance must be 'ray' or 'normal', got {self.classic_distance!r}")
+        if self.classic_mode not in CLASSIC_MODES:
+            raise ValueError(f"classic_mode must be one of {CLASSIC_MODES}, got {self.classic_mode!r}")
+        if not 0 <= self.classic_min_support <= 8:
+            raise ValueError(f"classic_min_support must be in [0, 8], got {self.classic_min_support}")
+        if self.kernels not in KERNEL_BACKENDS:
+            raise ValueError(f"kernels must be one of {KERNEL_BACKENDS}, got {self.kernels!r}")
+        if self.kernel_threads < 0:
+            raise ValueError(f"kernel_threads must be >= 0 (0 = one per core), got {self.kernel_threads}")
         if self.classic_front_m < 0 or self.classic_back_m < 0:
             raise ValueError("classic_front_m and classic_back_m must be non-negative")
         if not 0 <= self.min_depth_m < self.max_depth_m:

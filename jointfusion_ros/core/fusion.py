@@ -11,6 +11,8 @@ from typing import Protocol
 
 import torch
 
+from jointfusion_ros.core.config import CLASSIC_MODES
+
 
 @dataclass(frozen=True)
 class FusionInputs:
@@ -53,26 +55,42 @@ class Fusion(Protocol):
     def needs_incidence(self) -> bool:
         """Whether `observations` needs the per-ray incidence cosines."""
 
+    @property
+    def projective(self) -> bool:
+        """Whether the frame is fused voxel-projectively (then `offsets_vox` only bounds the
+        band of blocks that are updated, and `observations` is not called)."""
+
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         """(n_rays, n_integrate) TSDF observations in metres, in ray order of `inputs.valid`."""
 
 
 class ClassicFusion:
-    """Classic TSDF fusion: the clamped signed distance of each sample to the measured point.
+    """Classic TSDF fusion.
+
+    `mode="projective"` (the default, as KinectFusion, Open3D, voxblox and nvblox): every voxel
+    of the blocks around the frame's surface band is projected into the depth image and takes
+    `min(d(u, v) - z, truncation)`, weight 1 (skipped more than `truncation` behind).
+    `mode="ray_splat"` (the paper's TSDF baseline and the learned nets' residual base): the
+    clamped signed distance of each ray sample to the measured point, splatted trilinearly.
 
     The window runs from `front_m` in front of the measured point to `back_m` behind it, one
-    voxel apart, so the whole truncation band in front of a surface is carved.
+    voxel apart: the ray-splat samples, and in projective mode the blocks that are updated, so
+    the whole truncation band in front of a surface is carved.
 
     Args:
-        distance: "ray" measures along the ray (projective TSDF, the paper's baseline); "normal"
-            multiplies by the incidence cosine from depth-image normals, i.e. measures to the
-            local tangent plane, which removes the projective over-estimate at oblique views.
+        distance: ray-splat only: "ray" measures along the ray; "normal" multiplies by the
+            incidence cosine from depth-image normals, i.e. measures to the local tangent plane,
+            which removes the projective over-estimate at oblique views.
+        mode: "projective" or "ray_splat".
     """
 
     def __init__(self, voxel_size_m: float, truncation_m: float, front_m: float, back_m: float,
-                 distance: str = "ray") -> None:
+                 distance: str = "ray", mode: str = "projective") -> None:
         if distance not in ("ray", "normal"):
             raise ValueError(f"distance must be 'ray' or 'normal', got {distance!r}")
+        if mode not in CLASSIC_MODES:
+            raise ValueError(f"mode must be one of {CLASSIC_MODES}, got {mode!r}")
+        self.mode = mode
         n_front = int(round(front_m / voxel_size_m))
         n_back = int(round(back_m / voxel_size_m))
         self._offsets = torch.arange(-n_front, n_back + 1, dtype=torch.float32)
@@ -95,7 +113,11 @@ class ClassicFusion:
 
     @property
     def needs_incidence(self) -> bool:
-        return self.distance == "normal"
+        return self.distance == "normal" and not self.projective
+
+    @property
+    def projective(self) -> bool:
+        return self.mode == "projective"
 
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         if self.distance == "ray":
@@ -136,6 +158,10 @@ class NetworkFusion:
 
     @property
     def needs_incidence(self) -> bool:
+        return False
+
+    @property
+    def projective(self) -> bool:
         return False
 
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:

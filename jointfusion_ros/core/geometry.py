@@ -160,3 +160,33 @@ def incidence_cosines(depth_m: torch.Tensor, K: torch.Tensor, rays: Rays, max_re
         smooth = (neigh > 0).all(0) & ((neigh - zc).abs() <= max_rel_jump * zc.clamp_min(1e-6)).all(0) & (zc > 0)
         cos[1:-1, 1:-1] = torch.where(smooth, c.clamp(min_cos, 1.0), torch.ones_like(c))
     return cos.reshape(-1)[rays.pixel_index]
+
+
+def support_filtered(depth_m: torch.Tensor, min_support: int, max_rel_diff: float = 0.03) -> torch.Tensor:
+    """Depth with unsupported pixels removed: a valid pixel stays when at least `min_support` of
+    its 8 neighbours are valid and within `max_rel_diff` of its depth (relative). Isolated
+    speckles and flying pixels at depth edges have too few such neighbours.
+
+    Args:
+        depth_m: (H, W) metres, 0 = invalid.
+        min_support: neighbours needed (0 = no filtering, 1..8).
+
+    Returns:
+        (H, W) float32 depth, 0 where removed.
+    """
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth_m must have shape (H, W), got {tuple(depth_m.shape)}")
+    if min_support <= 0:
+        return depth_m
+    d = depth_m.to(torch.float32)
+    pad = torch.nn.functional.pad(d[None, None], (1, 1, 1, 1))[0, 0]
+    h, w = d.shape
+    support = torch.zeros((h, w), dtype=torch.int32, device=d.device)
+    tol = max_rel_diff * d
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy == 1 and dx == 1:
+                continue
+            n = pad[dy:dy + h, dx:dx + w]
+            support += ((n > 0) & ((n - d).abs() <= tol)).to(torch.int32)
+    return torch.where((d > 0) & (support >= min_support), d, torch.zeros_like(d))

@@ -1,165 +1,112 @@
-"""Extraction and integration: the per-frame read and write of the block map.
+"""Extraction and integration: the per-frame read and write of the block map, as compiled kernels.
 
-Extraction reads, for every ray sample, the trilinear interpolation of the map's values and
-weights. Integration is its exact adjoint: each sample's observation is splatted to the same 8
-corners with the same weights into a running weighted average,
-`V <- (W V + sum w v) / (W + sum w)`, `W <- min(W + sum w, max_weight)`. Several rays touching a
-voxel in one frame are summed (`index_add_`), never raced. The semantic update takes per voxel
-the frame's best (confidence, label) (ties between rays: the smaller id wins), then applies the
-configured rule (`IntegratorConfig.label_update`): "max" keeps the most confident label (the
-frame wins when its confidence is at least the stored score), "vote" a confidence-weighted
-running vote.
+Per frame: the valid depth pixels become world rays and T samples per ray (`geometry`); one
+kernel marks every block holding a trilinear corner of a sample in a dense table over the frame's
+block bounding box; the blocks are allocated (`BlockMap.allocate`) and the table maps each to its
+row in the frame. Then, by fusion mode:
 
-Speed: all 8 corners of a sample lie in the one-voxel-padded block of its floor voxel, so their
-padded indices are the floor voxel's plus 8 constants; a per-frame table maps padded indices to
-the working set (apron voxels to the neighbour blocks), so each sample needs one block lookup.
+- learned (and ray-splat classic): extraction reads the trilinear value and weight of every
+  sample, the fusion strategy makes observations, one kernel splats every sample to its 8
+  corners into per-row accumulators (weight, weight x observation, colour and the best label key
+  in the label band), and one pass applies `V <- (W V + sum w v) / (W + sum w)`,
+  `W <- min(W + sum w, max_weight)` and the label rule to the voxels it touched;
+- projective classic: one kernel projects every voxel of the frame's blocks into the depth image
+  and updates it in place.
+
+The kernels (`kernels.py`, NVIDIA Warp) read and write the map's flat storage where it lives on
+the compute device; with CUDA and host storage the frame's blocks travel to the device and back.
+`IntegratorConfig.kernels = "eager"` runs the PyTorch reference (`eager.py`) instead.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import time
 from dataclasses import dataclass
 
 import torch
 
-from jointfusion_ros.core.block_map import BlockMap, WorkingSet, pack_block_keys, unpack_block_keys
+from jointfusion_ros.core import kernel_runtime as kr
+from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
+from jointfusion_ros.core.eager import EagerIntegrator, ProjectiveCamera, floor_div, label_keys, projective_input
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
 
-_DENSE_TABLE_MAX = 1 << 24
-_SCORE_SCALE = float(1 << 20)
-# A corner takes part in the label update when its trilinear weight exceeds this.
-LABEL_TOUCH_MIN_WEIGHT = 1e-3
-# Apron directions (dx, dy, dz) != 0 with entries in {0, 1}.
-_APRON_DIRS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1) if dx or dy or dz]
+_LOG = logging.getLogger(__name__)
 
-
-def floor_div(x: torch.Tensor, d: int) -> torch.Tensor:
-    """Integer floor division (an arithmetic shift when d is a power of two: much faster)."""
-    if d & (d - 1) == 0:
-        return x >> (d.bit_length() - 1)
-    return torch.div(x, d, rounding_mode="floor")
-
-
-def corner_blocks(points_vox: torch.Tensor, block_size: int) -> torch.Tensor:
-    """Unique blocks holding any trilinear corner of the (..., 3) samples, sorted by packed key.
-
-    Returns:
-        (M, 3) int64 block coordinates.
-    """
-    base = torch.floor(points_vox.reshape(-1, 3)).to(torch.int64)
-    lo_blocks = floor_div(base, block_size)
-    hi_blocks = floor_div(base + 1, block_size)
-    lo = lo_blocks.amin(dim=0)
-    dims = (hi_blocks.amax(dim=0) - lo + 1).tolist()
-    if dims[0] * dims[1] * dims[2] <= _DENSE_TABLE_MAX:
-        marks = torch.zeros(dims[0] * dims[1] * dims[2], dtype=torch.bool, device=base.device)
-        rel = lo_blocks - lo
-        lin = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
-        marks[lin] = True
-        # corners spill into the +x/+y/+z neighbours only from a block's last voxel layer
-        edge = lo_blocks != hi_blocks
-        for d in _APRON_DIRS:
-            sel = torch.ones_like(lin, dtype=torch.bool)
-            for axis in range(3):
-                if d[axis]:
-                    sel &= edge[:, axis]
-            marks[lin[sel] + (d[0] * dims[1] + d[1]) * dims[2] + d[2]] = True
-        lin = torch.nonzero(marks, as_tuple=False).squeeze(1)
-        coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo
-        return coords[torch.argsort(pack_block_keys(coords))]
-    blocks = (lo_blocks, hi_blocks)
-    keys = [
-        torch.unique(pack_block_keys(torch.stack([blocks[dx][:, 0], blocks[dy][:, 1], blocks[dz][:, 2]], dim=1)))
-        for dx in (0, 1)
-        for dy in (0, 1)
-        for dz in (0, 1)
-    ]
-    return unpack_block_keys(torch.unique(torch.cat(keys)))
-
-
-class PaddedLayout:
-    """Working-set rows (padded blocks) and the lookups between samples, rows and neighbours.
-
-    Args:
-        coords: (R, 3) block coordinates of the working-set rows, sorted by packed key.
-        block_size: B; a padded row holds (B + 1)**3 voxels.
-    """
-
-    def __init__(self, coords: torch.Tensor, block_size: int) -> None:
-        self.coords = coords
-        self.block_size = block_size
-        self.keys = pack_block_keys(coords)
-        self.n_rows = int(coords.shape[0])
-        p = block_size + 1
-        dev = coords.device
-        self.corner_offsets = torch.tensor(
-            [(dx * p + dy) * p + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.int64, device=dev
-        )
-        # neighbours[d][r]: row of block coords[r] + _APRON_DIRS[d], or -1.
-        self.neighbours = [self.rows_of(coords + torch.tensor(d, device=dev)) for d in _APRON_DIRS]
-        # padded voxel (row, i, j, k) -> index into the unpadded (R + 1) * B**3 arrays; apron voxels
-        # map into the neighbour block, or into the void row R where there is none.
-        b = block_size
-        g = torch.arange(p, device=dev)
-        lx, ly, lz = (a.reshape(-1) for a in torch.meshgrid(g, g, g, indexing="ij"))
-        code = (lx // b) * 4 + (ly // b) * 2 + (lz // b)
-        local = ((lx % b) * b + (ly % b)) * b + (lz % b)
-        void = self.n_rows
-        nb = torch.full((self.n_rows + 1, 8), void, dtype=torch.int64, device=dev)
-        nb[: self.n_rows, 0] = torch.arange(self.n_rows, device=dev)
-        for i, rows in enumerate(self.neighbours):
-            nb[: self.n_rows, i + 1] = torch.where(rows < 0, torch.full_like(rows, void), rows)
-        self.padded_to_flat = (nb[:, code] * b**3 + local).reshape(-1)
-
-    def rows_of(self, blocks: torch.Tensor) -> torch.Tensor:
-        """(..., 3) block coordinates -> (...) rows, -1 where not in the working set."""
-        keys = pack_block_keys(blocks.reshape(-1, 3))
-        if self.n_rows == 0:
-            return torch.full(blocks.shape[:-1], -1, dtype=torch.int64, device=blocks.device)
-        pos = torch.searchsorted(self.keys, keys).clamp_max(self.n_rows - 1)
-        rows = torch.where(self.keys[pos] == keys, pos, torch.full_like(pos, -1))
-        return rows.reshape(blocks.shape[:-1])
-
-    def sample_stencil(self, points_vox: torch.Tensor, void_row: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Corner flat indices into the padded layout and trilinear weights.
-
-        Args:
-            points_vox: (n, T, 3) sample positions in voxel coordinates.
-            void_row: the row used for samples whose block has no row.
-
-        Returns:
-            flat: (n, T, 8) int64 indices into the unpadded working set, `row * B**3 + voxel`
-                (corners in blocks without a row point into the void row).
-            weights: (n, T, 8) float32 trilinear weights (sum 1 per sample).
-        """
-        b, p = self.block_size, self.block_size + 1
-        base_f = torch.floor(points_vox)
-        frac = points_vox - base_f
-        base = base_f.to(torch.int64)
-        blocks = floor_div(base, b)
-        local = base - blocks * b
-        rows = self.rows_of(blocks)
-        rows = torch.where(rows < 0, torch.full_like(rows, void_row), rows)
-        flat0 = rows * (p**3) + (local[..., 0] * p + local[..., 1]) * p + local[..., 2]
-        flat = self.padded_to_flat[flat0[..., None] + self.corner_offsets]
-        fx, fy, fz = frac[..., 0:1], frac[..., 1:2], frac[..., 2:3]
-        wx = torch.cat([1 - fx, fx], dim=-1)[..., :, None, None]
-        wy = torch.cat([1 - fy, fy], dim=-1)[..., None, :, None]
-        wz = torch.cat([1 - fz, fz], dim=-1)[..., None, None, :]
-        weights = (wx * wy * wz).reshape(points_vox.shape[:-1] + (8,))
-        return flat, weights
+# Largest dense block table per frame (int32 entries): 2**25 is a 128 MiB table, a 32 m cube of
+# 8 cm blocks. A frame whose blocks span more is integrated by the eager path.
+DENSE_TABLE_MAX = 1 << 25
+_INDEX_MAX = (1 << 31) - 1  # Warp indexes arrays with int32
 
 
 @dataclass
+class FrameBlocks:
+    """A frame's blocks and the dense table over their bounding box.
+
+    Attributes:
+        lo: (3,) lowest block coordinate of the box.
+        dims: (3,) box size in blocks.
+        table: (prod(dims),) int32: the block's row in the frame, -1 where none.
+        lin: (R,) int64 table index of each row.
+        coords: (R, 3) int64 block coordinates of the rows, in packed-key order.
+        slots: (R,) int32 storage slots of the rows.
+    """
+
+    lo: tuple[int, int, int]
+    dims: tuple[int, int, int]
+    table: torch.Tensor
+    lin: torch.Tensor
+    coords: torch.Tensor
+    slots: torch.Tensor
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.slots.shape[0])
+
+
 class _Accumulators:
-    w: torch.Tensor
-    wv: torch.Tensor
-    wc: torch.Tensor | None
-    cw: torch.Tensor | None
-    sem_key: torch.Tensor | None
+    """Per-row accumulators, kept across frames (the apply pass zeroes what it used): (weight,
+    weight x observation) and (weight x RGB, weight) interleaved per voxel, so that a corner
+    update touches one cache line per pair, and the best label key."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.n_voxels = 0
+        self.tensors: dict[str, torch.Tensor] = {}
+
+    def get(self, n_voxels: int, color: bool, labels: bool) -> list:
+        """Warp arrays (w, c, key) for `n_voxels` row voxels; unused ones are 1-element dummies."""
+        wp = kr.warp_module()
+        if n_voxels > self.n_voxels:
+            self.tensors = {}
+            self.n_voxels = max(n_voxels, 2 * self.n_voxels)
+        dev = self.device
+        shapes = {"w": (2, wp.vec2), "c": (4, wp.vec4), "key": (1, None)}
+        out = []
+        for name, want in (("w", True), ("c", color), ("key", labels)):
+            n = self.n_voxels if want else 1
+            tensor = self.tensors.get(name) if want else None
+            if tensor is None:
+                width, _ = shapes[name]
+                tensor = (torch.full((n,), -1, dtype=torch.int64, device=dev) if name == "key"
+                          else torch.zeros((n, width), device=dev))
+                if want:
+                    self.tensors[name] = tensor
+            out.append(wp.from_torch(tensor) if name == "key" else wp.from_torch(tensor, dtype=shapes[name][1]))
+        return out
+
+    def discard(self) -> None:
+        """Forget the accumulators (after a failed frame, which may have left them non-zero)."""
+        self.tensors = {}
+
+
+def _shift(block_size: int) -> int:
+    """log2 of the (power-of-two) block size: the kernels shift instead of dividing."""
+    return block_size.bit_length() - 1
 
 
 class Integrator:
@@ -167,50 +114,91 @@ class Integrator:
 
     Args:
         block_map: the map.
-        config: ray window, depth range and chunking.
-        label_band_vox: samples within this many voxels of the measured depth update labels
-            and colours (the geometry window is wider; labelling free space in front of a
-            surface would overwrite thin objects there).
+        config: ray window, depth range, label rule and kernel backend.
+        label_band_vox: samples (ray-splat) or voxels (projective) within this many voxels of the
+            measured depth update labels and colours (the geometry window is wider; labelling free
+            space in front of a surface would overwrite thin objects there).
     """
 
     def __init__(self, block_map: BlockMap, config: IntegratorConfig, label_band_vox: float = 2.0) -> None:
         self.map = block_map
         self.config = config
         self.label_band_vox = label_band_vox
+        self.eager = EagerIntegrator(block_map, config, label_band_vox)
+        self._acc = _Accumulators(block_map.compute_device)
+        self._kernels = None
+        self._warned_fallback = False
+        self._threads = config.kernel_threads or (os.cpu_count() or 1)
+        if config.kernels == "warp":
+            cap = block_map.config.max_blocks * block_map.config.voxels_per_block * 3
+            if cap > _INDEX_MAX:
+                raise ValueError(f"max_blocks {block_map.config.max_blocks} is too large for the kernels "
+                                 f"(at most {_INDEX_MAX // (3 * block_map.config.voxels_per_block)} blocks "
+                                 f"of {block_map.config.block_size}^3 voxels)")
+            self._kernels = kr.kernels_module()
+
+    def warm_up(self) -> None:
+        """Load (or compile, the first time on a machine) the kernels for the compute device."""
+        if self._kernels is not None:
+            kr.warm_up(self.map.compute_device)
 
     def integrate(self, frame: Frame, fusion: Fusion) -> IntegrationResult:
         """Fuse one frame into the map (see the module docstring)."""
+        if self._kernels is None:
+            return self.eager.integrate(frame, fusion)
         cfg, mcfg = self.config, self.map.config
         dev = self.map.compute_device
         t0 = time.perf_counter()
+        frame = projective_input(frame, fusion, cfg)
         rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
         offsets = fusion.offsets_vox.to(dev)
-        points = sample_points_vox(rays, offsets, mcfg.voxel_size_m)
+        points = sample_points_vox(rays, offsets, mcfg.voxel_size_m).contiguous()
         t1 = time.perf_counter()
 
-        layout, ws, alloc_new, alloc_evicted = self._prepare_working_set(points, rays)
+        blocks = self._mark_blocks(points, apron=not fusion.projective)
+        if blocks is None:
+            if not self._warned_fallback:
+                _LOG.warning("a frame's blocks span more than %d table entries: integrating it eagerly "
+                             "(slower); a smaller max_depth_m or larger voxels avoid this", DENSE_TABLE_MAX)
+                self._warned_fallback = True
+            return self.eager.integrate(frame, fusion)
+        alloc = self.map.allocate(blocks.coords, rays.origin_W)
+        ok = alloc.slots >= 0
+        blocks.table.fill_(-1)
+        blocks.lin, blocks.coords = blocks.lin[ok], blocks.coords[ok]
+        blocks.slots = alloc.slots[ok].to(torch.int32)
+        blocks.table[blocks.lin] = torch.arange(blocks.n_rows, dtype=torch.int32, device=dev)
+        store = _Store.open(self.map, blocks.slots)
         t2 = time.perf_counter()
 
-        inputs = None
-        if fusion.needs_extraction:
-            inputs = self._extract(frame, rays, points, layout, ws)
-        t3 = time.perf_counter()
-        cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
-        obs = fusion.observations(rays.n, inputs, cos).to(dev)
-        t4 = time.perf_counter()
-
-        n_int = fusion.n_integrate
-        self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws)
+        try:
+            if fusion.projective:
+                t3 = t4 = t2
+                self._integrate_projective(frame, blocks, store)
+            else:
+                inputs = None
+                if fusion.needs_extraction:
+                    inputs = self._extract(frame, rays, points, blocks, store)
+                t3 = time.perf_counter()
+                cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
+                obs = fusion.observations(rays.n, inputs, cos).to(dev, torch.float32).contiguous()
+                t4 = time.perf_counter()
+                self._splat_and_apply(frame, rays, points, offsets, fusion.n_integrate, obs, blocks, store)
+        except BaseException:
+            self._acc.discard()
+            raise
+        store.close(self.map)
+        self.map.dirty[alloc.slots[ok]] = True
         t5 = time.perf_counter()
         ms = 1000.0
         return IntegrationResult(
             stamp_ns=frame.stamp_ns,
             n_valid_rays=rays.n,
-            n_blocks_touched=layout.n_rows,
-            n_blocks_new=alloc_new,
-            n_blocks_evicted=alloc_evicted,
+            n_blocks_touched=blocks.n_rows,
+            n_blocks_new=alloc.n_new,
+            n_blocks_evicted=alloc.n_evicted,
             n_blocks_total=self.map.n_blocks,
             timings=StageTimings(
                 prepare_ms=(t1 - t0) * ms,
@@ -223,34 +211,54 @@ class Integrator:
         )
 
     # ------------------------------------------------------------------ stages
-    def _prepare_working_set(self, points: torch.Tensor, rays: Rays) -> tuple[PaddedLayout, WorkingSet, int, int]:
-        """Allocate every block that holds a trilinear corner of a sample and gather them as
-        float32 rows, plus a void row at the end (for blocks the memory budget refused)."""
-        coords = corner_blocks(points, self.map.config.block_size)
-        alloc = self.map.allocate(coords, rays.origin_W)
-        ok = alloc.slots >= 0
-        layout = PaddedLayout(coords[ok], self.map.config.block_size)
-        ws = self.map.gather(alloc.slots[ok])
-        return layout, _with_void_row(ws, self.map.config.truncation_m), alloc.n_new, alloc.n_evicted
-
-    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, layout: PaddedLayout, ws: WorkingSet) -> FusionInputs:
+    def _mark_blocks(self, points: torch.Tensor, apron: bool) -> FrameBlocks | None:
+        """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
+        for projective fusion), in packed-key order (the table index runs x, y, z like the packed
+        key), or None when the box exceeds the table limit."""
+        b = self.map.config.block_size
         dev = points.device
-        trunc = self.map.config.truncation_m
-        r1 = ws.values.shape[0]
-        pv, pw = ws.values.reshape(-1), ws.weights.reshape(-1)
+        flat = points.reshape(-1, 3)
+        ends = points[:, [0, -1]].reshape(-1, 3)  # samples are monotonic along each ray: the box of the ends
+        lo_t = floor_div(torch.floor(ends.amin(dim=0)).to(torch.int64), b)
+        hi_t = floor_div(torch.floor(ends.amax(dim=0)).to(torch.int64) + 1, b)
+        lo = tuple(int(v) for v in lo_t.tolist())
+        dims = tuple(int(v) for v in (hi_t - lo_t + 1).tolist())
+        n_table = dims[0] * dims[1] * dims[2]
+        if n_table > DENSE_TABLE_MAX:
+            return None
+        table = torch.zeros(n_table, dtype=torch.int32, device=dev)
+        wp, k = kr.warp_module(), self._kernels
         n, t = points.shape[:2]
-        values = torch.empty((n, t), device=dev)
-        weights = torch.empty((n, t), device=dev)
-        for start in range(0, n, self.config.ray_chunk):
-            sl = slice(start, start + self.config.ray_chunk)
-            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)
-            values[sl] = (pv[flat] * w).sum(-1)
-            weights[sl] = (pw[flat] * w).sum(-1)
+        kr.launch(k.mark_blocks, n * t, kr.items_per_thread(dev, t),
+                  [wp.from_torch(flat, dtype=wp.vec3), int(apron), b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev,
+                  self._threads)
+        lin = torch.nonzero(table, as_tuple=True)[0]
+        lo_d = torch.tensor(lo, dtype=torch.int64, device=dev)
+        coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo_d
+        return FrameBlocks(lo, dims, table, lin, coords, torch.zeros(0, dtype=torch.int32, device=dev))
+
+    def _table_args(self, blocks: FrameBlocks) -> list:
+        wp = kr.warp_module()
+        b = self.map.config.block_size
+        return [b, _shift(b), wp.vec3i(*blocks.lo), wp.vec3i(*blocks.dims), blocks.table]
+
+    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, blocks: FrameBlocks, store: "_Store") -> FusionInputs:
+        wp, k = kr.warp_module(), self._kernels
+        dev = points.device
+        n, t = points.shape[:2]
+        values = torch.empty(n * t, device=dev)
+        weights = torch.empty(n * t, device=dev)
+        per = kr.items_per_thread(dev, t)
+        kr.launch(k.extract_samples, n * t, per,
+                  [wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3), *self._table_args(blocks),
+                   store.row_slot, store.values, store.weights, self.map.config.truncation_m, values, weights], dev,
+                  self._threads)
+        trunc = self.map.config.truncation_m
         h, wd = frame.height, frame.width
         img_values = torch.full((h * wd, t), trunc, device=dev)
         img_weights = torch.zeros((h * wd, t), device=dev)
-        img_values[rays.pixel_index] = values
-        img_weights[rays.pixel_index] = weights
+        img_values[rays.pixel_index] = values.reshape(n, t)
+        img_weights[rays.pixel_index] = weights.reshape(n, t)
         valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
         valid[rays.pixel_index] = True
         depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))
@@ -263,100 +271,90 @@ class Integrator:
             confidence=None if frame.confidence is None else frame.confidence.to(dev),
         )
 
-    def _integrate(
-        self,
-        frame: Frame,
-        rays: Rays,
-        points: torch.Tensor,
-        offsets: torch.Tensor,
-        obs: torch.Tensor,
-        layout: PaddedLayout,
-        ws: WorkingSet,
-    ) -> None:
+    def _splat_and_apply(self, frame: Frame, rays: Rays, points: torch.Tensor, offsets: torch.Tensor, n_int: int,
+                         obs: torch.Tensor, blocks: FrameBlocks, store: "_Store") -> None:
+        wp, k = kr.warp_module(), self._kernels
         dev = points.device
-        r1 = ws.values.shape[0]
-        n_pad = ws.values.numel()
-        rgb = None if frame.rgb is None else frame.rgb.to(dev).reshape(-1, 3)[rays.pixel_index].to(torch.float32)
-        labels = None if frame.labels is None else frame.labels.to(dev).reshape(-1)[rays.pixel_index]
-        conf = None if frame.confidence is None else frame.confidence.to(dev).reshape(-1)[rays.pixel_index]
-        acc = _Accumulators(
-            w=torch.zeros(n_pad, device=dev),
-            wv=torch.zeros(n_pad, device=dev),
-            wc=None if rgb is None else torch.zeros((n_pad, 3), device=dev),
-            cw=None if rgb is None else torch.zeros(n_pad, device=dev),
-            sem_key=None if labels is None else torch.full((n_pad,), -1, dtype=torch.int64, device=dev),
-        )
-        band = offsets.abs() <= self.label_band_vox  # (T,) samples near the surface
-        for start in range(0, rays.n, self.config.ray_chunk):
-            sl = slice(start, start + self.config.ray_chunk)
-            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)  # (n, T, 8)
-            acc.w.index_add_(0, flat.reshape(-1), w.reshape(-1))
-            acc.wv.index_add_(0, flat.reshape(-1), (w * obs[sl, :, None]).reshape(-1))
-            if rgb is None and labels is None:
-                continue
-            band_flat, band_w = flat[:, band].reshape(-1), w[:, band]
-            if rgb is not None and acc.wc is not None and acc.cw is not None:
-                acc.wc.index_add_(0, band_flat, (band_w[..., None] * rgb[sl, None, None, :]).reshape(-1, 3))
-                acc.cw.index_add_(0, band_flat, band_w.reshape(-1))
-            if labels is not None and conf is not None and acc.sem_key is not None:
-                key = (conf[sl] * _SCORE_SCALE).round().to(torch.int64) * 65536 + (65535 - labels[sl])
-                key = key[:, None, None].expand_as(band_w).reshape(-1)
-                touched = band_w.reshape(-1) > LABEL_TOUCH_MIN_WEIGHT
-                acc.sem_key.scatter_reduce_(0, band_flat[touched], key[touched], reduce="amax")
-        self._apply(ws, acc)
-        self.map.scatter(_without_void_row(ws))
+        n, t = points.shape[:2]
+        if obs.shape != (n, n_int):
+            raise ValueError(f"observations have shape {tuple(obs.shape)}, expected {(n, n_int)}")
+        has_color, has_labels = frame.rgb is not None, frame.labels is not None
+        rgb = (frame.rgb.to(dev).reshape(-1, 3)[rays.pixel_index].to(torch.float32).reshape(-1)
+               if has_color else torch.zeros(1, device=dev))
+        key = (label_keys(frame.labels.to(dev).reshape(-1)[rays.pixel_index],
+                          frame.confidence.to(dev).reshape(-1)[rays.pixel_index])
+               if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
+        band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
+        nv = self.map.config.voxels_per_block
+        acc = self._acc.get(blocks.n_rows * nv, has_color, has_labels)
+        per = kr.items_per_thread(dev, n_int)
+        kr.launch(k.splat_samples, n * n_int, per,  # one thread: corners of different rays collide
+                  [wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3), t, n_int, *self._table_args(blocks),
+                   obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, *acc], dev)
+        per = kr.items_per_thread(dev, nv)
+        cfg = self.config
+        kr.launch(k.apply_accumulators, blocks.n_rows * nv, per,
+                  [self.map.config.block_size, store.row_slot, store.values, store.weights,
+                   store.colors, store.labels, store.scores, self.map.config.max_weight,
+                   int(cfg.label_update == "vote"), cfg.label_score_max, int(has_color), int(has_labels), *acc], dev,
+                  self._threads)
 
-    def _apply(self, ws: WorkingSet, acc: _Accumulators) -> None:
-        """Running averages and the label rule on the voxels this frame touched (in place)."""
-        max_w = self.map.config.max_weight
-        W, V = ws.weights.view(-1), ws.values.view(-1)
-        hit = torch.nonzero(acc.w > 0, as_tuple=True)[0]
-        w_old = W[hit]
-        w_new = w_old + acc.w[hit]
-        if acc.wc is not None and acc.cw is not None:
-            C = ws.colors.view(-1, 3)
-            col = torch.nonzero(acc.cw > 0, as_tuple=True)[0]
-            w_c = W[col]
-            C[col] = (w_c[:, None] * C[col] + acc.wc[col]) / (w_c + acc.cw[col])[:, None]
-        V[hit] = (w_old * V[hit] + acc.wv[hit]) / w_new
-        W[hit] = w_new.clamp_max(max_w)
-        if acc.sem_key is not None:
-            S, L = ws.scores.view(-1), ws.labels.view(-1)
-            seen = torch.nonzero(acc.sem_key >= 0, as_tuple=True)[0]
-            key = acc.sem_key[seen]
-            frame_score = (key >> 16).to(torch.float32) / _SCORE_SCALE
-            frame_label = 65535 - (key & 0xFFFF)
-            stored, stored_label = S[seen], L[seen]
-            if self.config.label_update == "vote":
-                signed = torch.where(frame_label == stored_label, stored + frame_score, stored - frame_score)
-                L[seen] = torch.where(signed < 0, frame_label, stored_label)
-                S[seen] = signed.abs().clamp_max(self.config.label_score_max)
-            else:
-                wins = frame_score >= stored
-                L[seen] = torch.where(wins, frame_label, stored_label)
-                S[seen] = torch.maximum(stored, frame_score)
+    def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: "_Store") -> None:
+        wp, k = kr.warp_module(), self._kernels
+        mcfg, cfg = self.map.config, self.config
+        dev = self.map.compute_device
+        cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
+        has_color, has_labels = frame.rgb is not None, frame.labels is not None
+        rgb = frame.rgb.to(dev).reshape(-1) if has_color else torch.zeros(1, dtype=torch.uint8, device=dev)
+        key = (label_keys(frame.labels.to(dev).reshape(-1), frame.confidence.to(dev).reshape(-1))
+               if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
+        nv = mcfg.voxels_per_block
+        per = kr.items_per_thread(dev, nv)
+        coords = blocks.coords.to(torch.int32).contiguous()
+        kr.launch(k.integrate_projective, blocks.n_rows * nv, per,
+                  [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
+                   wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
+                   cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height,
+                   frame.depth_m.to(dev).reshape(-1).contiguous(), cfg.min_depth_m, cfg.max_depth_m,
+                   mcfg.voxel_size_m, mcfg.truncation_m, self.label_band_vox * mcfg.voxel_size_m, mcfg.max_weight,
+                   store.values, store.weights, int(has_color), rgb, store.colors, int(has_labels), key,
+                   store.labels, store.scores, int(cfg.label_update == "vote"), cfg.label_score_max], dev,
+                  self._threads)
 
 
-def _with_void_row(ws: WorkingSet, truncation_m: float) -> WorkingSet:
-    """Append one unobserved block (value +truncation, weight 0) for samples without a row."""
-    v = ws.values.shape[1]
-    dev = ws.values.device
-    return WorkingSet(
-        slots=ws.slots,
-        values=torch.cat([ws.values, torch.full((1, v), truncation_m, device=dev)]),
-        weights=torch.cat([ws.weights, torch.zeros((1, v), device=dev)]),
-        labels=torch.cat([ws.labels, torch.zeros((1, v), dtype=torch.int64, device=dev)]),
-        scores=torch.cat([ws.scores, torch.zeros((1, v), device=dev)]),
-        colors=torch.cat([ws.colors, torch.zeros((1, v, 3), device=dev)]),
-    )
+@dataclass
+class _Store:
+    """The flat voxel arrays the kernels address by `row_slot[row] * B**3 + local`: the map's own
+    storage when it lives on the compute device, else device copies of the frame's blocks."""
 
+    row_slot: torch.Tensor
+    values: torch.Tensor
+    weights: torch.Tensor
+    colors: torch.Tensor
+    labels: torch.Tensor
+    scores: torch.Tensor
+    slots: torch.Tensor | None  # storage slots of copied rows (None: in place)
 
-def _without_void_row(ws: WorkingSet) -> WorkingSet:
-    return WorkingSet(
-        slots=ws.slots,
-        values=ws.values[:-1],
-        weights=ws.weights[:-1],
-        labels=ws.labels[:-1],
-        scores=ws.scores[:-1],
-        colors=ws.colors[:-1],
-    )
+    @staticmethod
+    def open(block_map: BlockMap, slots: torch.Tensor) -> "_Store":
+        m = block_map
+        if m.storage_device == m.compute_device:
+            return _Store(slots, m.values.view(-1), m.weights.view(-1), m.colors.view(-1), m.labels.view(-1),
+                          m.scores.view(-1), None)
+        dev = m.compute_device
+        idx = slots.to(torch.int64).to(m.storage_device)
+
+        def take(t: torch.Tensor) -> torch.Tensor:
+            return t.index_select(0, idx).to(dev, non_blocking=True).reshape(-1)
+
+        rows = torch.arange(slots.shape[0], dtype=torch.int32, device=dev)
+        return _Store(rows, take(m.values), take(m.weights), take(m.colors), take(m.labels), take(m.scores), idx)
+
+    def close(self, block_map: BlockMap) -> None:
+        """Write copied rows back to the map's storage."""
+        if self.slots is None:
+            return
+        m, idx = block_map, self.slots
+        for name in ("values", "weights", "colors", "labels", "scores"):
+            dst = getattr(m, name)
+            dst.index_copy_(0, idx, getattr(self, name).reshape((-1,) + tuple(dst.shape[1:])).to(m.storage_device))

@@ -63,7 +63,7 @@ class Mapper:
                 )
             icfg, mcfg = config.integrator, config.map
             fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
-                                   icfg.classic_distance)
+                                   icfg.classic_distance, icfg.classic_mode)
         self.config = config
         self.label_map = label_map
         self.fusion = fusion

@@ -209,6 +209,10 @@ class ChunkMesher:
 
         trunc = self.map.config.truncation_m
         values = take(self.map.values, trunc)
+        # a voxel exactly on the surface (projective fusion of axis-aligned planes gives exact
+        # zeros) counts as outside: otherwise a zero layer on a chunk face is a crossing for
+        # neither chunk and the surface there is lost
+        values[values == 0.0] = 1e-6 * trunc
         weights = take(self.map.weights, 0.0)
         labels = take(self.map.labels, 0.0).astype(np.int64)
         scores = take(self.map.scores, 0.0)

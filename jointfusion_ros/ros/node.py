@@ -37,6 +37,7 @@ from jointfusion_ros.models.segmenter import Segmenter
 from jointfusion_ros.outputs import write_outputs
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.ros import cdr, decode, encode
+from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.ros.params import PARAMS, help_text, mapper_config_from
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
 
@@ -78,13 +79,14 @@ class MapperNode(Node):
                 self.segmenter = Segmenter(source=str(self.p["seg_checkpoint"]) or "light", device=config.map.device,
                                            flip=bool(self.p["seg_flip"]))
             self.mapper = Mapper(config, label_map, fusion=fusion)
+            self.mapper.integrator.warm_up()  # compile or load the kernels now, not on the first frame
             if self.mapper.fusion_semantics and self.p["semantics"] == "none":
                 self.get_logger().warning(f"fusion {config.integrator.fusion} takes a semantic input, but semantics is "
                                           "none: it sees every pixel as unlabeled")
             if self.p["load_map_path"]:
                 self.mapper.load(self.p["load_map_path"])
                 self.get_logger().info(f"continuing from {self.p['load_map_path']} ({self.mapper.map.n_blocks} blocks)")
-        except (MapFileError, CheckpointError, FileNotFoundError, ValueError) as exc:
+        except (MapFileError, CheckpointError, KernelError, FileNotFoundError, ValueError) as exc:
             raise StartupError(str(exc)) from None
 
         self.lock = threading.Lock()  # guards the mapper

@@ -33,9 +33,15 @@ PARAMS: tuple[Param, ...] = (
     # fusion
     Param("fusion", "v1", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True),
     Param("checkpoint", "", "fusion network checkpoint; empty = the shipped weights", True),
-    Param("classic_distance", "ray", "classic fusion distance: ray (projective) | normal (tangent plane)", True),
+    Param("classic_mode", "projective", "classic fusion: projective (voxel-projective TSDF, as Open3D and nvblox) | "
+          "ray_splat (the paper's ray-sample splat)", True),
+    Param("classic_min_support", 5, "projective fusion: neighbours (of 8) within 3 % a depth pixel needs to be fused "
+          "(drops speckles and flying pixels); 0 = off", True),
+    Param("classic_distance", "ray", "ray_splat distance: ray (along the ray) | normal (tangent plane)", True),
     Param("classic_front_m", 0.1, "classic fusion window in front of the surface [m]", True),
     Param("classic_back_m", 0.04, "classic fusion window behind the surface [m]", True),
+    Param("kernels", "warp", "map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow)", True),
+    Param("kernel_threads", 2, "CPU threads of the map kernels; 0 = one per core", True),
     Param("min_depth_m", 0.05, "depths below are invalid [m]", True),
     Param("max_depth_m", 5.0, "depths above are invalid [m]", True),
     Param("semantics", "net", "net (own segmenter, needs color_topic) | topic (label and confidence images from "
@@ -99,7 +105,11 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
         ),
         integrator=IntegratorConfig(
             fusion=str(v["fusion"]),
+            classic_mode=str(v["classic_mode"]),
+            classic_min_support=int(v["classic_min_support"]),
             classic_distance=str(v["classic_distance"]),
+            kernels=str(v["kernels"]),
+            kernel_threads=int(v["kernel_threads"]),
             classic_front_m=float(v["classic_front_m"]),
             classic_back_m=float(v["classic_back_m"]),
             min_depth_m=float(v["min_depth_m"]),

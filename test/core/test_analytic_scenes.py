@@ -14,8 +14,9 @@ def _orbit(n, radius, height, target_z=0.0):
     return analytic.orbit_poses(n, np.array([0.0, 0.0]), radius, height, target_z)
 
 
-def _fused(label_map, scene, poses, size=96, distance="ray", **kw):
-    mapper = make_mapper(label_map, voxel_size_m=VOXEL, truncation_m=4 * VOXEL, distance=distance, **kw)
+def _fused(label_map, scene, poses, size=96, distance="ray", classic_mode="ray_splat", **kw):
+    mapper = make_mapper(label_map, voxel_size_m=VOXEL, truncation_m=4 * VOXEL, distance=distance,
+                         classic_mode=classic_mode, **kw)
     for frame in render_frames(scene, poses, size, size, hfov_deg=60.0):
         mapper.integrate(frame)
     return mapper
@@ -45,11 +46,11 @@ def _off_edges(points, k_vox):
     return (q > -k_vox * VOXEL).sum(axis=1) < 2
 
 
-@pytest.mark.parametrize("distance", ["ray", "normal"])
+@pytest.mark.parametrize("mode,distance", [("ray_splat", "ray"), ("ray_splat", "normal"), ("projective", "ray")])
 @pytest.mark.parametrize("name", ["plane", "sphere", "box"])
-def test_tsdf_and_mesh_match_the_true_surface(label_map, name, distance):
+def test_tsdf_and_mesh_match_the_true_surface(label_map, name, mode, distance):
     scene, poses = _scene_and_poses(name)
-    mapper = _fused(label_map, scene, poses, distance=distance)
+    mapper = _fused(label_map, scene, poses, distance=distance, classic_mode=mode)
     vox = mapper.map.all_voxels()
     centres = vox.coords.double().numpy() * VOXEL
     true = scene.sdf(centres)
@@ -58,21 +59,34 @@ def test_tsdf_and_mesh_match_the_true_surface(label_map, name, distance):
         near &= _off_edges(centres, 2)
     err = np.abs(vox.values.numpy()[near] - true[near]) / VOXEL
     assert near.sum() > 200
-    if distance == "normal" or name == "plane":
-        # along-ray (projective) distances over-estimate at oblique views of curved or tilted
-        # faces; the normal-corrected distance and frontal views stay within a quarter voxel
-        assert np.percentile(err, 95) <= 0.25, f"95th percentile TSDF error {np.percentile(err, 95):.3f} voxel"
-    assert np.median(err) <= 0.25
     mesh = mapper.extract_mesh()
     assert mesh.n_faces > 500
     d = np.abs(scene.sdf(mesh.vertices.astype(np.float64))) / VOXEL
-    assert np.percentile(d, 99) <= 0.5, f"99% of mesh vertices within {np.percentile(d, 99):.3f} voxel"
-    if name == "box":
-        # marching cubes rounds a sharp 90-degree edge by up to ~0.8 voxel; the faces stay within 0.5
-        assert d.max() <= 1.0
-        assert d[_off_edges(mesh.vertices.astype(np.float64), 1)].max() <= 0.5
+    if mode == "projective":
+        # voxel-projective distances are z-distances: exact for frontal planes, over-estimated at
+        # oblique views (median under half a voxel); behind a silhouette edge voxels see the
+        # background and are carved, so the box's edges erode (2 voxels off them: 95 % of the
+        # faces within 0.4 voxel, all but 1 % within 0.75; measured 0.34 and 0.63)
+        assert np.median(err) <= (0.05 if name == "plane" else 0.5)
+        if name == "box":
+            off = d[_off_edges(mesh.vertices.astype(np.float64), 2)]
+            assert np.percentile(off, 95) <= 0.4 and np.percentile(off, 99) <= 0.75
+        else:
+            assert np.percentile(d, 99) <= 0.5, f"99% of mesh vertices within {np.percentile(d, 99):.3f} voxel"
+            assert d.max() <= 0.6
     else:
-        assert d.max() <= 0.6
+        if distance == "normal" or name == "plane":
+            # along-ray distances over-estimate at oblique views of curved or tilted faces; the
+            # normal-corrected distance and frontal views stay within a quarter voxel
+            assert np.percentile(err, 95) <= 0.25, f"95th percentile TSDF error {np.percentile(err, 95):.3f} voxel"
+        assert np.median(err) <= 0.25
+        assert np.percentile(d, 99) <= 0.5, f"99% of mesh vertices within {np.percentile(d, 99):.3f} voxel"
+        if name == "box":
+            # marching cubes rounds a sharp 90-degree edge by up to ~0.8 voxel; the faces stay within 0.5
+            assert d.max() <= 1.0
+            assert d[_off_edges(mesh.vertices.astype(np.float64), 1)].max() <= 0.5
+        else:
+            assert d.max() <= 0.6
     if name != "plane":
         assert boundary_edges(mesh.faces) == 0
         # the mesh spans several chunks and blocks, so there are seams to cross

@@ -10,7 +10,7 @@ from jointfusion_ros.core import Frame, IntegratorConfig, MapConfig, Mapper, Map
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.fusion import ClassicFusion, NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.core.geometry import rays_from_depth
-from jointfusion_ros.core.integrator import PaddedLayout, corner_blocks
+from jointfusion_ros.core.eager import PaddedLayout, corner_blocks
 from jointfusion_ros.core.reference import ReferenceMap
 from jointfusion_ros.data import analytic
 from jointfusion_ros.resources import load_label_map
@@ -82,7 +82,8 @@ def test_fast_integration_matches_the_reference_implementation(label_update):
     frames = [first, _relabelled(first, 5, 3, 0.7), _relabelled(first, 5, 3, 0.7)]
     vs, trunc = 0.02, 0.08
     cfg = MapperConfig(map=MapConfig(voxel_size_m=vs, truncation_m=trunc, block_size=4, storage_dtype="float32"),
-                       integrator=IntegratorConfig(label_update=label_update, label_score_max=1.5))
+                       integrator=IntegratorConfig(label_update=label_update, label_score_max=1.5,
+                                                   classic_mode="ray_splat"))
     mapper = Mapper(cfg, label_map=LM)
     for frame in frames:
         mapper.integrate(frame)
@@ -138,7 +139,7 @@ def test_network_path_with_the_classic_observation_matches_classic_fusion():
     frame = _tiny_frame()
     cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=4))
     classic = Mapper(cfg, LM)
-    classic.fusion = ClassicFusion(0.02, 0.08, 0.08, 0.02)  # the same window as the network (-4..+1)
+    classic.fusion = ClassicFusion(0.02, 0.08, 0.08, 0.02, mode="ray_splat")  # the network's window (-4..+1)
     net = ProjectiveSdfNet(9, 0.02, 0.08)
     learned = Mapper(cfg, LM, fusion=NetworkFusion(net, 9, 6))
     for _ in range(2):

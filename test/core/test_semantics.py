@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from jointfusion_ros.core import Frame, MapConfig, Mapper, MapperConfig
+from jointfusion_ros.core import Frame, IntegratorConfig, MapConfig, Mapper, MapperConfig
 from jointfusion_ros.data import analytic
 
 PLANE = analytic.AnalyticScene((analytic.Plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), label=2),))
@@ -11,8 +11,9 @@ K = analytic.pinhole(16, 16, 40.0)
 T = analytic.look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3))
 
 
-def _mapper(label_map):
-    return Mapper(MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, storage_dtype="float32")), label_map)
+def _mapper(label_map, classic_mode="projective"):
+    return Mapper(MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, storage_dtype="float32"),
+                               integrator=IntegratorConfig(classic_mode=classic_mode)), label_map)
 
 
 def _frame(label, conf):
@@ -50,7 +51,7 @@ def test_many_rays_on_one_voxel_highest_score_wins_whatever_the_order(label_map)
     conf[8, 8] = 0.95
     results = []
     for flip in (False, True):
-        m = _mapper(label_map)
+        m = _mapper(label_map, "ray_splat")  # many rays splat onto each voxel
         f = Frame(depth[::-1, ::-1].copy() if flip else depth, K, T @ np.diag([-1.0, -1.0, 1.0, 1.0]) if flip else T,
                   labels=labels[::-1, ::-1].copy() if flip else labels,
                   confidence=conf[::-1, ::-1].copy() if flip else conf)
@@ -113,7 +114,7 @@ def test_label_vote_at_meshing_cleans_noisy_labels_on_a_plane(label_map):
     import dataclasses
 
     rng = np.random.default_rng(3)
-    m = _mapper(label_map)
+    m = _mapper(label_map, "ray_splat")  # ray samples spread the label noise (projective averages less)
     Kb = analytic.pinhole(48, 48, 60.0)
     depth, _ = PLANE.render(Kb, T, 48, 48)
     labels = np.where(rng.random((48, 48)) < 0.2, rng.integers(3, 21, (48, 48)), 2)

@@ -147,7 +147,8 @@ def test_the_sample_window_travels_with_the_weights(tmp_path):
                           mesh=MeshConfig(min_weight=0.5))
     fusion = make_fusion(config, str(path))
     assert fusion.offsets_vox.tolist() == list(range(-10, 11)) and fusion.n_integrate == 15
-    classic_config = MapperConfig(map=config.map, integrator=IntegratorConfig(classic_front_m=0.2, classic_back_m=0.08),
+    classic_config = MapperConfig(map=config.map, integrator=IntegratorConfig(classic_front_m=0.2, classic_back_m=0.08,
+                                                                              classic_mode="ray_splat"),
                                   mesh=config.mesh)
     scene = analytic.demo_room()
     poses = analytic.orbit_poses(3, np.array([0.0, 0.0]), 1.0, 1.4, 0.5)

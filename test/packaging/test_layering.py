@@ -24,8 +24,8 @@ def _modules(sub: str = "") -> list[Path]:
     return sorted((PKG / sub).rglob("*.py"))
 
 
-def test_core_imports_only_torch_numpy_skimage_and_itself():
-    allowed_third_party = {"torch", "numpy", "skimage"}
+def test_core_imports_only_torch_numpy_skimage_warp_and_itself():
+    allowed_third_party = {"torch", "numpy", "skimage", "warp"}  # warp: the kernel library (DESIGN.md §3)
     for path in _modules("core"):
         for name in _imports(path):
             top = name.split(".")[0]

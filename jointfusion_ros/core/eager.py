@@ -1,0 +1,471 @@
+"""Eager PyTorch extraction and integration: the reference the compiled kernels are tested against.
+
+`jointfusion_ros.core.integrator.Integrator` runs the Warp kernels (`kernels.py`) by default; this
+module is the vectorised PyTorch implementation they replaced (selected with
+`IntegratorConfig.kernels = "eager"`), itself checked against the slow loops of `reference.py`.
+
+Extraction reads, for every ray sample, the trilinear interpolation of the map's values and
+weights. Integration is its exact adjoint: each sample's observation is splatted to the same 8
+corners with the same weights into a running weighted average,
+`V <- (W V + sum w v) / (W + sum w)`, `W <- min(W + sum w, max_weight)`. Several rays touching a
+voxel in one frame are summed (`index_add_`), never raced. The semantic update takes per voxel
+the frame's best (confidence, label) (ties between rays: the smaller id wins), then applies the
+configured rule (`IntegratorConfig.label_update`): "max" keeps the most confident label (the
+frame wins when its confidence is at least the stored score), "vote" a confidence-weighted
+running vote.
+
+Speed: all 8 corners of a sample lie in the one-voxel-padded block of its floor voxel, so their
+padded indices are the floor voxel's plus 8 constants; a per-frame table maps padded indices to
+the working set (apron voxels to the neighbour blocks), so each sample needs one block lookup.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import torch
+
+from jointfusion_ros.core.block_map import BlockMap, WorkingSet, pack_block_keys, unpack_block_keys
+from jointfusion_ros.core.config import IntegratorConfig
+from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
+from jointfusion_ros.core.fusion import Fusion, FusionInputs
+from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox, support_filtered
+
+_DENSE_TABLE_MAX = 1 << 24
+SCORE_SCALE = float(1 << 20)
+# A corner takes part in the label update when its trilinear weight exceeds this.
+LABEL_TOUCH_MIN_WEIGHT = 1e-3
+# Apron directions (dx, dy, dz) != 0 with entries in {0, 1}.
+_APRON_DIRS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1) if dx or dy or dz]
+
+
+def floor_div(x: torch.Tensor, d: int) -> torch.Tensor:
+    """Integer floor division (an arithmetic shift when d is a power of two: much faster)."""
+    if d & (d - 1) == 0:
+        return x >> (d.bit_length() - 1)
+    return torch.div(x, d, rounding_mode="floor")
+
+
+def corner_blocks(points_vox: torch.Tensor, block_size: int, apron: bool = True) -> torch.Tensor:
+    """Unique blocks holding any trilinear corner of the (..., 3) samples (with `apron=False`:
+    only the samples' own voxels, as projective fusion needs), sorted by packed key.
+
+    Returns:
+        (M, 3) int64 block coordinates.
+    """
+    base = torch.floor(points_vox.reshape(-1, 3)).to(torch.int64)
+    lo_blocks = floor_div(base, block_size)
+    hi_blocks = floor_div(base + 1, block_size)
+    lo = lo_blocks.amin(dim=0)
+    dims = (hi_blocks.amax(dim=0) - lo + 1).tolist()
+    if dims[0] * dims[1] * dims[2] <= _DENSE_TABLE_MAX:
+        marks = torch.zeros(dims[0] * dims[1] * dims[2], dtype=torch.bool, device=base.device)
+        rel = lo_blocks - lo
+        lin = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+        marks[lin] = True
+        # corners spill into the +x/+y/+z neighbours only from a block's last voxel layer
+        edge = lo_blocks != hi_blocks
+        for d in _APRON_DIRS if apron else ():
+            sel = torch.ones_like(lin, dtype=torch.bool)
+            for axis in range(3):
+                if d[axis]:
+                    sel &= edge[:, axis]
+            marks[lin[sel] + (d[0] * dims[1] + d[1]) * dims[2] + d[2]] = True
+        lin = torch.nonzero(marks, as_tuple=False).squeeze(1)
+        coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo
+        return coords[torch.argsort(pack_block_keys(coords))]
+    if not apron:
+        return unpack_block_keys(torch.unique(pack_block_keys(lo_blocks)))
+    blocks = (lo_blocks, hi_blocks)
+    keys = [
+        torch.unique(pack_block_keys(torch.stack([blocks[dx][:, 0], blocks[dy][:, 1], blocks[dz][:, 2]], dim=1)))
+        for dx in (0, 1)
+        for dy in (0, 1)
+        for dz in (0, 1)
+    ]
+    return unpack_block_keys(torch.unique(torch.cat(keys)))
+
+
+class PaddedLayout:
+    """Working-set rows (padded blocks) and the lookups between samples, rows and neighbours.
+
+    Args:
+        coords: (R, 3) block coordinates of the working-set rows, sorted by packed key.
+        block_size: B; a padded row holds (B + 1)**3 voxels.
+    """
+
+    def __init__(self, coords: torch.Tensor, block_size: int) -> None:
+        self.coords = coords
+        self.block_size = block_size
+        self.keys = pack_block_keys(coords)
+        self.n_rows = int(coords.shape[0])
+        p = block_size + 1
+        dev = coords.device
+        self.corner_offsets = torch.tensor(
+            [(dx * p + dy) * p + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.int64, device=dev
+        )
+        # neighbours[d][r]: row of block coords[r] + _APRON_DIRS[d], or -1.
+        self.neighbours = [self.rows_of(coords + torch.tensor(d, device=dev)) for d in _APRON_DIRS]
+        # padded voxel (row, i, j, k) -> index into the unpadded (R + 1) * B**3 arrays; apron voxels
+        # map into the neighbour block, or into the void row R where there is none.
+        b = block_size
+        g = torch.arange(p, device=dev)
+        lx, ly, lz = (a.reshape(-1) for a in torch.meshgrid(g, g, g, indexing="ij"))
+        code = (lx // b) * 4 + (ly // b) * 2 + (lz // b)
+        local = ((lx % b) * b + (ly % b)) * b + (lz % b)
+        void = self.n_rows
+        nb = torch.full((self.n_rows + 1, 8), void, dtype=torch.int64, device=dev)
+        nb[: self.n_rows, 0] = torch.arange(self.n_rows, device=dev)
+        for i, rows in enumerate(self.neighbours):
+            nb[: self.n_rows, i + 1] = torch.where(rows < 0, torch.full_like(rows, void), rows)
+        self.padded_to_flat = (nb[:, code] * b**3 + local).reshape(-1)
+
+    def rows_of(self, blocks: torch.Tensor) -> torch.Tensor:
+        """(..., 3) block coordinates -> (...) rows, -1 where not in the working set."""
+        keys = pack_block_keys(blocks.reshape(-1, 3))
+        if self.n_rows == 0:
+            return torch.full(blocks.shape[:-1], -1, dtype=torch.int64, device=blocks.device)
+        pos = torch.searchsorted(self.keys, keys).clamp_max(self.n_rows - 1)
+        rows = torch.where(self.keys[pos] == keys, pos, torch.full_like(pos, -1))
+        return rows.reshape(blocks.shape[:-1])
+
+    def sample_stencil(self, points_vox: torch.Tensor, void_row: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Corner flat indices into the padded layout and trilinear weights.
+
+        Args:
+            points_vox: (n, T, 3) sample positions in voxel coordinates.
+            void_row: the row used for samples whose block has no row.
+
+        Returns:
+            flat: (n, T, 8) int64 indices into the unpadded working set, `row * B**3 + voxel`
+                (corners in blocks without a row point into the void row).
+            weights: (n, T, 8) float32 trilinear weights (sum 1 per sample).
+        """
+        b, p = self.block_size, self.block_size + 1
+        base_f = torch.floor(points_vox)
+        frac = points_vox - base_f
+        base = base_f.to(torch.int64)
+        blocks = floor_div(base, b)
+        local = base - blocks * b
+        rows = self.rows_of(blocks)
+        rows = torch.where(rows < 0, torch.full_like(rows, void_row), rows)
+        flat0 = rows * (p**3) + (local[..., 0] * p + local[..., 1]) * p + local[..., 2]
+        flat = self.padded_to_flat[flat0[..., None] + self.corner_offsets]
+        fx, fy, fz = frac[..., 0:1], frac[..., 1:2], frac[..., 2:3]
+        wx = torch.cat([1 - fx, fx], dim=-1)[..., :, None, None]
+        wy = torch.cat([1 - fy, fy], dim=-1)[..., None, :, None]
+        wz = torch.cat([1 - fz, fz], dim=-1)[..., None, None, :]
+        weights = (wx * wy * wz).reshape(points_vox.shape[:-1] + (8,))
+        return flat, weights
+
+
+@dataclass
+class _Accumulators:
+    w: torch.Tensor
+    wv: torch.Tensor
+    wc: torch.Tensor | None
+    cw: torch.Tensor | None
+    sem_key: torch.Tensor | None
+
+
+class EagerIntegrator:
+    """Runs extraction, fusion and integration of one frame against a `BlockMap`, eagerly.
+
+    Args:
+        block_map: the map.
+        config: ray window, depth range and chunking.
+        label_band_vox: samples within this many voxels of the measured depth update labels
+            and colours (the geometry window is wider; labelling free space in front of a
+            surface would overwrite thin objects there).
+    """
+
+    def __init__(self, block_map: BlockMap, config: IntegratorConfig, label_band_vox: float = 2.0) -> None:
+        self.map = block_map
+        self.config = config
+        self.label_band_vox = label_band_vox
+
+    def integrate(self, frame: Frame, fusion: Fusion) -> IntegrationResult:
+        """Fuse one frame into the map (see the module docstring)."""
+        cfg, mcfg = self.config, self.map.config
+        dev = self.map.compute_device
+        t0 = time.perf_counter()
+        frame = projective_input(frame, fusion, cfg)
+        rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
+        if rays.n == 0:
+            return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
+        offsets = fusion.offsets_vox.to(dev)
+        points = sample_points_vox(rays, offsets, mcfg.voxel_size_m)
+        t1 = time.perf_counter()
+
+        layout, ws, alloc_new, alloc_evicted = self._prepare_working_set(points, rays, apron=not fusion.projective)
+        t2 = time.perf_counter()
+
+        if fusion.projective:
+            t3 = t4 = t2
+            self._integrate_projective(frame, layout, ws)
+        else:
+            inputs = None
+            if fusion.needs_extraction:
+                inputs = self._extract(frame, rays, points, layout, ws)
+            t3 = time.perf_counter()
+            cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
+            obs = fusion.observations(rays.n, inputs, cos).to(dev)
+            t4 = time.perf_counter()
+            n_int = fusion.n_integrate
+            self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws)
+        t5 = time.perf_counter()
+        ms = 1000.0
+        return IntegrationResult(
+            stamp_ns=frame.stamp_ns,
+            n_valid_rays=rays.n,
+            n_blocks_touched=layout.n_rows,
+            n_blocks_new=alloc_new,
+            n_blocks_evicted=alloc_evicted,
+            n_blocks_total=self.map.n_blocks,
+            timings=StageTimings(
+                prepare_ms=(t1 - t0) * ms,
+                allocate_ms=(t2 - t1) * ms,
+                extract_ms=(t3 - t2) * ms,
+                fuse_ms=(t4 - t3) * ms,
+                integrate_ms=(t5 - t4) * ms,
+                total_ms=(t5 - t0) * ms,
+            ),
+        )
+
+    # ------------------------------------------------------------------ stages
+    def _prepare_working_set(self, points: torch.Tensor, rays: Rays, apron: bool = True
+                             ) -> tuple[PaddedLayout, WorkingSet, int, int]:
+        """Allocate every block that holds a trilinear corner of a sample (`apron=False`: a
+        sample) and gather them as float32 rows, plus a void row at the end (for blocks the
+        memory budget refused)."""
+        coords = corner_blocks(points, self.map.config.block_size, apron)
+        alloc = self.map.allocate(coords, rays.origin_W)
+        ok = alloc.slots >= 0
+        layout = PaddedLayout(coords[ok], self.map.config.block_size)
+        ws = self.map.gather(alloc.slots[ok])
+        return layout, _with_void_row(ws, self.map.config.truncation_m), alloc.n_new, alloc.n_evicted
+
+    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, layout: PaddedLayout, ws: WorkingSet) -> FusionInputs:
+        dev = points.device
+        trunc = self.map.config.truncation_m
+        r1 = ws.values.shape[0]
+        pv, pw = ws.values.reshape(-1), ws.weights.reshape(-1)
+        n, t = points.shape[:2]
+        values = torch.empty((n, t), device=dev)
+        weights = torch.empty((n, t), device=dev)
+        for start in range(0, n, self.config.ray_chunk):
+            sl = slice(start, start + self.config.ray_chunk)
+            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)
+            values[sl] = (pv[flat] * w).sum(-1)
+            weights[sl] = (pw[flat] * w).sum(-1)
+        h, wd = frame.height, frame.width
+        img_values = torch.full((h * wd, t), trunc, device=dev)
+        img_weights = torch.zeros((h * wd, t), device=dev)
+        img_values[rays.pixel_index] = values
+        img_weights[rays.pixel_index] = weights
+        valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
+        valid[rays.pixel_index] = True
+        depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))
+        return FusionInputs(
+            depth_m=depth.reshape(h, wd),
+            valid=valid.reshape(h, wd),
+            values=img_values.reshape(h, wd, t),
+            weights=img_weights.reshape(h, wd, t),
+            labels=None if frame.labels is None else frame.labels.to(dev),
+            confidence=None if frame.confidence is None else frame.confidence.to(dev),
+        )
+
+    def _integrate(
+        self,
+        frame: Frame,
+        rays: Rays,
+        points: torch.Tensor,
+        offsets: torch.Tensor,
+        obs: torch.Tensor,
+        layout: PaddedLayout,
+        ws: WorkingSet,
+    ) -> None:
+        dev = points.device
+        r1 = ws.values.shape[0]
+        n_pad = ws.values.numel()
+        rgb = None if frame.rgb is None else frame.rgb.to(dev).reshape(-1, 3)[rays.pixel_index].to(torch.float32)
+        labels = None if frame.labels is None else frame.labels.to(dev).reshape(-1)[rays.pixel_index]
+        conf = None if frame.confidence is None else frame.confidence.to(dev).reshape(-1)[rays.pixel_index]
+        acc = _Accumulators(
+            w=torch.zeros(n_pad, device=dev),
+            wv=torch.zeros(n_pad, device=dev),
+            wc=None if rgb is None else torch.zeros((n_pad, 3), device=dev),
+            cw=None if rgb is None else torch.zeros(n_pad, device=dev),
+            sem_key=None if labels is None else torch.full((n_pad,), -1, dtype=torch.int64, device=dev),
+        )
+        band = offsets.abs() <= self.label_band_vox  # (T,) samples near the surface
+        for start in range(0, rays.n, self.config.ray_chunk):
+            sl = slice(start, start + self.config.ray_chunk)
+            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)  # (n, T, 8)
+            acc.w.index_add_(0, flat.reshape(-1), w.reshape(-1))
+            acc.wv.index_add_(0, flat.reshape(-1), (w * obs[sl, :, None]).reshape(-1))
+            if rgb is None and labels is None:
+                continue
+            band_flat, band_w = flat[:, band].reshape(-1), w[:, band]
+            if rgb is not None and acc.wc is not None and acc.cw is not None:
+                acc.wc.index_add_(0, band_flat, (band_w[..., None] * rgb[sl, None, None, :]).reshape(-1, 3))
+                acc.cw.index_add_(0, band_flat, band_w.reshape(-1))
+            if labels is not None and conf is not None and acc.sem_key is not None:
+                key = label_keys(labels[sl], conf[sl])[:, None, None].expand_as(band_w).reshape(-1)
+                touched = band_w.reshape(-1) > LABEL_TOUCH_MIN_WEIGHT
+                acc.sem_key.scatter_reduce_(0, band_flat[touched], key[touched], reduce="amax")
+        self._apply(ws, acc)
+        self.map.scatter(_without_void_row(ws))
+
+    def _apply(self, ws: WorkingSet, acc: _Accumulators) -> None:
+        """Running averages and the label rule on the voxels this frame touched (in place)."""
+        max_w = self.map.config.max_weight
+        W, V = ws.weights.view(-1), ws.values.view(-1)
+        hit = torch.nonzero(acc.w > 0, as_tuple=True)[0]
+        w_old = W[hit]
+        w_new = w_old + acc.w[hit]
+        if acc.wc is not None and acc.cw is not None:
+            C = ws.colors.view(-1, 3)
+            col = torch.nonzero(acc.cw > 0, as_tuple=True)[0]
+            w_c = W[col]
+            C[col] = (w_c[:, None] * C[col] + acc.wc[col]) / (w_c + acc.cw[col])[:, None]
+        V[hit] = (w_old * V[hit] + acc.wv[hit]) / w_new
+        W[hit] = w_new.clamp_max(max_w)
+        if acc.sem_key is not None:
+            S, L = ws.scores.view(-1), ws.labels.view(-1)
+            seen = torch.nonzero(acc.sem_key >= 0, as_tuple=True)[0]
+            L[seen], S[seen] = apply_label_rule(L[seen], S[seen], acc.sem_key[seen], self.config)
+
+    def _integrate_projective(self, frame: Frame, layout: PaddedLayout, ws: WorkingSet) -> None:
+        """Voxel-projective TSDF fusion of every voxel of the working set (the kernel's reference)."""
+        mcfg, cfg = self.map.config, self.config
+        dev = ws.values.device
+        b, vs, trunc = mcfg.block_size, mcfg.voxel_size_m, mcfg.truncation_m
+        g = torch.arange(b, device=dev)
+        local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
+        vox = (layout.coords[:, None, :] * b + local[None]).reshape(-1, 3)
+        cam = ProjectiveCamera.from_frame(frame, vs)
+        rel = (vox - torch.tensor(cam.origin_vox, device=dev)).to(torch.float32) * vs - torch.tensor(
+            cam.origin_frac_m, dtype=torch.float32, device=dev)
+        R = torch.tensor(cam.R_C_W, dtype=torch.float32, device=dev)
+        x, y, z = rel[:, 0], rel[:, 1], rel[:, 2]
+        pc = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z for r in range(3)]
+        zc = pc[2]
+        front = zc > 0
+        zs = torch.where(front, zc, torch.ones_like(zc))
+        u = torch.round((cam.fx * pc[0] + cam.skew * pc[1]) / zs + cam.cx)
+        v = torch.round(cam.fy * pc[1] / zs + cam.cy)
+        h, w = frame.height, frame.width
+        inside = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        pix = (v.clamp(0, h - 1) * w + u.clamp(0, w - 1)).to(torch.int64)
+        depth = frame.depth_m.to(dev).reshape(-1)[pix]
+        sdf = depth - zc
+        upd = inside & (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m) & (sdf >= -trunc)
+        idx = torch.nonzero(upd, as_tuple=True)[0]
+        sdf, pix = sdf[idx], pix[idx]
+        W, V = ws.weights.view(-1), ws.values.view(-1)
+        w_old = W[idx]
+        w_new = w_old + 1.0
+        near = sdf.abs() <= self.label_band_vox * vs
+        if frame.rgb is not None:
+            C = ws.colors.view(-1, 3)
+            ci = idx[near]
+            rgb = frame.rgb.to(dev).reshape(-1, 3)[pix[near]].to(torch.float32)
+            C[ci] = ((w_old[near][:, None] * C[ci] + rgb) / w_new[near][:, None]).round().clamp(0, 255)
+        V[idx] = (w_old * V[idx] + sdf.clamp_max(trunc)) / w_new
+        W[idx] = w_new.clamp_max(mcfg.max_weight)
+        if frame.labels is not None and frame.confidence is not None:
+            li, lp = idx[near], pix[near]
+            key = label_keys(frame.labels.to(dev).reshape(-1)[lp], frame.confidence.to(dev).reshape(-1)[lp])
+            L, S = ws.labels.view(-1), ws.scores.view(-1)
+            L[li], S[li] = apply_label_rule(L[li], S[li], key, cfg)
+        self.map.scatter(_without_void_row(ws))
+
+
+@dataclass(frozen=True)
+class ProjectiveCamera:
+    """A frame's camera for voxel-projective fusion, in the form the kernel takes.
+
+    Voxel centres are taken relative to the camera from integer voxel offsets
+    (`voxel - origin_vox`) minus `origin_frac_m`, the camera centre's remainder, so that the
+    float32 arithmetic stays precise however far the map is from the world origin.
+    """
+
+    origin_vox: tuple[int, int, int]
+    origin_frac_m: tuple[float, float, float]
+    R_C_W: tuple[tuple[float, float, float], ...]
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    skew: float
+
+    @staticmethod
+    def from_frame(frame: Frame, voxel_size_m: float) -> "ProjectiveCamera":
+        T = frame.T_W_C.to(torch.float64)
+        t = T[:3, 3]
+        origin = torch.round(t / voxel_size_m)
+        frac = t - origin * voxel_size_m
+        K = frame.K.to(torch.float64)
+        R = T[:3, :3].T
+        return ProjectiveCamera(
+            origin_vox=tuple(int(c) for c in origin.tolist()),
+            origin_frac_m=tuple(float(c) for c in frac.tolist()),
+            R_C_W=tuple(tuple(float(c) for c in row) for row in R.tolist()),
+            fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), skew=float(K[0, 1]),
+        )
+
+
+def projective_input(frame: Frame, fusion: Fusion, config: IntegratorConfig) -> Frame:
+    """The frame projective fusion reads: its depth support-filtered
+    (`IntegratorConfig.classic_min_support`); other fusion modes get the frame as it is."""
+    if not fusion.projective or config.classic_min_support == 0:
+        return frame
+    return dataclasses.replace(frame, depth_m=support_filtered(frame.depth_m, config.classic_min_support))
+
+
+def label_keys(labels: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    """(N,) int64 keys `round(confidence * 2**20) * 65536 + (65535 - label)`: the larger key is
+    the more confident label, and on equal confidence the smaller id."""
+    return (confidence * SCORE_SCALE).round().to(torch.int64) * 65536 + (65535 - labels.to(torch.int64))
+
+
+def apply_label_rule(stored_label: torch.Tensor, stored_score: torch.Tensor, key: torch.Tensor,
+                     config: IntegratorConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The voxel label rule (`IntegratorConfig.label_update`) on (M,) stored labels and scores
+    and the frame's (M,) best keys; returns the new labels and scores."""
+    frame_score = (key >> 16).to(torch.float32) / SCORE_SCALE
+    frame_label = 65535 - (key & 0xFFFF)
+    if config.label_update == "vote":
+        signed = torch.where(frame_label == stored_label, stored_score + frame_score, stored_score - frame_score)
+        return (torch.where(signed < 0, frame_label, stored_label),
+                signed.abs().clamp_max(config.label_score_max))
+    wins = frame_score >= stored_score
+    return torch.where(wins, frame_label, stored_label), torch.maximum(stored_score, frame_score)
+
+
+def _with_void_row(ws: WorkingSet, truncation_m: float) -> WorkingSet:
+    """Append one unobserved block (value +truncation, weight 0) for samples without a row."""
+    v = ws.values.shape[1]
+    dev = ws.values.device
+    return WorkingSet(
+        slots=ws.slots,
+        values=torch.cat([ws.values, torch.full((1, v), truncation_m, device=dev)]),
+        weights=torch.cat([ws.weights, torch.zeros((1, v), device=dev)]),
+        labels=torch.cat([ws.labels, torch.zeros((1, v), dtype=torch.int64, device=dev)]),
+        scores=torch.cat([ws.scores, torch.zeros((1, v), device=dev)]),
+        colors=torch.cat([ws.colors, torch.zeros((1, v, 3), device=dev)]),
+    )
+
+
+def _without_void_row(ws: WorkingSet) -> WorkingSet:
+    return WorkingSet(
+        slots=ws.slots,
+        values=ws.values[:-1],
+        weights=ws.weights[:-1],
+        labels=ws.labels[:-1],
+        scores=ws.scores[:-1],
+        colors=ws.colors[:-1],
+    )

@@ -1,0 +1,365 @@
+"""Compiled kernels of the map core, written once for the CPU and CUDA with NVIDIA Warp.
+
+Every kernel walks a flat range of work items, `first_item + tid * per_thread + k` for
+`k < per_thread`, below `n_items`. On the CPU (Warp's CPU backend runs one thread at a time) a thread takes one ray's samples
+or a run of voxels, so the loop overhead is paid once per ray; on CUDA a thread takes one item.
+The launch helpers in `jointfusion_ros.core.kernel_launch` choose `per_thread`.
+
+Block sizes are powers of two (`MapConfig` checks it): the kernels shift where they would divide,
+which keeps the per-voxel loops free of integer division (tens of cycles each).
+
+Storage is addressed as in `BlockMap`: one flat array per field, voxel `(i, j, k)` of the block in
+slot `s` at `s * B**3 + (i * B + j) * B + k`. A frame's blocks are found through a dense int32
+table over the frame's block bounding box (`table[(x * dy + y) * dz + z]` = the block's row in the
+frame, -1 for none); `row_slot[row]` is the block's storage slot. Per-frame accumulators are
+indexed by row, `row * B**3 + local`, and the apply pass zeroes what it consumed, so they are
+never cleared as a whole.
+
+The arithmetic follows the eager reference (`jointfusion_ros.core.eager`) operation for
+operation, in the same summation order on the CPU (one thread per ray, rays in order), so CPU
+results are bit-identical to it where the reference sums in order (integration, colour, labels);
+extraction sums 8 corners in a fixed order where the reference uses torch's reduction (equal
+within float32 rounding). On CUDA the atomics sum in another order.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from jointfusion_ros.core.eager import LABEL_TOUCH_MIN_WEIGHT, SCORE_SCALE
+
+wp.set_module_options({"enable_backward": False})
+
+# Label keys (`eager.label_keys`): round(confidence * SCORE_SCALE) * 65536 + (65535 - label).
+
+
+@wp.func
+def table_row(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, bx: int, by: int, bz: int) -> int:
+    """Row of block (bx, by, bz) in the frame's dense table, -1 outside it or where it has none."""
+    rx = bx - lo[0]
+    ry = by - lo[1]
+    rz = bz - lo[2]
+    if rx < 0 or ry < 0 or rz < 0 or rx >= dims[0] or ry >= dims[1] or rz >= dims[2]:
+        return -1
+    return int(table[(rx * dims[1] + ry) * dims[2] + rz])
+
+
+@wp.func
+def corner_weight(c: int, fx: float, fy: float, fz: float) -> float:
+    """Trilinear weight of corner c = (dx, dy, dz) bits (dz fastest): (wx * wy) * wz."""
+    wx = 1.0 - fx
+    if (c >> 2) & 1 == 1:
+        wx = fx
+    wy = 1.0 - fy
+    if (c >> 1) & 1 == 1:
+        wy = fy
+    wz = 1.0 - fz
+    if c & 1 == 1:
+        wz = fz
+    return (wx * wy) * wz
+
+
+@wp.func
+def block_of(v: wp.vec3i, shift: int) -> wp.vec3i:
+    """Block coordinate of voxel v (floor division by the block size 2**shift)."""
+    return wp.vec3i(v[0] >> shift, v[1] >> shift, v[2] >> shift)
+
+
+@wp.func
+def local_ijk(local: int, block_size: int, shift: int) -> wp.vec3i:
+    """(i, j, k) of a block's voxel index `(i * B + j) * B + k`."""
+    return wp.vec3i(local >> (2 * shift), (local >> shift) & (block_size - 1), local & (block_size - 1))
+
+
+@wp.func
+def corner_local(local0: wp.vec3i, block_size: int, c: int) -> int:
+    """Local index of corner c when all 8 corners lie in the block of `local0`."""
+    return ((local0[0] + ((c >> 2) & 1)) * block_size + local0[1] + ((c >> 1) & 1)) * block_size + local0[2] + (c & 1)
+
+
+@wp.func
+def corner_index(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, block_size: int,
+                 block0: wp.vec3i, local0: wp.vec3i, c: int) -> wp.vec2i:
+    """(row, local voxel index) of corner c of the cube whose lowest voxel lies at `local0` in
+    block `block0`; row -1 where the frame has no block. A corner is in the same block or, from
+    the block's last voxel layer, in the +1 neighbour, so no division is needed."""
+    lx = local0[0] + ((c >> 2) & 1)
+    ly = local0[1] + ((c >> 1) & 1)
+    lz = local0[2] + (c & 1)
+    bx = block0[0]
+    by = block0[1]
+    bz = block0[2]
+    if lx == block_size:
+        lx = 0
+        bx = bx + 1
+    if ly == block_size:
+        ly = 0
+        by = by + 1
+    if lz == block_size:
+        lz = 0
+        bz = bz + 1
+    return wp.vec2i(table_row(table, lo, dims, bx, by, bz), (lx * block_size + ly) * block_size + lz)
+
+
+@wp.kernel
+def mark_blocks(first_item: int, n_items: int, per_thread: int, points: wp.array(dtype=wp.vec3), apron: int,
+                block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32)):
+    """Mark (1) every block that holds a trilinear corner of a sample point (voxel units), or
+    with `apron` 0 the block of the sample's own voxel."""
+    tid = wp.tid()
+    for k in range(per_thread):
+        q = first_item + tid * per_thread + k
+        if q < n_items:
+            p = points[q]
+            v0 = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
+            b0 = block_of(v0, shift)
+            edge = v0 - b0 * block_size + wp.vec3i(1, 1, 1)  # == block_size on the last layer
+            r = b0 - lo
+            table[(r[0] * dims[1] + r[1]) * dims[2] + r[2]] = 1
+            if apron == 1 and (edge[0] == block_size or edge[1] == block_size or edge[2] == block_size):
+                for c in range(1, 8):
+                    dx = (c >> 2) & 1
+                    dy = (c >> 1) & 1
+                    dz = c & 1
+                    if (dx == 0 or edge[0] == block_size) and (dy == 0 or edge[1] == block_size) and (
+                            dz == 0 or edge[2] == block_size):
+                        table[((r[0] + dx) * dims[1] + r[1] + dy) * dims[2] + r[2] + dz] = 1
+
+
+@wp.kernel
+def extract_samples(first_item: int, n_items: int, per_thread: int, points: wp.array(dtype=wp.vec3), block_size: int,
+                    shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
+                    row_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=Any),
+                    weights: wp.array(dtype=wp.float32), truncation_m: float,
+                    out_values: wp.array(dtype=wp.float32), out_weights: wp.array(dtype=wp.float32)):
+    """Trilinear TSDF value and weight at every sample; unobserved corners read (+trunc, 0)."""
+    tid = wp.tid()
+    nv = block_size * block_size * block_size
+    for k in range(per_thread):
+        q = first_item + tid * per_thread + k
+        if q < n_items:
+            p = points[q]
+            fx0 = wp.floor(p[0])
+            fy0 = wp.floor(p[1])
+            fz0 = wp.floor(p[2])
+            fx = p[0] - fx0
+            fy = p[1] - fy0
+            fz = p[2] - fz0
+            v0 = wp.vec3i(int(fx0), int(fy0), int(fz0))
+            b0 = block_of(v0, shift)
+            l0 = v0 - b0 * block_size
+            v = float(0.0)
+            w = float(0.0)
+            inner = l0[0] < block_size - 1 and l0[1] < block_size - 1 and l0[2] < block_size - 1
+            row0 = table_row(table, lo, dims, b0[0], b0[1], b0[2])
+            n_corners = 8
+            if row0 < 0:  # the lowest corner's block was refused (memory budget): unobserved
+                n_corners = 0
+                v = truncation_m
+            for c in range(n_corners):
+                ri = wp.vec2i(row0, corner_local(l0, block_size, c))
+                if not inner:  # some corners lie in a neighbour block
+                    ri = corner_index(table, lo, dims, block_size, b0, l0, c)
+                cw = corner_weight(c, fx, fy, fz)
+                val = truncation_m
+                wt = float(0.0)
+                if ri[0] >= 0:
+                    idx = int(row_slot[ri[0]]) * nv + ri[1]
+                    val = float(values[idx])
+                    wt = weights[idx]
+                v = v + cw * val
+                w = w + cw * wt
+            out_values[q] = v
+            out_weights[q] = w
+
+
+@wp.kernel
+def splat_samples(first_item: int, n_items: int, per_thread: int, points: wp.array(dtype=wp.vec3), n_window: int,
+                  n_int: int,
+                  block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
+                  obs: wp.array(dtype=wp.float32), band: wp.array(dtype=wp.int32),
+                  has_color: int, rgb: wp.array(dtype=wp.float32), has_labels: int,
+                  label_key: wp.array(dtype=wp.int64),
+                  acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64)):
+    """Splat the first `n_int` samples of every ray (of `n_window`) to their 8 corners: weight,
+    weight x observation, and in the label band colour and the best label key."""
+    tid = wp.tid()
+    nv = block_size * block_size * block_size
+    first = first_item + tid * per_thread
+    i = first / n_int  # one division per thread; (i, t) then advance
+    t = first - i * n_int - 1
+    for k in range(per_thread):
+        q = first + k
+        t = t + 1
+        if t == n_int:
+            t = 0
+            i = i + 1
+        if q < n_items:
+            p = points[i * n_window + t]
+            o = obs[q]
+            in_band = band[t]
+            fx0 = wp.floor(p[0])
+            fy0 = wp.floor(p[1])
+            fz0 = wp.floor(p[2])
+            fx = p[0] - fx0
+            fy = p[1] - fy0
+            fz = p[2] - fz0
+            v0 = wp.vec3i(int(fx0), int(fy0), int(fz0))
+            b0 = block_of(v0, shift)
+            l0 = v0 - b0 * block_size
+            inner = l0[0] < block_size - 1 and l0[1] < block_size - 1 and l0[2] < block_size - 1
+            row0 = table_row(table, lo, dims, b0[0], b0[1], b0[2])
+            n_corners = 8
+            if row0 < 0:  # the lowest corner's block was refused (memory budget): the sample is dropped
+                n_corners = 0
+            for c in range(n_corners):
+                ri = wp.vec2i(row0, corner_local(l0, block_size, c))
+                if not inner:  # some corners lie in a neighbour block
+                    ri = corner_index(table, lo, dims, block_size, b0, l0, c)
+                if ri[0] >= 0:
+                    a = ri[0] * nv + ri[1]
+                    cw = corner_weight(c, fx, fy, fz)
+                    wp.atomic_add(acc_w, a, wp.vec2(cw, cw * o))
+                    if in_band == 1:
+                        if has_color == 1:
+                            wp.atomic_add(acc_c, a, wp.vec4(cw * rgb[i * 3], cw * rgb[i * 3 + 1], cw * rgb[i * 3 + 2], cw))
+                        if has_labels == 1 and cw > LABEL_TOUCH_MIN_WEIGHT:
+                            wp.atomic_max(acc_key, a, label_key[i])
+
+
+@wp.func
+def update_label(stored_score: float, stored_label: int, key: wp.int64, vote: int, score_max: float) -> wp.vec2:
+    """The label rule: (new label, new score) from the stored pair and the frame's best key."""
+    frame_score = float(key >> wp.int64(16)) / SCORE_SCALE
+    frame_label = 65535 - int(key & wp.int64(65535))
+    if vote == 1:
+        signed = stored_score - frame_score
+        if frame_label == stored_label:
+            signed = stored_score + frame_score
+        label = stored_label
+        if signed < 0.0:
+            label = frame_label
+        return wp.vec2(float(label), wp.min(wp.abs(signed), score_max))
+    label = stored_label
+    if frame_score >= stored_score:
+        label = frame_label
+    return wp.vec2(float(label), wp.max(stored_score, frame_score))
+
+
+@wp.func
+def store_color(colors: wp.array(dtype=wp.uint8), idx: int, value: float):
+    colors[idx] = wp.uint8(int(wp.clamp(wp.rint(value), 0.0, 255.0)))
+
+
+@wp.kernel
+def apply_accumulators(first_item: int, n_items: int, per_thread: int, block_size: int, row_slot: wp.array(dtype=wp.int32),
+                       values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
+                       colors: wp.array(dtype=wp.uint8), labels: wp.array(dtype=wp.int16),
+                       scores: wp.array(dtype=Any), max_weight: float, vote: int, score_max: float,
+                       has_color: int, has_labels: int,
+                       acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64)):
+    """Running averages and the label rule on every voxel a frame touched; zeroes the
+    accumulators it read."""
+    tid = wp.tid()
+    nv = block_size * block_size * block_size
+    first = first_item + tid * per_thread  # per_thread divides nv: one row per thread
+    row = first / nv
+    base = int(row_slot[row]) * nv - row * nv
+    for k in range(per_thread):
+        a = first + k
+        if a < n_items:
+            acc = acc_w[a]
+            aw = acc[0]
+            if aw > 0.0:
+                idx = base + a
+                w_old = weights[idx]
+                if has_color == 1:
+                    ac = acc_c[a]
+                    if ac[3] > 0.0:
+                        den = w_old + ac[3]
+                        store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
+                        store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
+                        store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
+                        acc_c[a] = wp.vec4(0.0)
+                w_new = w_old + aw
+                values[idx] = values.dtype((w_old * float(values[idx]) + acc[1]) / w_new)
+                weights[idx] = wp.min(w_new, max_weight)
+                acc_w[a] = wp.vec2(0.0)
+                if has_labels == 1:
+                    key = acc_key[a]
+                    if key >= wp.int64(0):
+                        ls = update_label(float(scores[idx]), int(labels[idx]), key, vote, score_max)
+                        labels[idx] = wp.int16(wp.clamp(int(ls[0]), 0, 32767))
+                        scores[idx] = scores.dtype(ls[1])
+                        acc_key[a] = wp.int64(-1)
+
+
+@wp.kernel
+def integrate_projective(first_item: int, n_items: int, per_thread: int, block_size: int, shift: int, row_slot: wp.array(dtype=wp.int32),
+                         row_coords: wp.array(dtype=wp.vec3i), origin_vox: wp.vec3i, origin_frac_m: wp.vec3,
+                         R_C_W: wp.mat33, fx: float, fy: float, cx: float, cy: float, skew: float,
+                         width: int, height: int, depth: wp.array(dtype=wp.float32),
+                         min_depth_m: float, max_depth_m: float,
+                         voxel_size_m: float, truncation_m: float, band_m: float, max_weight: float,
+                         values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
+                         has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
+                         has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
+                         scores: wp.array(dtype=Any), vote: int, score_max: float):
+    """Voxel-projective TSDF fusion (Curless-Levoy / KinectFusion): every voxel of the frame's
+    blocks is projected to its nearest pixel and updated with `clamp(d(u, v) - z, max=trunc)`,
+    weight 1; voxels more than `truncation_m` behind the surface are left alone. Colour and the
+    label rule apply where |sdf| <= `band_m`."""
+    tid = wp.tid()
+    nv = block_size * block_size * block_size
+    first = first_item + tid * per_thread  # per_thread divides nv: one row per thread
+    row = first / nv
+    slot_base = int(row_slot[row]) * nv
+    corner = row_coords[row] * block_size - origin_vox
+    for k in range(per_thread):
+        a = first + k
+        if a < n_items:
+            local = a - row * nv
+            ijk = local_ijk(local, block_size, shift) + corner
+            # voxel centre relative to the camera, from integer voxel offsets (precise far from 0)
+            rel = wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2])) * voxel_size_m - origin_frac_m
+            pc = R_C_W * rel
+            z = pc[2]
+            if z > 0.0:
+                u = wp.rint((fx * pc[0] + skew * pc[1]) / z + cx)
+                v = wp.rint(fy * pc[1] / z + cy)
+                if u >= 0.0 and v >= 0.0 and u < float(width) and v < float(height):
+                    pix = int(v) * width + int(u)
+                    d = depth[pix]
+                    if d >= min_depth_m and d <= max_depth_m:
+                        sdf = d - z
+                        if sdf >= -truncation_m:
+                            tsdf = wp.min(sdf, truncation_m)
+                            idx = slot_base + local
+                            w_old = weights[idx]
+                            w_new = w_old + 1.0
+                            near = wp.abs(sdf) <= band_m
+                            if has_color == 1 and near:
+                                store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
+                                store_color(colors, idx * 3 + 1,
+                                            (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
+                                store_color(colors, idx * 3 + 2,
+                                            (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
+                            values[idx] = values.dtype((w_old * float(values[idx]) + tsdf) / w_new)
+                            weights[idx] = wp.min(w_new, max_weight)
+                            if has_labels == 1 and near:
+                                key = pixel_key[pix]
+                                if key >= wp.int64(0):
+                                    ls = update_label(float(scores[idx]), int(labels[idx]), key, vote, score_max)
+                                    labels[idx] = wp.int16(wp.clamp(int(ls[0]), 0, 32767))
+                                    scores[idx] = scores.dtype(ls[1])
+
+
+# Explicit overloads for both storage dtypes, so that ahead-of-time compilation (CUDA code
+# generation is tested on CPU-only machines) covers the generic kernels too.
+for _dtype in (wp.float16, wp.float32):
+    _arr = wp.array(dtype=_dtype)
+    wp.overload(extract_samples, {"values": _arr})
+    wp.overload(apply_accumulators, {"values": _arr, "scores": _arr})
+    wp.overload(integrate_projective, {"values": _arr, "scores": _arr})

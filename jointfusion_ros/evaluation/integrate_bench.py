@@ -1,0 +1,221 @@
+"""`jointfusion bench integrate`: per-frame cost of the map core, against Open3D on the same frames.
+
+A generated test scene (never a training scene) is rendered at each input size with a sensor noise
+preset; every mode integrates the same frames in the same process: our classic fusion
+(voxel-projective with its depth support filter, the same without it, i.e. the algorithm of Open3D,
+and the ray-splat observation of the paper), the learned path with its network
+replaced by a parameter-free stand-in (extraction + integration, the network excluded), optionally
+the eager PyTorch reference of each, and, with `--peer open3d`, Open3D's `VoxelBlockGrid` at the
+same voxel size, truncation and depth range. Each row gives the median per-stage milliseconds, the
+frames per second and, for the classic modes and Open3D, F-scores of the extracted mesh against the
+ground truth on the seen surface (DESIGN.md §4.4).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.frame import Frame
+from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
+from jointfusion_ros.core.mapper import Mapper
+from jointfusion_ros.data.noise import noise_preset
+from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface
+from jointfusion_ros.evaluation.visibility import seen_mask
+from jointfusion_ros.resources import load_label_map
+
+STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "integrate_ms", "total_ms")
+MODES = ("projective", "projective_unfiltered", "ray_splat", "extract+integrate")
+
+
+@dataclass(frozen=True)
+class IntegrateBenchSettings:
+    """What `bench integrate` runs."""
+
+    sizes: tuple[tuple[int, int], ...] = ((320, 240),)
+    n_frames: int = 50
+    warmup: int = 2
+    seed: int = 100
+    noise: str = "tof"
+    voxel_size_m: float = 0.01
+    truncation_m: float = 0.1
+    max_depth_m: float = 5.0
+    min_weight: float = 2.0
+    device: str = "cpu"
+    storage: str = "host"
+    modes: tuple[str, ...] = MODES
+    eager: bool = False
+    peer: str | None = None
+    accuracy: bool = True
+    samples: int = 100_000
+
+
+@dataclass
+class BenchRow:
+    """One mode at one size."""
+
+    size: str
+    mode: str
+    stage_ms: dict[str, float]
+    fscore: list[float] = field(default_factory=list)  # F@1, 2, 5 cm on the seen surface (percent)
+    precision: list[float] = field(default_factory=list)
+    recall: list[float] = field(default_factory=list)
+
+    @property
+    def fps(self) -> float:
+        return 1000.0 / self.stage_ms["total_ms"] if self.stage_ms["total_ms"] > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {"size": self.size, "mode": self.mode, "fps": self.fps, **self.stage_ms, "fscore": self.fscore,
+                "precision": self.precision, "recall": self.recall}
+
+
+@dataclass(frozen=True)
+class _Scene:
+    frames: list[Frame]
+    clean: list[np.ndarray]
+    gt: object
+
+
+def render_scene(seed: int, n_frames: int, width: int, height: int, noise: str) -> _Scene:
+    """A generated test scene at W x H (horizontal field of view 90 degrees), with noise."""
+    from jointfusion_ros.data.analytic import pinhole
+
+    scene = generate_scene(seed, n_frames=n_frames)
+    K = pinhole(width, height, 90.0)
+    model = noise_preset(noise)
+    rng = np.random.default_rng(seed + 1_000_003)
+    frames, clean = [], []
+    for i, T in enumerate(scene.poses):
+        depth, rgb, labels = scene.render(K, T, height, width)
+        clean.append(depth)
+        frames.append(Frame(model.apply(depth, K, rng, labels), K, T, stamp_ns=i * 100_000_000, rgb=rgb,
+                            labels=labels))
+    return _Scene(frames, clean, scene_gt_mesh(scene, 0.02, load_label_map().palette()))
+
+
+def _mapper(mode: str, kernels: str, s: IntegrateBenchSettings) -> Mapper:
+    classic = "ray_splat" if mode == "ray_splat" else "projective"
+    support = 0 if mode == "projective_unfiltered" else IntegratorConfig.classic_min_support
+    config = MapperConfig(map=MapConfig(voxel_size_m=s.voxel_size_m, truncation_m=s.truncation_m, device=s.device,
+                                        storage=s.storage),
+                          integrator=IntegratorConfig(classic_mode=classic, classic_min_support=support, kernels=kernels,
+                                                      max_depth_m=s.max_depth_m),
+                          mesh=MeshConfig(min_weight=s.min_weight))
+    fusion = None
+    if mode == "extract+integrate":
+        icfg = config.integrator
+        net = ProjectiveSdfNet(icfg.n_samples, s.voxel_size_m, s.truncation_m).to(s.device)
+        fusion = NetworkFusion(net, icfg.n_samples, icfg.n_tail)
+    return Mapper(config, load_label_map(), fusion=fusion)
+
+
+class _Scorer:
+    """F-scores of meshes against a scene's ground truth, on the surface its frames saw."""
+
+    def __init__(self, scene: _Scene, s: IntegrateBenchSettings) -> None:
+        gt = scene.gt
+        self.gt = gt
+        self.samples = s.samples
+        self.gt_pts, _ = sample_surface(gt.vertices, gt.faces, s.samples, seed=0)
+        self.seen = seen_mask(self.gt_pts, np.asarray(scene.frames[0].K), [np.asarray(f.T_W_C) for f in scene.frames],
+                              scene.clean, s.max_depth_m)
+
+    def score(self, vertices: np.ndarray, faces: np.ndarray) -> tuple[list[float], list[float], list[float]]:
+        if len(faces) == 0:
+            return [0.0] * 3, [0.0] * 3, [0.0] * 3
+        d = mesh_distances(vertices, faces, self.gt.vertices, self.gt.faces, self.samples, gt_points=self.gt_pts)
+        g = geometry_scores(d.d_pred, d.d_gt[self.seen])
+        return list(g.fscore), list(g.precision), list(g.recall)
+
+
+def _run_ours(mode: str, kernels: str, scene: _Scene, s: IntegrateBenchSettings, scorer: _Scorer | None,
+              size: str) -> BenchRow:
+    mapper = _mapper(mode, kernels, s)
+    mapper.integrator.warm_up()
+    results = [mapper.integrate(f) for f in scene.frames]
+    timed = results[s.warmup:] or results
+    med = {k: statistics.median(getattr(r.timings, k) for r in timed) for k in STAGES}
+    label = mode if kernels == "warp" else f"{mode} (eager)"
+    row = BenchRow(size, label, med)
+    if scorer is not None and mode != "extract+integrate":
+        mesh = mapper.extract_mesh()
+        row.fscore, row.precision, row.recall = scorer.score(mesh.vertices, mesh.faces)
+    return row
+
+
+def _run_open3d(scene: _Scene, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
+    try:
+        import open3d as o3d
+        import open3d.core as o3c
+    except ImportError as exc:
+        raise RuntimeError(f"--peer open3d needs open3d-cpu==0.19.0 (a benchmark-only extra: "
+                           f"pip install open3d-cpu==0.19.0): {exc}") from None
+    dev = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
+                                        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+                                        attr_channels=((1), (1), (3)), voxel_size=s.voxel_size_m,
+                                        block_resolution=8, block_count=100_000, device=dev)
+    mult = s.truncation_m / s.voxel_size_m
+    times = []
+    for f in scene.frames:
+        t0 = time.perf_counter()
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.depth_m.numpy(), dtype=np.float32)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.rgb.numpy().astype(np.float32) / 255.0)))
+        K = o3c.Tensor(f.K.numpy(), o3c.float64)
+        extrinsic = o3c.Tensor(np.linalg.inv(f.T_W_C.numpy()), o3c.float64)
+        coords = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, s.max_depth_m, mult)
+        vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, s.max_depth_m, mult)
+        times.append(1000.0 * (time.perf_counter() - t0))
+    timed = times[s.warmup:] or times
+    med = {k: 0.0 for k in STAGES}
+    med["total_ms"] = statistics.median(timed)
+    row = BenchRow(size, "open3d VoxelBlockGrid", med)
+    if scorer is not None:
+        mesh = vbg.extract_triangle_mesh(weight_threshold=s.min_weight).to_legacy()
+        row.fscore, row.precision, row.recall = scorer.score(np.asarray(mesh.vertices, dtype=np.float32),
+                                                             np.asarray(mesh.triangles, dtype=np.int32))
+    return row
+
+
+def run_integrate_bench(s: IntegrateBenchSettings, progress=None) -> list[BenchRow]:  # noqa: ANN001
+    """Every mode (and the peer) at every size, on the same frames."""
+    rows = []
+    for width, height in s.sizes:
+        size = f"{width}x{height}"
+        scene = render_scene(s.seed, s.n_frames, width, height, s.noise)
+        scorer = _Scorer(scene, s) if s.accuracy else None
+        for mode in s.modes:
+            for kernels in ("warp", "eager") if s.eager else ("warp",):
+                rows.append(_run_ours(mode, kernels, scene, s, scorer, size))
+                if progress is not None:
+                    progress(rows[-1])
+        if s.peer == "open3d":
+            rows.append(_run_open3d(scene, s, scorer, size))
+            if progress is not None:
+                progress(rows[-1])
+    return rows
+
+
+def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
+    """The table of rows, with the speed ratio to the peer at the same size where there is one."""
+    peer = {r.size: r for r in rows if r.mode.startswith("open3d")}
+    lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
+             f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
+             "F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
+             "| input | mode | prepare | allocate | extract | integrate | total ms | fps | speed vs Open3D | "
+             "F@1cm | F@2cm | P@1cm | R@1cm |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m = r.stage_ms
+        ratio = f"{peer[r.size].stage_ms['total_ms'] / m['total_ms']:.2f}" if r.size in peer and m["total_ms"] else "-"
+        f = (f"{r.fscore[0]:.1f} | {r.fscore[1]:.1f} | {r.precision[0]:.1f} | {r.recall[0]:.1f}" if r.fscore
+             else "- | - | - | -")
+        lines.append(f"| {r.size} | {r.mode} | {m['prepare_ms']:.1f} | {m['allocate_ms']:.1f} | {m['extract_ms']:.1f} | "
+                     f"{m['integrate_ms']:.1f} | {m['total_ms']:.1f} | {r.fps:.1f} | {ratio} | {f} |")
+    return "\n".join(lines)

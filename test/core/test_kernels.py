@@ -1,0 +1,195 @@
+"""The Warp kernels against the eager PyTorch reference: bit-identical maps on the CPU.
+
+Every fusion path (ray-splat classic, projective classic, learned), both label rules, colour,
+both storage dtypes, eviction under a memory budget, and split CPU launches; then the runtime's
+error for an unwritable kernel cache, CUDA code generation on a CPU-only machine (ahead of time),
+and, where a GPU exists, the CUDA kernels themselves.
+"""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from jointfusion_ros.core import Frame, IntegratorConfig, MapConfig, Mapper, MapperConfig
+from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
+from jointfusion_ros.data import analytic
+from jointfusion_ros.resources import load_label_map
+
+LM = load_label_map()
+
+
+def _frames(n=3, width=40, height=30, seed=0):
+    """Demo-room frames with colour, labels and random confidences (ties and all)."""
+    scene = analytic.demo_room()
+    K = analytic.pinhole(width, height, 75.0)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i, T in enumerate(analytic.orbit_poses(n, np.array([0.0, 0.0]), 1.1, 1.5, 0.6)):
+        depth, labels = scene.render(K, T, height, width)
+        rgb = scene.render_rgb(K, T, depth, labels, LM.palette())
+        conf = rng.choice([0.3, 0.5, 0.9], size=labels.shape).astype(np.float32)
+        frames.append(Frame(depth, K, T, stamp_ns=i, rgb=rgb, labels=labels, confidence=conf))
+    return frames
+
+
+def _mapper(kernels, mode="projective", learned=False, label_update="max", dtype="float16", max_blocks=400_000,
+            threads=2, block_size=8, voxel=0.02):
+    cfg = MapperConfig(map=MapConfig(voxel_size_m=voxel, truncation_m=4 * voxel, block_size=block_size,
+                                     storage_dtype=dtype, max_blocks=max_blocks),
+                       integrator=IntegratorConfig(kernels=kernels, classic_mode=mode, label_update=label_update,
+                                                   kernel_threads=threads, label_score_max=1.5))
+    fusion = None
+    if learned:
+        fusion = NetworkFusion(ProjectiveSdfNet(9, voxel, 4 * voxel), 9, 7)
+    return Mapper(cfg, LM, fusion=fusion)
+
+
+def _assert_same_maps(a: Mapper, b: Mapper):
+    sa, sb = a.map.active_slots(), b.map.active_slots()
+    assert sa.numel() > 10
+    assert torch.equal(a.map.block_coords[sa], b.map.block_coords[sb])
+    for name in ("values", "weights", "labels", "scores", "colors"):
+        x, y = getattr(a.map, name)[sa], getattr(b.map, name)[sb]
+        assert torch.equal(x, y), f"{name}: {int((x != y).sum())} voxels differ"
+
+
+def _run_both(frames, **kw):
+    maps = {}
+    for kernels in ("eager", "warp"):
+        m = _mapper(kernels, **kw)
+        for f in frames:
+            m.integrate(f)
+        maps[kernels] = m
+    return maps["eager"], maps["warp"]
+
+
+@pytest.mark.parametrize("label_update", ["max", "vote"])
+@pytest.mark.parametrize("path", ["projective", "ray_splat", "learned"])
+def test_kernels_are_bit_identical_to_the_eager_reference(path, label_update):
+    frames = _frames()
+    eager, warp = _run_both(frames, mode="ray_splat" if path == "ray_splat" else "projective",
+                            learned=path == "learned", label_update=label_update)
+    _assert_same_maps(eager, warp)
+    vox = warp.map.all_voxels()
+    observed = vox.weights > 0
+    # the frames really updated geometry, colour and labels
+    assert int(observed.sum()) > 1000
+    assert int((vox.labels[observed] > 0).sum()) > 100
+    assert int(warp.map.colors.reshape(-1, 3)[warp.map.active_slots()].sum()) > 0
+
+
+@pytest.mark.parametrize("dtype,block_size", [("float32", 8), ("float16", 4)])
+def test_kernels_match_for_float32_storage_and_small_blocks(dtype, block_size):
+    for path in ("projective", "learned"):
+        eager, warp = _run_both(_frames(), learned=path == "learned", dtype=dtype, block_size=block_size)
+        _assert_same_maps(eager, warp)
+
+
+def test_kernels_match_under_a_memory_budget_with_eviction():
+    frames = _frames(n=4)
+    full = _mapper("warp")
+    full.integrate(frames[0])
+    budget = full.map.n_blocks // 2  # every frame overflows: evictions and refused blocks
+    for path in ("projective", "learned"):
+        eager, warp = _run_both(frames, learned=path == "learned", max_blocks=budget)
+        assert warp.map.n_blocks <= budget
+        _assert_same_maps(eager, warp)
+
+
+def test_split_cpu_launches_give_the_same_map():
+    frames = _frames()
+    maps = []
+    for threads in (1, 3):
+        m = _mapper("warp", learned=True, threads=threads)
+        for f in frames:
+            m.integrate(f)
+        maps.append(m)
+    _assert_same_maps(*maps)
+
+
+def test_extraction_reads_what_integration_wrote():
+    """The learned path's extracted inputs equal the eager reference's (trilinear reads)."""
+    from jointfusion_ros.core.fusion import FusionInputs
+
+    seen = {}
+
+    class Recorder(ProjectiveSdfNet):
+        def forward(self, inputs: FusionInputs) -> torch.Tensor:
+            seen.setdefault(self.tag, []).append((inputs.values.clone(), inputs.weights.clone()))
+            return super().forward(inputs)
+
+    for kernels in ("eager", "warp"):
+        net = Recorder(9, 0.02, 0.08)
+        net.tag = kernels
+        cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08),
+                           integrator=IntegratorConfig(kernels=kernels))
+        m = Mapper(cfg, LM, fusion=NetworkFusion(net, 9, 7))
+        for f in _frames():
+            m.integrate(f)
+    for (ve, we), (vw, ww) in zip(seen["eager"], seen["warp"]):
+        # the kernel sums the 8 corners in order, torch's reduction in its own: float32 rounding
+        assert torch.allclose(ve, vw, atol=1e-6) and torch.allclose(we, ww, atol=1e-5)
+    assert float(seen["warp"][-1][1].max()) > 1.0  # later frames read earlier ones
+
+
+def test_projective_fusion_of_a_frontal_plane_is_exact():
+    """A wall 1 m in front of the camera: every updated voxel holds min(1 - z, trunc) (float16)."""
+    K = analytic.pinhole(64, 48, 60.0)
+    depth = np.full((48, 64), 1.0, np.float32)
+    m = _mapper("warp", voxel=0.01)
+    m.integrate(Frame(depth, K, np.eye(4)))
+    vox = m.map.all_voxels()
+    hit = vox.weights > 0
+    z = vox.coords[hit, 2].double() * 0.01
+    expected = np.minimum(1.0 - z.numpy(), 0.04)
+    assert int(hit.sum()) > 5000
+    assert np.allclose(vox.values[hit].numpy(), expected, atol=2e-4)
+    # nothing more than the truncation behind the wall is touched, all weights are 1
+    assert float(z.max()) <= 1.0 + 0.04 + 1e-9
+    assert torch.all(vox.weights[hit] == 1.0)
+
+
+def test_an_unwritable_kernel_cache_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    code = ("from jointfusion_ros.core import kernel_runtime as kr\n"
+            "try:\n    kr.warp_module()\nexcept kr.KernelError as e:\n    print('KernelError:', e)\n")
+    env = dict(os.environ, WARP_CACHE_PATH=str(blocker / "cache"))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "KernelError:" in out.stdout and "WARP_CACHE_PATH" in out.stdout and str(blocker) in out.stdout
+
+
+def test_cuda_code_generation_compiles_ahead_of_time(tmp_path):
+    """The kernels compile to an sm_90 cubin on a machine without a GPU (Warp's bundled NVRTC)."""
+    from jointfusion_ros.core import kernel_runtime as kr
+
+    wp = kr.warp_module()
+    files = wp.compile_aot_module(kr.kernels_module(), device=None, arch=90, module_dir=str(tmp_path))
+    assert files and all(p.suffix == ".cubin" and p.stat().st_size > 10_000 for p in files)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("storage", ["device", "host"])
+def test_cuda_kernels_match_the_cpu_map(storage):
+    frames = _frames()
+    maps = []
+    for device in ("cpu", "cuda"):
+        cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, device=device,
+                                         storage=storage if device == "cuda" else "device"),
+                           integrator=IntegratorConfig(kernels="warp"))
+        m = Mapper(cfg, LM, fusion=NetworkFusion(ProjectiveSdfNet(9, 0.02, 0.08).to(device), 9, 7))
+        for f in frames:
+            m.integrate(f)
+        maps.append(m)
+    cpu, gpu = maps
+    sa, sb = cpu.map.active_slots(), gpu.map.active_slots()
+    assert torch.equal(cpu.map.block_coords[sa].cpu(), gpu.map.block_coords[sb].cpu())
+    # float atomics sum in another order on CUDA: one float16 step in values, labels exact
+    assert torch.allclose(cpu.map.values[sa].float(), gpu.map.values[sb.to(gpu.map.storage_device)].cpu().float(),
+                          atol=2e-4)
+    assert torch.equal(cpu.map.labels[sa], gpu.map.labels[sb.to(gpu.map.storage_device)].cpu())
