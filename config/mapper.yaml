@@ -18,6 +18,7 @@ mapper:
     classic_distance: "ray"  # ray_splat distance: ray (along the ray) | normal (tangent plane) [ro]
     classic_front_m: 0.1  # classic fusion window in front of the surface [m] [ro]
     classic_back_m: 0.04  # classic fusion window behind the surface [m] [ro]
+    fusion_resolution: 0  # learned fusion runs on the image downsampled to at most this width [px]; 0 = full image [ro]
     kernels: "warp"  # map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow) [ro]
     kernel_threads: 2  # CPU threads of the map kernels; 0 = one per core [ro]
     min_depth_m: 0.05  # depths below are invalid [m] [ro]

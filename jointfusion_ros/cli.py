@@ -127,7 +127,8 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
         raise CliError(f"{out / 'bag'} exists; choose another --out or remove it")
     model = noise_preset(args.noise)
     scene = generate_scene(args.seed, n_frames=args.frames)
-    K = pinhole(args.size, args.size, args.hfov)
+    width, height = args.size, args.height or args.size
+    K = pinhole(width, height, args.hfov)
     rng = np.random.default_rng(args.seed + 1_000_003)
     label_map = load_label_map()
 
@@ -135,7 +136,7 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
 
     def frames():
         for i, T in enumerate(tqdm(scene.poses, desc="rendering", unit="frame", disable=not tty)):
-            depth, rgb, labels = scene.render(K, T, args.size, args.size)
+            depth, rgb, labels = scene.render(K, T, height, width)
             noisy = model.apply(depth, K, rng, labels)
             f = FrameArrays(1_700_000_000_000_000_000 + i * int(1e9 / args.fps), noisy, K, T, rgb, labels,
                             np.ones(depth.shape, np.float32))
@@ -158,7 +159,8 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
                              "intrinsics": "intrinsics.txt", "gt_sdf": "gt_sdf.npz",
                              "sdf_voxel_size_m": args.sdf_voxel_size, "truncation_m": args.truncation,
                              "sdf_shape": list(sdf.shape)}}
-    manifest = {"seed": args.seed, "frames": args.frames, "size": args.size, "hfov_deg": args.hfov,
+    manifest = {"seed": args.seed, "frames": args.frames, "size": args.size, "width": width, "height": height,
+                "hfov_deg": args.hfov,
                 "noise": args.noise, "fps": args.fps, "depth_encoding": args.depth_encoding,
                 "room": [list(map(list, b)) for b in scene.room.boxes], "parts": len(scene.geometry.primitives),
                 "gt_mesh": "gt_mesh.ply (vertex label = class, confidence = 1 on parts thinner than 5 cm)",
@@ -187,7 +189,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         config = MapperConfig(
             map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
             integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update,
-                                        classic_mode=args.classic_mode, kernels=args.kernels),
+                                        classic_mode=args.classic_mode, kernels=args.kernels,
+                                        fusion_resolution=args.fusion_resolution),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
@@ -285,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--classic-mode", default="projective", choices=["projective", "ray_splat"],
                      help="classic fusion (--fusion tsdf): projective (voxel-projective, as Open3D; default) or "
                           "ray_splat (the paper's baseline)")
+    rep.add_argument("--fusion-resolution", type=int, default=0,
+                     help="learned fusion runs on the image downsampled to at most this width in pixels "
+                          "(default: 0 = full image)")
     rep.add_argument("--kernels", default="warp", choices=["warp", "eager"],
                      help="map kernels: warp (compiled; default) or eager (the slow PyTorch reference)")
     rep.add_argument("--checkpoint", default=None,
@@ -318,7 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 "intrinsics.txt, gt_sdf.npz)")
     ms.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
     ms.add_argument("--frames", type=int, default=100, help="frames (default: 100)")
-    ms.add_argument("--size", type=int, default=256, help="image width and height (default: 256)")
+    ms.add_argument("--size", type=int, default=256, help="image width (and height, see --height; default: 256)")
+    ms.add_argument("--height", type=int, default=None,
+                    help="image height when it differs from the width (e.g. --size 320 --height 240)")
     ms.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view in degrees (default: 90)")
     ms.add_argument("--fps", type=float, default=10.0, help="frame rate of the bag (default: 10)")
     ms.add_argument("--noise", default="harsh", help="noise preset: clean, kinect, tof, routedfusion, harsh, material")

@@ -33,10 +33,11 @@ def render_frames(scene, poses, width=64, height=64, hfov_deg=70.0, labels=True)
 
 
 def make_mapper(label_map, voxel_size_m=0.02, truncation_m=0.08, min_weight=0.5, distance="ray",
-                classic_mode="ray_splat", kernels="warp", **map_kwargs):
+                classic_mode="ray_splat", kernels="warp", classic_min_support=0, **map_kwargs):
     config = MapperConfig(
         map=MapConfig(voxel_size_m=voxel_size_m, truncation_m=truncation_m, **map_kwargs),
-        integrator=IntegratorConfig(classic_distance=distance, classic_mode=classic_mode, kernels=kernels),
+        integrator=IntegratorConfig(classic_distance=distance, classic_mode=classic_mode, kernels=kernels,
+                                    classic_min_support=classic_min_support),
         mesh=MeshConfig(min_weight=min_weight),
     )
     return Mapper(config, label_map)

@@ -97,6 +97,11 @@ class IntegratorConfig:
             to the tangent plane from depth-image normals).
         kernels: "warp" (compiled kernels, one source for CPU and CUDA; the default) or "eager"
             (the PyTorch reference they are tested against).
+        fusion_resolution: learned fusion only: the network and the extraction run on the frame
+            downsampled by the smallest integer factor that brings its width to at most this many
+            pixels (nearest-valid depth; colour and labels of the same pixels; K scaled), the
+            paper's speed trade (128 vs 256 px); 0 = the full image. Classic fusion always uses
+            the full image.
         kernel_threads: CPU threads of the kernels whose work items are independent (block
             marking, extraction, the apply pass, projective fusion; the splat runs on one);
             0 = one per core. Ignored on CUDA.
@@ -124,6 +129,7 @@ class IntegratorConfig:
     classic_distance: str = "ray"
     kernels: str = "warp"
     kernel_threads: int = 2
+    fusion_resolution: int = 0
     min_depth_m: float = 0.05
     max_depth_m: float = 5.0
     ray_chunk: int = 32768
@@ -145,6 +151,8 @@ class IntegratorConfig:
             raise ValueError(f"classic_min_support must be in [0, 8], got {self.classic_min_support}")
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be one of {KERNEL_BACKENDS}, got {self.kernels!r}")
+        if self.fusion_resolution < 0:
+            raise ValueError(f"fusion_resolution must be >= 0 (0 = full image), got {self.fusion_resolution}")
         if self.kernel_threads < 0:
             raise ValueError(f"kernel_threads must be >= 0 (0 = one per core), got {self.kernel_threads}")
         if self.classic_front_m < 0 or self.classic_back_m < 0:

@@ -31,7 +31,8 @@ from jointfusion_ros.core.block_map import BlockMap, WorkingSet, pack_block_keys
 from jointfusion_ros.core.config import IntegratorConfig
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
-from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox, support_filtered
+from jointfusion_ros.core.geometry import (Rays, downsample_factor, downsample_pixels, downsampled_intrinsics,
+                                           incidence_cosines, rays_from_depth, sample_points_vox, support_filtered)
 
 _DENSE_TABLE_MAX = 1 << 24
 SCORE_SCALE = float(1 << 20)
@@ -191,7 +192,7 @@ class EagerIntegrator:
         cfg, mcfg = self.config, self.map.config
         dev = self.map.compute_device
         t0 = time.perf_counter()
-        frame = projective_input(frame, fusion, cfg)
+        frame = fusion_input(frame, fusion, cfg)
         rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
@@ -418,12 +419,25 @@ class ProjectiveCamera:
         )
 
 
-def projective_input(frame: Frame, fusion: Fusion, config: IntegratorConfig) -> Frame:
-    """The frame projective fusion reads: its depth support-filtered
-    (`IntegratorConfig.classic_min_support`); other fusion modes get the frame as it is."""
-    if not fusion.projective or config.classic_min_support == 0:
+def fusion_input(frame: Frame, fusion: Fusion, config: IntegratorConfig) -> Frame:
+    """The frame the fusion mode reads: projective fusion its depth support-filtered
+    (`IntegratorConfig.classic_min_support`), learned fusion the frame downsampled to
+    `IntegratorConfig.fusion_resolution` (nearest-valid depth, colour and labels of the same
+    pixels, K scaled); ray-splat classic fusion the frame as it is."""
+    if fusion.projective:
+        if config.classic_min_support == 0:
+            return frame
+        return dataclasses.replace(frame, depth_m=support_filtered(frame.depth_m, config.classic_min_support))
+    factor = downsample_factor(frame.width, config.fusion_resolution) if fusion.needs_extraction else 1
+    if factor == 1:
         return frame
-    return dataclasses.replace(frame, depth_m=support_filtered(frame.depth_m, config.classic_min_support))
+    depth, index = downsample_pixels(frame.depth_m, factor)
+
+    def pick(t: torch.Tensor | None) -> torch.Tensor | None:
+        return None if t is None else t.reshape((-1,) + tuple(t.shape[2:]))[index]
+
+    return Frame(depth, downsampled_intrinsics(frame.K, factor), frame.T_W_C, frame.stamp_ns, rgb=pick(frame.rgb),
+                 labels=pick(frame.labels), confidence=pick(frame.confidence))
 
 
 def label_keys(labels: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:

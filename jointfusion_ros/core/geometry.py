@@ -190,3 +190,54 @@ def support_filtered(depth_m: torch.Tensor, min_support: int, max_rel_diff: floa
             n = pad[dy:dy + h, dx:dx + w]
             support += ((n > 0) & ((n - d).abs() <= tol)).to(torch.int32)
     return torch.where((d > 0) & (support >= min_support), d, torch.zeros_like(d))
+
+
+def downsample_factor(width: int, max_width: int) -> int:
+    """The smallest integer factor that brings `width` to at most `max_width` pixels (1 when
+    `max_width` is 0 or the image is already small enough)."""
+    if max_width <= 0 or width <= max_width:
+        return 1
+    return -(-width // max_width)
+
+
+def downsample_pixels(depth_m: torch.Tensor, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest-valid downsampling: each f x f cell takes the valid pixel nearest its centre pixel
+    (row and column `f // 2` of the cell), 0 where the cell has none; a remainder of rows or
+    columns is dropped.
+
+    Args:
+        depth_m: (H, W) metres, 0 = invalid.
+        factor: f >= 1.
+
+    Returns:
+        depth: (H // f, W // f) float32, and index: (H // f, W // f) int64 flat index
+        `row * W + col` of the chosen pixel in the full image (for colour and labels).
+    """
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth_m must have shape (H, W), got {tuple(depth_m.shape)}")
+    h, w = depth_m.shape
+    hs, ws = h // factor, w // factor
+    dev = depth_m.device
+    c = factor // 2
+    offsets = sorted(((dy, dx) for dy in range(factor) for dx in range(factor)),
+                     key=lambda o: ((o[0] - c) ** 2 + (o[1] - c) ** 2, o))
+    rows = torch.arange(hs, device=dev)[:, None] * factor
+    cols = torch.arange(ws, device=dev)[None, :] * factor
+    out = torch.zeros((hs, ws), dtype=torch.float32, device=dev)
+    index = ((rows + c) * w + cols + c).expand(hs, ws).clone()
+    for dy, dx in offsets:
+        cand_index = (rows + dy) * w + cols + dx
+        cand = depth_m.reshape(-1)[cand_index]
+        take = (out == 0) & (cand > 0)
+        out = torch.where(take, cand, out)
+        index = torch.where(take, cand_index, index)
+    return out, index
+
+
+def downsampled_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
+    """K of an image downsampled by `downsample_pixels`: pixel u' stands for u = f u' + f // 2."""
+    c = float(factor // 2)
+    Ks = K.clone().to(torch.float64)
+    Ks[0, 0], Ks[1, 1], Ks[0, 1] = K[0, 0] / factor, K[1, 1] / factor, K[0, 1] / factor
+    Ks[0, 2], Ks[1, 2] = (K[0, 2] - c) / factor, (K[1, 2] - c) / factor
+    return Ks

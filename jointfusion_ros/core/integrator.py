@@ -30,7 +30,7 @@ import torch
 from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
-from jointfusion_ros.core.eager import EagerIntegrator, ProjectiveCamera, floor_div, label_keys, projective_input
+from jointfusion_ros.core.eager import EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, label_keys
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
@@ -149,7 +149,7 @@ class Integrator:
         cfg, mcfg = self.config, self.map.config
         dev = self.map.compute_device
         t0 = time.perf_counter()
-        frame = projective_input(frame, fusion, cfg)
+        frame = fusion_input(frame, fusion, cfg)
         rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())

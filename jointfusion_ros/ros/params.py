@@ -40,6 +40,8 @@ PARAMS: tuple[Param, ...] = (
     Param("classic_distance", "ray", "ray_splat distance: ray (along the ray) | normal (tangent plane)", True),
     Param("classic_front_m", 0.1, "classic fusion window in front of the surface [m]", True),
     Param("classic_back_m", 0.04, "classic fusion window behind the surface [m]", True),
+    Param("fusion_resolution", 0, "learned fusion runs on the image downsampled to at most this width [px]; "
+          "0 = full image", True),
     Param("kernels", "warp", "map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow)", True),
     Param("kernel_threads", 2, "CPU threads of the map kernels; 0 = one per core", True),
     Param("min_depth_m", 0.05, "depths below are invalid [m]", True),
@@ -109,6 +111,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             classic_min_support=int(v["classic_min_support"]),
             classic_distance=str(v["classic_distance"]),
             kernels=str(v["kernels"]),
+            fusion_resolution=int(v["fusion_resolution"]),
             kernel_threads=int(v["kernel_threads"]),
             classic_front_m=float(v["classic_front_m"]),
             classic_back_m=float(v["classic_back_m"]),

@@ -58,6 +58,8 @@ def add_train_fusion(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/state.pt")
     p.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--kernels", default="warp", choices=["warp", "eager"],
+                   help="map kernels of the training map: warp (default) or eager (the PyTorch reference)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_fusion)
@@ -75,7 +77,7 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
         seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
         noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
         lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
+        checkpoint_every=args.checkpoint_every, kernels=args.kernels,
     )
     summary = train_fusion(config, args.out, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
                            progress=not args.quiet)

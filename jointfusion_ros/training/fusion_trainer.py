@@ -58,6 +58,7 @@ class FusionTrainConfig:
     l2_weight: float = 10.0
     seed: int = 0
     checkpoint_every: int = 200
+    kernels: str = "warp"  # IntegratorConfig.kernels of the training map ("eager": the PyTorch reference)
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -219,7 +220,8 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     # 4^3 blocks: the same voxels, but far less copying per frame for the sparse rays of small images
     mcfg = MapConfig(voxel_size_m=config.voxel_size_m, truncation_m=config.net.truncation_m, device=device,
                      block_size=4, max_blocks=1_000_000)
-    icfg = IntegratorConfig(fusion=config.net.variant, n_samples=config.net.n_samples, n_tail=config.net.n_tail)
+    icfg = IntegratorConfig(fusion=config.net.variant, n_samples=config.net.n_samples, n_tail=config.net.n_tail,
+                            kernels=config.kernels)
     fusion = _TrainingFusion(forward, config.net.n_samples, config.net.n_tail)
     mapper = Mapper(MapperConfig(map=mcfg, integrator=icfg), load_label_map(), fusion=fusion)
     # the data stream depends on (seed, rank, step): a resumed run continues with fresh scenes

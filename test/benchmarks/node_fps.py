@@ -1,11 +1,17 @@
 """Benchmark: the node's end-to-end frames per second on a bag against `jointfusion replay`.
 
     .venv/bin/python test/benchmarks/node_fps.py [--size 256] [--frames 30] [--voxel-size 0.01]
+    .venv/bin/python test/benchmarks/node_fps.py --realtime --bag BAG [--frames N]
 
-Plays a synthetic room bag into the node (queue policy `all`, reliable inputs) as fast as the node
-takes it, and times from the first published message to the last frame integrated (reported by
-/diagnostics); then replays the same bag offline. DDS stays on localhost in a random domain.
-Not part of the test suite (timings are no unit tests).
+Default: plays a synthetic room bag into the node (queue policy `all`, reliable inputs) as fast as
+the node takes it, and times from the first published message to the last frame integrated
+(reported by /diagnostics); then replays the same bag offline.
+
+`--realtime`: the node with every default (learned v1, its own segmenter, queue policy `latest`,
+mesh markers at 1 Hz) fed BAG at its recorded rate (`jointfusion play`, rate 1): the share of the
+bag's frames it integrates, the drops, the latency and the mesh messages received.
+
+DDS stays on localhost in a random domain. Not part of the test suite (timings are no unit tests).
 """
 
 from __future__ import annotations
@@ -32,7 +38,11 @@ def main() -> int:
     ap.add_argument("--voxel-size", type=float, default=0.01)
     ap.add_argument("--rate", type=float, default=20.0, help="play speed factor (bag is 5 Hz)")
     ap.add_argument("--mesh-rate", type=float, default=1.0, help="node mesh_rate_hz (0 = no meshing)")
+    ap.add_argument("--realtime", action="store_true", help="node defaults, BAG played at its own rate")
+    ap.add_argument("--bag", default=None, help="--realtime: the bag to play (frames = its depth images)")
     args = ap.parse_args()
+    if args.realtime:
+        return realtime(args)
     tmp = Path(tempfile.mkdtemp(prefix="jf_node_fps_"))
     bag = make_room_bag(tmp / "bag", n=args.frames, size=args.size, with_semantics=False)
     domain = random_domain()
@@ -70,6 +80,36 @@ def main() -> int:
           f"{metrics.get('fps_wall', 0):.2f} frames/s in the loop, {metrics.get('fps_integration', 0):.2f} frames/s "
           f"integration only")
     return 0 if ok and r.returncode == 0 else 1
+
+
+def realtime(args: argparse.Namespace) -> int:
+    """The node with its defaults, fed a bag in real time."""
+    if not args.bag:
+        print("--realtime needs --bag")
+        return 2
+    tmp = Path(tempfile.mkdtemp(prefix="jf_node_rt_"))
+    domain = random_domain()
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    with NodeProcess(domain, {"diagnostics_rate_hz": 10.0}, tmp / "node.log") as node:
+        if not listener.spin_until(lambda: bool(listener.diagnostics), 60):
+            print("the node was not discovered within 60 s")
+            return 1
+        t0 = time.monotonic()
+        play = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "play", str(args.bag), "--rate", "1",
+                               "--wait", "10"], env=ros_env(domain), stdout=subprocess.DEVNULL)
+        t_play = time.monotonic() - t0
+        listener.spin_until(lambda: False, 8.0)  # the last frames finish, a last mesh goes out
+        diag = dict(listener.diagnostics)
+        node.stop()
+    listener.close()
+    integrated = int(diag.get("frames_integrated", 0))
+    print(f"bag {args.bag}: {args.frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults")
+    print(f"node: {integrated} integrated ({100.0 * integrated / max(args.frames, 1):.0f} %), "
+          f"{diag.get('frames_dropped')} dropped; processing {diag.get('processing_fps')} frames/s, latency median "
+          f"{diag.get('latency_ms_median')} ms; {listener.mesh_msgs} mesh messages received")
+    print(f"diagnostics: {json.dumps(diag)}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -62,7 +62,7 @@ def test_tsdf_and_mesh_match_the_true_surface(label_map, name, mode, distance):
     mesh = mapper.extract_mesh()
     assert mesh.n_faces > 500
     d = np.abs(scene.sdf(mesh.vertices.astype(np.float64))) / VOXEL
-    if mode == "projective":
+    if mode == "projective":  # (without the depth support filter: the algorithm itself)
         # voxel-projective distances are z-distances: exact for frontal planes, over-estimated at
         # oblique views (median under half a voxel); behind a silhouette edge voxels see the
         # background and are carved, so the box's edges erode (2 voxels off them: 95 % of the

@@ -63,3 +63,44 @@ def test_trilinear_matches_the_reference_and_is_monotone(p):
     c, wx = trilinear_corners(xs)
     interp = (c[..., 0].double() * wx.double()).sum(-1)
     assert torch.allclose(interp, xs[:, 0], atol=1e-6)
+
+
+def test_nearest_valid_downsampling_keeps_the_geometry_of_the_chosen_pixels():
+    from jointfusion_ros.core.geometry import downsample_factor, downsample_pixels, downsampled_intrinsics
+
+    assert downsample_factor(320, 0) == 1 and downsample_factor(320, 320) == 1
+    assert downsample_factor(320, 160) == 2 and downsample_factor(320, 120) == 3
+    gen = torch.Generator().manual_seed(0)
+    depth = torch.rand((9, 12), generator=gen) + 1.0
+    depth[1, 1] = 0.0  # the centre of cell (0, 0) is invalid: its nearest valid neighbour is taken
+    depth[3:6, 3:6] = 0.0  # cell (1, 1) has no valid pixel at all
+    small, index = downsample_pixels(depth, 3)
+    assert small.shape == (3, 4) and float(small[1, 1]) == 0.0
+    assert float(small[0, 0]) in [float(depth[r, c]) for r, c in ((0, 1), (1, 0), (1, 2), (2, 1))]
+    assert float(small[2, 3]) == float(depth[7, 10])  # a valid centre pixel is kept
+    assert torch.equal(small.reshape(-1), depth.reshape(-1)[index.reshape(-1)])
+    K = torch.tensor([[10.0, 0.0, 5.5], [0.0, 11.0, 4.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    Ks = downsampled_intrinsics(K, 3)
+    # a cell's centre pixel back-projects along the same ray in both images
+    for r, c in ((0, 0), (2, 3)):
+        u, v = 3 * c + 1, 3 * r + 1
+        full = torch.linalg.solve(K, torch.tensor([u, v, 1.0], dtype=torch.float64))
+        down = torch.linalg.solve(Ks, torch.tensor([c, r, 1.0], dtype=torch.float64))
+        assert torch.allclose(full, down)
+
+
+def test_the_support_filter_removes_speckles_and_flying_pixels_and_keeps_surfaces():
+    from jointfusion_ros.core.geometry import support_filtered
+
+    depth = torch.full((12, 16), 2.0)
+    depth[:, 8:] = 3.0  # a depth edge between two walls
+    depth[:, 8] = 2.5  # flying pixels between them (multipath at the edge)
+    depth[4, 3] = 1.2  # an isolated speckle in front of the left wall
+    depth[0, 0] = 0.0  # an invalid pixel
+    out = support_filtered(depth, 5)
+    assert float(out[4, 3]) == 0.0 and bool((out[:, 8] == 0).all())
+    # the walls' interiors stay, bit for bit; border pixels have 3 or 5 neighbours
+    assert torch.equal(out[2:10, 1:7][depth[2:10, 1:7] == 2.0], depth[2:10, 1:7][depth[2:10, 1:7] == 2.0])
+    assert torch.equal(out[1:11, 10:15], depth[1:11, 10:15])
+    assert float(out[0, 0]) == 0.0
+    assert torch.equal(support_filtered(depth, 0), depth)

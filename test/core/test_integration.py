@@ -180,3 +180,30 @@ def test_empty_and_all_invalid_frames_change_nothing():
     depth[1, 1] = -1.0
     result = mapper.integrate(Frame(depth, analytic.pinhole(8, 8), np.eye(4)))
     assert result.n_valid_rays == 0 and mapper.map.n_blocks == 0
+
+
+def test_fusion_resolution_runs_the_learned_path_on_a_downsampled_frame():
+    scene = analytic.AnalyticScene((analytic.Plane((0.0, 0.0, 1.5), (0.0, 0.0, -1.0), label=1),))
+    K = analytic.pinhole(64, 48, 60.0)
+    depth, labels = scene.render(K, np.eye(4), 48, 64)
+    frame = Frame(depth, K, np.eye(4), labels=labels)
+    maps = {}
+    for res in (0, 32):
+        cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08),
+                           integrator=IntegratorConfig(fusion="v1", fusion_resolution=res))
+        m = Mapper(cfg, LM, fusion=NetworkFusion(ProjectiveSdfNet(9, 0.02, 0.08), 9, 7))
+        result = m.integrate(frame)
+        maps[res] = (m, result)
+    assert maps[0][1].n_valid_rays == 64 * 48 and maps[32][1].n_valid_rays == 32 * 24
+    # the same plane: voxels observed at the lower resolution hold about the same values (the
+    # ray-splat's average depends a little on the ray density)
+    vox = maps[32][0].map.all_voxels()
+    seen = vox.coords[vox.weights > 0.5]
+    full = maps[0][0].map.read_voxels(seen)
+    low = maps[32][0].map.read_voxels(seen)
+    near = full.values.abs() < 0.03
+    assert int(near.sum()) > 200
+    diff = (full.values[near] - low.values[near]).abs()
+    assert float(diff.median()) < 1e-3 and float(diff.max()) < 0.25 * 0.02, (float(diff.median()), float(diff.max()))
+    with pytest.raises(ValueError, match="fusion_resolution"):
+        IntegratorConfig(fusion_resolution=-1)

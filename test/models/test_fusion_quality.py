@@ -1,5 +1,7 @@
 """The shipped v1 fusion weights on a plane under the harsh noise preset (the one they are
-benchmarked on): the learned surface is flatter than classic fusion's."""
+benchmarked on): the learned surface is flatter than that of the ray-splat classic fusion it
+refines (its residual base). The projective classic default is flatter still here; closing that
+gap is the learned-fusion issue's work (README, limitations)."""
 
 import numpy as np
 import pytest
@@ -26,8 +28,9 @@ def _frames(noise: str, n: int = 12, size: int = 64):
     return frames
 
 
-def _plane_error(fusion: str, frames) -> float:
-    config = MapperConfig(map=MapConfig(voxel_size_m=0.01), integrator=IntegratorConfig(fusion=fusion),
+def _plane_error(fusion: str, frames, classic_mode: str = "ray_splat") -> float:
+    config = MapperConfig(map=MapConfig(voxel_size_m=0.01),
+                          integrator=IntegratorConfig(fusion=fusion, classic_mode=classic_mode),
                           mesh=MeshConfig(min_weight=1.0))
     mapper = Mapper(config, load_label_map(), fusion=make_fusion(config))
     for f in frames:

@@ -133,7 +133,8 @@ def test_replay_with_the_segmenter_labels_the_map(bags, tmp_path):
            "--voxel-size", "0.04", "--min-weight", "0.5", "--quiet")
     assert r.returncode == 0, r.stderr
     mesh = read_labelled_ply(out / "mesh.ply")
-    assert mesh.n_faces > 100 and (mesh.labels > 0).mean() > 0.5 and (mesh.confidence > 0).all()
+    # (a vertex whose 8 voxels were never within the label band is unlabelled, with confidence 0)
+    assert mesh.n_faces > 100 and (mesh.labels > 0).mean() > 0.5 and (mesh.confidence[mesh.labels > 0] > 0).all()
     assert mesh.confidence.max() <= 1.0  # max rule: a softmax confidence
     # one forward pass per image: same geometry, labels present
     r = jf("replay", bags["mcap"], "--out", tmp_path / "noflip", "--fusion", "tsdf", "--semantics", "net",
