@@ -261,22 +261,7 @@ class EagerIntegrator:
             flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)
             values[sl] = (pv[flat] * w).sum(-1)
             weights[sl] = (pw[flat] * w).sum(-1)
-        h, wd = frame.height, frame.width
-        img_values = torch.full((h * wd, t), trunc, device=dev)
-        img_weights = torch.zeros((h * wd, t), device=dev)
-        img_values[rays.pixel_index] = values
-        img_weights[rays.pixel_index] = weights
-        valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
-        valid[rays.pixel_index] = True
-        depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))
-        return FusionInputs(
-            depth_m=depth.reshape(h, wd),
-            valid=valid.reshape(h, wd),
-            values=img_values.reshape(h, wd, t),
-            weights=img_weights.reshape(h, wd, t),
-            labels=None if frame.labels is None else frame.labels.to(dev),
-            confidence=None if frame.confidence is None else frame.confidence.to(dev),
-        )
+        return image_inputs(frame, rays, values, weights, trunc)
 
     def _integrate(
         self,
@@ -438,6 +423,30 @@ def fusion_input(frame: Frame, fusion: Fusion, config: IntegratorConfig) -> Fram
 
     return Frame(depth, downsampled_intrinsics(frame.K, factor), frame.T_W_C, frame.stamp_ns, rgb=pick(frame.rgb),
                  labels=pick(frame.labels), confidence=pick(frame.confidence))
+
+
+def image_inputs(frame: Frame, rays: Rays, values: torch.Tensor, weights: torch.Tensor, truncation_m: float
+                 ) -> FusionInputs:
+    """The network's image-space inputs from the (N, T) values and weights extracted at the rays'
+    samples: +truncation and weight 0 at pixels that are no rays."""
+    dev = values.device
+    h, wd = frame.height, frame.width
+    t = values.shape[1]
+    img_values = torch.full((h * wd, t), truncation_m, device=dev)
+    img_weights = torch.zeros((h * wd, t), device=dev)
+    img_values[rays.pixel_index] = values
+    img_weights[rays.pixel_index] = weights
+    valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
+    valid[rays.pixel_index] = True
+    depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))
+    return FusionInputs(
+        depth_m=depth.reshape(h, wd),
+        valid=valid.reshape(h, wd),
+        values=img_values.reshape(h, wd, t),
+        weights=img_weights.reshape(h, wd, t),
+        labels=None if frame.labels is None else frame.labels.to(dev),
+        confidence=None if frame.confidence is None else frame.confidence.to(dev),
+    )
 
 
 def label_keys(labels: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:

@@ -30,7 +30,7 @@ import torch
 from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
-from jointfusion_ros.core.eager import EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, label_keys
+from jointfusion_ros.core.eager import EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs, label_keys
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
@@ -253,23 +253,7 @@ class Integrator:
                   [wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3), *self._table_args(blocks),
                    store.row_slot, store.values, store.weights, self.map.config.truncation_m, values, weights], dev,
                   self._threads)
-        trunc = self.map.config.truncation_m
-        h, wd = frame.height, frame.width
-        img_values = torch.full((h * wd, t), trunc, device=dev)
-        img_weights = torch.zeros((h * wd, t), device=dev)
-        img_values[rays.pixel_index] = values.reshape(n, t)
-        img_weights[rays.pixel_index] = weights.reshape(n, t)
-        valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
-        valid[rays.pixel_index] = True
-        depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))
-        return FusionInputs(
-            depth_m=depth.reshape(h, wd),
-            valid=valid.reshape(h, wd),
-            values=img_values.reshape(h, wd, t),
-            weights=img_weights.reshape(h, wd, t),
-            labels=None if frame.labels is None else frame.labels.to(dev),
-            confidence=None if frame.confidence is None else frame.confidence.to(dev),
-        )
+        return image_inputs(frame, rays, values.reshape(n, t), weights.reshape(n, t), self.map.config.truncation_m)
 
     def _splat_and_apply(self, frame: Frame, rays: Rays, points: torch.Tensor, offsets: torch.Tensor, n_int: int,
                          obs: torch.Tensor, blocks: FrameBlocks, store: "_Store") -> None:

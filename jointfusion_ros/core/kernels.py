@@ -68,6 +68,16 @@ def block_of(v: wp.vec3i, shift: int) -> wp.vec3i:
 
 
 @wp.func
+def sample_cell(p: wp.vec3, block_size: int, shift: int):
+    """The trilinear cell of a sample: the block of its lowest corner voxel, that voxel's (i, j, k)
+    in the block, and the fractional position in the cell (p - floor(p))."""
+    base = wp.vec3(wp.floor(p[0]), wp.floor(p[1]), wp.floor(p[2]))
+    v0 = wp.vec3i(int(base[0]), int(base[1]), int(base[2]))
+    b0 = block_of(v0, shift)
+    return b0, v0 - b0 * block_size, p - base
+
+
+@wp.func
 def local_ijk(local: int, block_size: int, shift: int) -> wp.vec3i:
     """(i, j, k) of a block's voxel index `(i * B + j) * B + k`."""
     return wp.vec3i(local >> (2 * shift), (local >> shift) & (block_size - 1), local & (block_size - 1))
@@ -141,15 +151,10 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, points: wp.a
         q = first_item + tid * per_thread + k
         if q < n_items:
             p = points[q]
-            fx0 = wp.floor(p[0])
-            fy0 = wp.floor(p[1])
-            fz0 = wp.floor(p[2])
-            fx = p[0] - fx0
-            fy = p[1] - fy0
-            fz = p[2] - fz0
-            v0 = wp.vec3i(int(fx0), int(fy0), int(fz0))
-            b0 = block_of(v0, shift)
-            l0 = v0 - b0 * block_size
+            b0, l0, f = sample_cell(p, block_size, shift)
+            fx = f[0]
+            fy = f[1]
+            fz = f[2]
             v = float(0.0)
             w = float(0.0)
             inner = l0[0] < block_size - 1 and l0[1] < block_size - 1 and l0[2] < block_size - 1
@@ -200,15 +205,10 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, points: wp.arr
             p = points[i * n_window + t]
             o = obs[q]
             in_band = band[t]
-            fx0 = wp.floor(p[0])
-            fy0 = wp.floor(p[1])
-            fz0 = wp.floor(p[2])
-            fx = p[0] - fx0
-            fy = p[1] - fy0
-            fz = p[2] - fz0
-            v0 = wp.vec3i(int(fx0), int(fy0), int(fz0))
-            b0 = block_of(v0, shift)
-            l0 = v0 - b0 * block_size
+            b0, l0, f = sample_cell(p, block_size, shift)
+            fx = f[0]
+            fy = f[1]
+            fz = f[2]
             inner = l0[0] < block_size - 1 and l0[1] < block_size - 1 and l0[2] < block_size - 1
             row0 = table_row(table, lo, dims, b0[0], b0[1], b0[2])
             n_corners = 8

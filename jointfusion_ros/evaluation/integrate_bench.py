@@ -29,7 +29,7 @@ from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, 
 from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.resources import load_label_map
 
-STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "integrate_ms", "total_ms")
+STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "total_ms")
 MODES = ("projective", "projective_unfiltered", "ray_splat", "extract+integrate")
 
 
@@ -208,14 +208,14 @@ def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
     lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
              f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
              "F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
-             "| input | mode | prepare | allocate | extract | integrate | total ms | fps | speed vs Open3D | "
+             "| input | mode | prepare | allocate | extract | fuse | integrate | total ms | fps | speed vs Open3D | "
              "F@1cm | F@2cm | P@1cm | R@1cm |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r.stage_ms
         ratio = f"{peer[r.size].stage_ms['total_ms'] / m['total_ms']:.2f}" if r.size in peer and m["total_ms"] else "-"
         f = (f"{r.fscore[0]:.1f} | {r.fscore[1]:.1f} | {r.precision[0]:.1f} | {r.recall[0]:.1f}" if r.fscore
              else "- | - | - | -")
         lines.append(f"| {r.size} | {r.mode} | {m['prepare_ms']:.1f} | {m['allocate_ms']:.1f} | {m['extract_ms']:.1f} | "
-                     f"{m['integrate_ms']:.1f} | {m['total_ms']:.1f} | {r.fps:.1f} | {ratio} | {f} |")
+                     f"{m['fuse_ms']:.1f} | {m['integrate_ms']:.1f} | {m['total_ms']:.1f} | {r.fps:.1f} | {ratio} | {f} |")
     return "\n".join(lines)
