@@ -40,6 +40,8 @@ def main() -> int:
     ap.add_argument("--mesh-rate", type=float, default=1.0, help="node mesh_rate_hz (0 = no meshing)")
     ap.add_argument("--realtime", action="store_true", help="node defaults, BAG played at its own rate")
     ap.add_argument("--bag", default=None, help="--realtime: the bag to play (frames = its depth images)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="--realtime: a node parameter other than its default (e.g. fusion=tsdf); repeatable")
     args = ap.parse_args()
     if args.realtime:
         return realtime(args)
@@ -91,7 +93,11 @@ def realtime(args: argparse.Namespace) -> int:
     domain = random_domain()
     listener = Listener(domain)
     listener.subscribe_outputs()
-    with NodeProcess(domain, {"diagnostics_rate_hz": 10.0}, tmp / "node.log") as node:
+    params: dict[str, object] = {"diagnostics_rate_hz": 10.0}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        params[name] = value
+    with NodeProcess(domain, params, tmp / "node.log") as node:
         if not listener.spin_until(lambda: bool(listener.diagnostics), 60):
             print("the node was not discovered within 60 s")
             return 1
@@ -104,7 +110,8 @@ def realtime(args: argparse.Namespace) -> int:
         node.stop()
     listener.close()
     integrated = int(diag.get("frames_integrated", 0))
-    print(f"bag {args.bag}: {args.frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults")
+    print(f"bag {args.bag}: {args.frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults"
+          + (f" but {', '.join(args.set)}" if args.set else ""))
     print(f"node: {integrated} integrated ({100.0 * integrated / max(args.frames, 1):.0f} %), "
           f"{diag.get('frames_dropped')} dropped; processing {diag.get('processing_fps')} frames/s, latency median "
           f"{diag.get('latency_ms_median')} ms; {listener.mesh_msgs} mesh messages received")
