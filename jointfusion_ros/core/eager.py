@@ -217,23 +217,8 @@ class EagerIntegrator:
             n_int = fusion.n_integrate
             self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws)
         t5 = time.perf_counter()
-        ms = 1000.0
-        return IntegrationResult(
-            stamp_ns=frame.stamp_ns,
-            n_valid_rays=rays.n,
-            n_blocks_touched=layout.n_rows,
-            n_blocks_new=alloc_new,
-            n_blocks_evicted=alloc_evicted,
-            n_blocks_total=self.map.n_blocks,
-            timings=StageTimings(
-                prepare_ms=(t1 - t0) * ms,
-                allocate_ms=(t2 - t1) * ms,
-                extract_ms=(t3 - t2) * ms,
-                fuse_ms=(t4 - t3) * ms,
-                integrate_ms=(t5 - t4) * ms,
-                total_ms=(t5 - t0) * ms,
-            ),
-        )
+        return integration_result(frame, rays.n, layout.n_rows, alloc_new, alloc_evicted, self.map.n_blocks,
+                                  (t0, t1, t2, t3, t4, t5))
 
     # ------------------------------------------------------------------ stages
     def _prepare_working_set(self, points: torch.Tensor, rays: Rays, apron: bool = True
@@ -423,6 +408,19 @@ def fusion_input(frame: Frame, fusion: Fusion, config: IntegratorConfig) -> Fram
 
     return Frame(depth, downsampled_intrinsics(frame.K, factor), frame.T_W_C, frame.stamp_ns, rgb=pick(frame.rgb),
                  labels=pick(frame.labels), confidence=pick(frame.confidence))
+
+
+def integration_result(frame: Frame, n_rays: int, n_rows: int, n_new: int, n_evicted: int, n_total: int,
+                       t: tuple[float, ...]) -> IntegrationResult:
+    """The result of one integrated frame from its counts and the six stage clock readings."""
+    ms = 1000.0
+    return IntegrationResult(
+        stamp_ns=frame.stamp_ns, n_valid_rays=n_rays, n_blocks_touched=n_rows, n_blocks_new=n_new,
+        n_blocks_evicted=n_evicted, n_blocks_total=n_total,
+        timings=StageTimings(prepare_ms=(t[1] - t[0]) * ms, allocate_ms=(t[2] - t[1]) * ms,
+                             extract_ms=(t[3] - t[2]) * ms, fuse_ms=(t[4] - t[3]) * ms,
+                             integrate_ms=(t[5] - t[4]) * ms, total_ms=(t[5] - t[0]) * ms),
+    )
 
 
 def image_inputs(frame: Frame, rays: Rays, values: torch.Tensor, weights: torch.Tensor, truncation_m: float

@@ -30,7 +30,8 @@ import torch
 from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
-from jointfusion_ros.core.eager import EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs, label_keys
+from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs,
+                                        integration_result, label_keys)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
@@ -192,23 +193,8 @@ class Integrator:
         store.close(self.map)
         self.map.dirty[alloc.slots[ok]] = True
         t5 = time.perf_counter()
-        ms = 1000.0
-        return IntegrationResult(
-            stamp_ns=frame.stamp_ns,
-            n_valid_rays=rays.n,
-            n_blocks_touched=blocks.n_rows,
-            n_blocks_new=alloc.n_new,
-            n_blocks_evicted=alloc.n_evicted,
-            n_blocks_total=self.map.n_blocks,
-            timings=StageTimings(
-                prepare_ms=(t1 - t0) * ms,
-                allocate_ms=(t2 - t1) * ms,
-                extract_ms=(t3 - t2) * ms,
-                fuse_ms=(t4 - t3) * ms,
-                integrate_ms=(t5 - t4) * ms,
-                total_ms=(t5 - t0) * ms,
-            ),
-        )
+        return integration_result(frame, rays.n, blocks.n_rows, alloc.n_new, alloc.n_evicted, self.map.n_blocks,
+                                  (t0, t1, t2, t3, t4, t5))
 
     # ------------------------------------------------------------------ stages
     def _mark_blocks(self, points: torch.Tensor, apron: bool) -> FrameBlocks | None:
