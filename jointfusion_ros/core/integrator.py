@@ -86,19 +86,15 @@ class _Accumulators:
             self.tensors = {}
             self.n_voxels = max(n_voxels, 2 * self.n_voxels)
         dev = self.device
-        shapes = {"w": (2, wp.vec2), "c": (4, wp.vec4), "key": (1, None)}
-        out = []
+        make = {"w": lambda n: torch.zeros((n, 2), device=dev), "c": lambda n: torch.zeros((n, 4), device=dev),
+                "key": lambda n: torch.full((n,), -1, dtype=torch.int64, device=dev)}
+        got = {}
         for name, want in (("w", True), ("c", color), ("key", labels)):
-            n = self.n_voxels if want else 1
-            tensor = self.tensors.get(name) if want else None
-            if tensor is None:
-                width, _ = shapes[name]
-                tensor = (torch.full((n,), -1, dtype=torch.int64, device=dev) if name == "key"
-                          else torch.zeros((n, width), device=dev))
-                if want:
-                    self.tensors[name] = tensor
-            out.append(wp.from_torch(tensor) if name == "key" else wp.from_torch(tensor, dtype=shapes[name][1]))
-        return out
+            if want and name not in self.tensors:
+                self.tensors[name] = make[name](self.n_voxels)
+            got[name] = self.tensors[name] if want else make[name](1)
+        return [wp.from_torch(got["w"], dtype=wp.vec2), wp.from_torch(got["c"], dtype=wp.vec4),
+                wp.from_torch(got["key"])]
 
     def discard(self) -> None:
         """Forget the accumulators (after a failed frame, which may have left them non-zero)."""
@@ -150,21 +146,24 @@ class Integrator:
         cfg, mcfg = self.config, self.map.config
         dev = self.map.compute_device
         t0 = time.perf_counter()
+        given = frame  # the eager fallback below transforms the frame itself
         frame = fusion_input(frame, fusion, cfg)
         rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
         offsets = fusion.offsets_vox.to(dev)
         points = sample_points_vox(rays, offsets, mcfg.voxel_size_m).contiguous()
+        wp = kr.warp_module()
+        points_wp = wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3)  # the kernels' view, made once
         t1 = time.perf_counter()
 
-        blocks = self._mark_blocks(points, apron=not fusion.projective)
+        blocks = self._mark_blocks(points, points_wp, apron=not fusion.projective)
         if blocks is None:
             if not self._warned_fallback:
                 _LOG.warning("a frame's blocks span more than %d table entries: integrating it eagerly "
                              "(slower); a smaller max_depth_m or larger voxels avoid this", DENSE_TABLE_MAX)
                 self._warned_fallback = True
-            return self.eager.integrate(frame, fusion)
+            return self.eager.integrate(given, fusion)
         alloc = self.map.allocate(blocks.coords, rays.origin_W)
         ok = alloc.slots >= 0
         blocks.table.fill_(-1)
@@ -181,12 +180,13 @@ class Integrator:
             else:
                 inputs = None
                 if fusion.needs_extraction:
-                    inputs = self._extract(frame, rays, points, blocks, store)
+                    inputs = self._extract(frame, rays, points, points_wp, blocks, store)
                 t3 = time.perf_counter()
                 cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
                 obs = fusion.observations(rays.n, inputs, cos).to(dev, torch.float32).contiguous()
                 t4 = time.perf_counter()
-                self._splat_and_apply(frame, rays, points, offsets, fusion.n_integrate, obs, blocks, store)
+                self._splat_and_apply(frame, rays, points, points_wp, offsets, fusion.n_integrate, obs, blocks,
+                                      store)
         except BaseException:
             self._acc.discard()
             raise
@@ -197,13 +197,12 @@ class Integrator:
                                   (t0, t1, t2, t3, t4, t5))
 
     # ------------------------------------------------------------------ stages
-    def _mark_blocks(self, points: torch.Tensor, apron: bool) -> FrameBlocks | None:
+    def _mark_blocks(self, points: torch.Tensor, points_wp, apron: bool) -> FrameBlocks | None:  # noqa: ANN001
         """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
         for projective fusion), in packed-key order (the table index runs x, y, z like the packed
         key), or None when the box exceeds the table limit."""
         b = self.map.config.block_size
         dev = points.device
-        flat = points.reshape(-1, 3)
         ends = points[:, [0, -1]].reshape(-1, 3)  # samples are monotonic along each ray: the box of the ends
         lo_t = floor_div(torch.floor(ends.amin(dim=0)).to(torch.int64), b)
         hi_t = floor_div(torch.floor(ends.amax(dim=0)).to(torch.int64) + 1, b)
@@ -216,7 +215,7 @@ class Integrator:
         wp, k = kr.warp_module(), self._kernels
         n, t = points.shape[:2]
         kr.launch(k.mark_blocks, n * t, kr.items_per_thread(dev, t),
-                  [wp.from_torch(flat, dtype=wp.vec3), int(apron), b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev,
+                  [points_wp, int(apron), b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev,
                   self._threads)
         lin = torch.nonzero(table, as_tuple=True)[0]
         lo_d = torch.tensor(lo, dtype=torch.int64, device=dev)
@@ -228,22 +227,23 @@ class Integrator:
         b = self.map.config.block_size
         return [b, _shift(b), wp.vec3i(*blocks.lo), wp.vec3i(*blocks.dims), blocks.table]
 
-    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, blocks: FrameBlocks, store: "_Store") -> FusionInputs:
-        wp, k = kr.warp_module(), self._kernels
+    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, points_wp, blocks: FrameBlocks,  # noqa: ANN001
+                 store: "_Store") -> FusionInputs:
+        k = self._kernels
         dev = points.device
         n, t = points.shape[:2]
         values = torch.empty(n * t, device=dev)
         weights = torch.empty(n * t, device=dev)
         per = kr.items_per_thread(dev, t)
         kr.launch(k.extract_samples, n * t, per,
-                  [wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3), *self._table_args(blocks),
-                   store.row_slot, store.values, store.weights, self.map.config.truncation_m, values, weights], dev,
-                  self._threads)
+                  [points_wp, *self._table_args(blocks), store.row_slot, store.values, store.weights,
+                   self.map.config.truncation_m, values, weights], dev, self._threads)
         return image_inputs(frame, rays, values.reshape(n, t), weights.reshape(n, t), self.map.config.truncation_m)
 
-    def _splat_and_apply(self, frame: Frame, rays: Rays, points: torch.Tensor, offsets: torch.Tensor, n_int: int,
-                         obs: torch.Tensor, blocks: FrameBlocks, store: "_Store") -> None:
-        wp, k = kr.warp_module(), self._kernels
+    def _splat_and_apply(self, frame: Frame, rays: Rays, points: torch.Tensor, points_wp,  # noqa: ANN001
+                         offsets: torch.Tensor, n_int: int, obs: torch.Tensor, blocks: FrameBlocks,
+                         store: "_Store") -> None:
+        k = self._kernels
         dev = points.device
         n, t = points.shape[:2]
         if obs.shape != (n, n_int):
@@ -259,7 +259,7 @@ class Integrator:
         acc = self._acc.get(blocks.n_rows * nv, has_color, has_labels)
         per = kr.items_per_thread(dev, n_int)
         kr.launch(k.splat_samples, n * n_int, per,  # one thread: corners of different rays collide
-                  [wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3), t, n_int, *self._table_args(blocks),
+                  [points_wp, t, n_int, *self._table_args(blocks),
                    obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, *acc], dev)
         per = kr.items_per_thread(dev, nv)
         cfg = self.config

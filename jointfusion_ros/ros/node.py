@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from jointfusion_ros.core.frame import FrameArrays, FrameError
+from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.occupancy import occupancy_grid
 from jointfusion_ros.models.checkpoint import CheckpointError
@@ -37,7 +38,6 @@ from jointfusion_ros.models.segmenter import Segmenter
 from jointfusion_ros.outputs import write_outputs
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.ros import cdr, decode, encode
-from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.ros.params import PARAMS, help_text, mapper_config_from
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
 

@@ -193,3 +193,18 @@ def test_cuda_kernels_match_the_cpu_map(storage):
     assert torch.allclose(cpu.map.values[sa].float(), gpu.map.values[sb.to(gpu.map.storage_device)].cpu().float(),
                           atol=2e-4)
     assert torch.equal(cpu.map.labels[sa], gpu.map.labels[sb.to(gpu.map.storage_device)].cpu())
+
+
+def test_a_frame_too_wide_for_the_block_table_falls_back_to_the_same_eager_map(monkeypatch):
+    """The eager fallback gets the frame as given: the support filter applies once, not twice."""
+    from jointfusion_ros.core import integrator
+
+    frames = _frames()
+    eager = _mapper("eager")
+    for f in frames:
+        eager.integrate(f)
+    monkeypatch.setattr(integrator, "DENSE_TABLE_MAX", 1)  # every frame's table is "too large"
+    warp = _mapper("warp")
+    for f in frames:
+        warp.integrate(f)
+    _assert_same_maps(eager, warp)
