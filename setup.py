@@ -13,6 +13,7 @@ setup(
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
         ("share/" + package_name + "/config/labels", glob("config/labels/*.yaml")),
+        ("share/" + package_name + "/config/labels/remap", glob("config/labels/remap/*.yaml")),
     ],
     package_data={package_name: ["models/weights/*.safetensors"]},
     include_package_data=False,

@@ -54,6 +54,7 @@ mapper:
     queue_policy: "latest"  # latest (drop backlog, live robots) | all (every frame, replay)
     queue_size: 8  # synchroniser buffer per input [messages] [ro]
     max_pose_jump_m: 1.0  # frames whose pose jumps farther within 1 s are dropped [m]
+    max_stamp_jump_s: 10.0  # messages whose stamp jumps from their stream by more than this (beyond the time that passed) are dropped; 3 in a row start a new timeline [s]; 0 = off
     output_dir: "jointfusion_output"  # where ~/save_map writes mesh.ply, map.npz, ...
     save_on_shutdown: false  # save the map to output_dir on SIGINT / SIGTERM
     load_map_path: ""  # map.npz to continue from at start; empty = new map [ro]

@@ -17,7 +17,7 @@ from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import Mapper, MapFileError
 from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.data import analytic
-from jointfusion_ros.outputs import stage_table, write_outputs
+from jointfusion_ros.outputs import check_output_dir, stage_table, write_outputs
 from jointfusion_ros.resources import load_label_map
 
 
@@ -51,7 +51,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from jointfusion_ros.models.factory import make_fusion
     from jointfusion_ros.ros.replay import detect_topics, replay
 
-    out = Path(args.out)
+    out = check_output_dir(args.out)
     out.mkdir(parents=True, exist_ok=True)
     label_map = load_label_map()
     scene = generate_scene(args.seed, n_frames=args.frames)
@@ -179,9 +179,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     if not Path(args.bag).exists():
         raise CliError(f"bag not found: {args.bag}")
+    check_output_dir(args.out)  # before the replay, not after it
     try:
         topics = detect_topics(args.bag, args.depth_topic, args.rgb_topic, args.info_topic, args.pose_topic,
-                               "none" if args.semantics == "auto" else args.semantics)
+                               "none" if args.semantics == "auto" else args.semantics, pose_source=args.pose_source,
+                               world_frame=args.world_frame, camera_frame=args.camera_frame)
         if args.semantics == "auto":  # the segmenter when the bag has colour images
             args.semantics = "net" if topics.color else "none"
             if not topics.color:
@@ -215,6 +217,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"{summary['frames_processed']} frames integrated, {summary['frames_dropped']} dropped, "
           f"{summary['fps_integration']:.2f} frames/s; outputs in {args.out}/")
     return 0
+
+
+def _bag_views(bag: str) -> list:
+    """(K, T_W_C, width, height) of every frame of a bag (convert-gt --cull-to)."""
+    from jointfusion_ros.data.bags import BagError
+    from jointfusion_ros.ros.replay import camera_views, detect_topics
+
+    try:
+        return list(camera_views(bag, detect_topics(bag)))
+    except BagError as exc:
+        raise CliError(str(exc)) from None
 
 
 def cmd_play(args: argparse.Namespace) -> int:
@@ -316,6 +329,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--sync-tolerance", type=float, default=0.02, help="stamp tolerance in seconds (default: 0.02)")
     for role in ("depth", "rgb", "info", "pose"):
         rep.add_argument(f"--{role}-topic", default=None, help=f"{role} topic (default: found by type)")
+    rep.add_argument("--pose-source", default="auto", choices=["auto", "topic", "tf"],
+                     help="camera poses from a PoseStamped/Odometry topic or from /tf + /tf_static; auto (default): "
+                          "the topic when the bag has one, else TF")
+    rep.add_argument("--world-frame", default=None,
+                     help="--pose-source tf: the fixed frame (default: the root of the camera's TF tree)")
+    rep.add_argument("--camera-frame", default=None,
+                     help="--pose-source tf: the camera's optical frame (default: the depth image's frame_id)")
     rep.add_argument("--quiet", action="store_true", help="no progress bar")
     rep.set_defaults(func=cmd_replay)
 
@@ -363,6 +383,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also report recall on thin parts (ground-truth vertices with confidence >= 0.5, as "
                          "make-scene writes them)")
     ev.set_defaults(func=evaluation_commands.cmd_eval)
+
+    from jointfusion_ros.data.datasets.commands import add_parsers as add_dataset_parsers
+
+    add_dataset_parsers(sub, _bag_views)
 
     bench = sub.add_parser("bench", help="benchmarks")
     bench_sub = bench.add_subparsers(dest="bench", required=True)

@@ -44,6 +44,27 @@ class RunStats:
         }
 
 
+def check_output_dir(path: str | Path) -> Path:
+    """An output folder that can be written: not '' or the file system root, not under a regular
+    file, and (where it exists) a writable folder. Raises ValueError with one line."""
+    import os
+
+    text = str(path).strip()
+    if not text:
+        raise ValueError("the output folder is empty")
+    out = Path(text).expanduser().absolute()
+    if out == Path(out.anchor):
+        raise ValueError(f"refusing to write the map into the root folder {out}")
+    probe = out
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ValueError(f"cannot write to {out}: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write to {out}: {probe} is not writable")
+    return out
+
+
 def write_outputs(mapper: Mapper, out_dir: str | Path, stats: RunStats | None = None) -> dict[str, Path]:
     """Write mesh.ply, points.ply, labels.json, map.npz (and metrics.json with `stats`)."""
     out = Path(out_dir)

@@ -231,6 +231,18 @@ class BlockMap:
                      self.config.max_blocks, n)
         return n
 
+    def take_changed_blocks(self) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """(dirty, evicted): the (M, 3) coordinates of active blocks changed since the last call,
+        and those of blocks evicted since; both are cleared (the mesh layer's input)."""
+        dirty = self.block_coords[torch.nonzero(self.dirty & self.active, as_tuple=False).squeeze(1)]
+        evicted, self.evicted_coords = self.evicted_coords, []
+        self.dirty[:] = False
+        return dirty, evicted
+
+    def mark_all_changed(self) -> None:
+        """Every active block counts as changed (to re-mesh all after a mesh configuration change)."""
+        self.dirty |= self.active
+
     def remove(self, slots: torch.Tensor) -> None:
         """Free the given allocated slots (their coordinates go to `evicted_coords`)."""
         if slots.numel() == 0:

@@ -81,9 +81,6 @@ class IntegratorConfig:
 
     Attributes:
         fusion: "tsdf" (classic clamped signed distance) or a learned variant "v1", "v2", "v3".
-        n_samples: T, samples per ray for extraction (learned fusion), one voxel apart, centred
-            on the measured depth, camera side first.
-        n_tail: number of the T samples (from the camera side) that are integrated (learned).
         classic_front_m: classic fusion integrates from this far in front of the surface ...
         classic_back_m: ... to this far behind it (both rounded to whole voxels).
         classic_mode: "projective" (voxel-projective TSDF, as Open3D, voxblox and nvblox; the
@@ -120,8 +117,6 @@ class IntegratorConfig:
     """
 
     fusion: str = "tsdf"
-    n_samples: int = 9
-    n_tail: int = 7
     classic_front_m: float = 0.1
     classic_back_m: float = 0.04
     classic_mode: str = "projective"
@@ -139,10 +134,6 @@ class IntegratorConfig:
     def __post_init__(self) -> None:
         if self.fusion not in FUSION_MODES:
             raise ValueError(f"fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
-        if self.n_samples < 1 or self.n_samples % 2 != 1:
-            raise ValueError(f"n_samples must be a positive odd number, got {self.n_samples}")
-        if not 1 <= self.n_tail <= self.n_samples:
-            raise ValueError(f"n_tail must be in [1, n_samples], got {self.n_tail}")
         if self.classic_distance not in ("ray", "normal"):
             raise ValueError(f"classic_distance must be 'ray' or 'normal', got {self.classic_distance!r}")
         if self.classic_mode not in CLASSIC_MODES:
@@ -205,16 +196,3 @@ class MapperConfig:
     map: MapConfig = field(default_factory=MapConfig)
     integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
-
-    @staticmethod
-    def accuracy() -> "MapperConfig":
-        """1 cm voxels, 0.1 m truncation (the default)."""
-        return MapperConfig()
-
-    @staticmethod
-    def speed() -> "MapperConfig":
-        """2 cm voxels, 0.1 m truncation, outlier threshold 0.5 (the paper's speed setting)."""
-        return MapperConfig(
-            map=MapConfig(voxel_size_m=0.02, truncation_m=0.1),
-            mesh=MeshConfig(min_weight=0.5),
-        )

@@ -66,7 +66,3 @@ class LabelMap:
             table[i] = c
         return table
 
-    def colorize(self, labels: np.ndarray) -> np.ndarray:
-        """Colours of an integer label array of any shape; returns shape + (3,) uint8."""
-        table = self.palette()
-        return table[np.clip(labels, 0, len(table) - 1)]

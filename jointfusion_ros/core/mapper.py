@@ -18,6 +18,7 @@ from jointfusion_ros.core.frame import Frame, IntegrationResult
 from jointfusion_ros.core.fusion import ClassicFusion, Fusion
 from jointfusion_ros.core.integrator import Integrator
 from jointfusion_ros.core.labels import LabelMap
+from jointfusion_ros.core.mesh_layer import MeshJob, MeshLayer, MeshUpdate
 from jointfusion_ros.core.meshing import ChunkKey, ChunkMesher, Mesh
 
 MAP_FORMAT_VERSION = 1
@@ -27,22 +28,18 @@ class MapFileError(RuntimeError):
     """A map file is missing, corrupt or incompatible."""
 
 
-@dataclass(frozen=True)
-class MeshJob:
-    """Chunk volumes copied for meshing outside a lock (see `Mapper.begin_mesh_refresh`)."""
-
-    generation: int
-    volumes: list
-    removed: list[ChunkKey]
-    seq: int  # order of the copies: a later job holds newer voxel data
+class MapRangeError(ValueError):
+    """A frame that the map cannot hold (its camera is too far from the world origin)."""
 
 
-@dataclass(frozen=True)
-class MeshUpdate:
-    """Chunks whose mesh changed since the last update, and chunks that became empty."""
+def weld_chunks(chunks: dict[ChunkKey, Mesh], voxel_size_m: float) -> Mesh:
+    """Chunk meshes as one mesh with the vertices that chunk borders duplicate merged."""
+    return Mesh.concatenate([chunks[k] for k in sorted(chunks)]).welded(1e-3 * voxel_size_m)
 
-    updated: dict[ChunkKey, Mesh]
-    removed: list[ChunkKey]
+
+def points_of(mesh: Mesh) -> Mesh:
+    """A mesh's vertices (colour, label, confidence) as a point set."""
+    return Mesh(mesh.vertices, np.zeros((0, 3), np.int32), mesh.colors, mesh.labels, mesh.confidence)
 
 
 class Mapper:
@@ -66,19 +63,12 @@ class Mapper:
                                    icfg.classic_distance, icfg.classic_mode)
         self.config = config
         self.label_map = label_map
+        self._far_warned = False
         self.fusion = fusion
         self.map = BlockMap(config.map)
         self.integrator = Integrator(self.map, config.integrator)
-        self.mesher = ChunkMesher(self.map, config.mesh, label_map)
-        self._chunk_meshes: dict[ChunkKey, Mesh] = {}
-        self._pending_removed: list[ChunkKey] = []
-        self._mesh_version = 0
-        self._chunk_version: dict[ChunkKey, int] = {}
-        self._removed_version: dict[ChunkKey, int] = {}
+        self.mesh = MeshLayer(ChunkMesher(self.map, config.mesh, label_map))
         self._update_version = 0
-        self._generation = 0
-        self._job_seq = 0
-        self._chunk_seq: dict[ChunkKey, int] = {}  # the job whose mesh (or removal) of a chunk is installed
         self.n_frames = 0
 
     @property
@@ -89,57 +79,65 @@ class Mapper:
         return getattr(cfg, "semantics", "none") != "none"
 
     # ------------------------------------------------------------------ step API
+    @property
+    def coordinate_limits_m(self) -> tuple[float, float]:
+        """(precision, range) limits on world coordinates [m].
+
+        Block keys hold ±2**20 blocks per axis; world coordinates are float32, whose step exceeds a
+        sixteenth of a voxel beyond `voxel_size_m * 2**19` (5.2 km at 1 cm), so the map loses detail
+        there long before the keys run out.
+        """
+        cfg = self.config
+        block_m = cfg.map.voxel_size_m * cfg.map.block_size
+        reach = cfg.integrator.max_depth_m + cfg.map.truncation_m + block_m
+        return cfg.map.voxel_size_m * 2.0**19, (2**20 - 2) * block_m - reach
+
     def integrate(self, frame: Frame) -> IntegrationResult:
-        """Fuse one frame (geometry, colour and, when the frame has labels, semantics)."""
+        """Fuse one frame (geometry, colour and, when the frame has labels, semantics).
+
+        Raises:
+            MapRangeError: the camera is so far from the world origin that the frame's blocks fall
+                outside the block key range (and float32 coordinates are useless there anyway).
+        """
+        t = frame.T_W_C[:3, 3].detach().cpu().double()
+        distance = float(t.abs().max())
+        precision_m, range_m = self.coordinate_limits_m
+        if distance > range_m:
+            raise MapRangeError(f"camera at {distance / 1000:.1f} km from the world origin, beyond the map's "
+                                f"{range_m / 1000:.1f} km; re-centre the poses near the origin")
+        if distance > precision_m and not self._far_warned:
+            self._far_warned = True
+            import logging
+
+            logging.getLogger("jointfusion").warning(
+                "camera at %.1f km from the world origin: float32 coordinates lose detail beyond %.1f km at %.3g m "
+                "voxels; re-centre the poses near the origin", distance / 1000, precision_m / 1000,
+                self.config.map.voxel_size_m)
         result = self.integrator.integrate(frame, self.fusion)
         self.n_frames += 1
         return result
+
+    @property
+    def mesher(self) -> ChunkMesher:
+        return self.mesh.mesher
 
     def begin_mesh_refresh(self) -> MeshJob:
         """Take the chunks touched since the last refresh and copy their voxel data.
 
         With `finish_mesh_refresh` this splits `refresh_mesh` so that a caller holding a lock
-        around the mapper can run the marching cubes (`self.mesher.mesh_volumes(job.volumes)`)
-        without it, while frames keep being integrated.
+        around the mapper can run the marching cubes (`self.mesh.build(job)`) without it, while
+        frames keep being integrated.
         """
-        dirty_slots = torch.nonzero(self.map.dirty & self.map.active, as_tuple=False).squeeze(1)
-        coords = [self.map.block_coords[dirty_slots]] + self.map.evicted_coords
-        self.map.evicted_coords = []
-        self.map.dirty[:] = False
-        chunks = self.mesher.chunks_of_blocks(torch.cat(coords))
-        removed = list(self._pending_removed)
-        self._pending_removed = []
-        self._job_seq += 1
-        return MeshJob(self._generation, self.mesher.volumes(chunks), removed, self._job_seq)
+        return self.mesh.copy_dirty(self.map)
 
     def finish_mesh_refresh(self, job: MeshJob, meshes: dict[ChunkKey, Mesh]) -> int:
-        """Install the meshes of a job; returns the mesh version. A job from before a `reset`,
-        `load` or mesh-config change is dropped, and so is a chunk that a later job (one that
-        copied newer voxel data, from another thread) has already installed: two refreshes may
-        run at once and finish in either order."""
-        if job.generation != self._generation or (not meshes and not job.removed):
-            return self._mesh_version
-        newer = {k for k in (*meshes, *job.removed) if self._chunk_seq.get(k, -1) > job.seq}
-        meshes = {k: m for k, m in meshes.items() if k not in newer}
-        self._chunk_seq.update(dict.fromkeys((*meshes, *(set(job.removed) - newer)), job.seq))
-        self._mesh_version += 1
-        removed = set(job.removed) - newer
-        for key, mesh in meshes.items():
-            if mesh.n_faces:
-                self._chunk_meshes[key] = mesh
-                self._chunk_version[key] = self._mesh_version
-                removed.discard(key)
-            elif self._chunk_meshes.pop(key, None) is not None:
-                removed.add(key)
-        for key in removed:
-            self._chunk_version.pop(key, None)
-            self._removed_version[key] = self._mesh_version
-        return self._mesh_version
+        """Install the meshes of a job (see `MeshLayer.install`); returns the mesh version."""
+        return self.mesh.install(job, meshes).version
 
     def refresh_mesh(self) -> int:
         """Re-mesh the chunks touched since the last refresh; returns the mesh version."""
-        job = self.begin_mesh_refresh()
-        return self.finish_mesh_refresh(job, self.mesher.mesh_volumes(job.volumes))
+        job = self.mesh.copy_dirty(self.map)
+        return self.mesh.install(job, self.mesh.build(job)).version
 
     def mesh_changes_since(self, version: int, refresh: bool = True) -> tuple[MeshUpdate, int]:
         """Chunks changed or emptied after `version` (0 = everything), and the current version.
@@ -148,10 +146,8 @@ class Mapper:
         follow the mesh incrementally without taking updates from each other. With
         `refresh=False` the chunks are not re-meshed first.
         """
-        current = self.refresh_mesh() if refresh else self._mesh_version
-        updated = {k: self._chunk_meshes[k] for k, v in self._chunk_version.items() if v > version}
-        removed = sorted(k for k, v in self._removed_version.items() if v > version and k not in self._chunk_meshes)
-        return MeshUpdate(updated, removed if version > 0 else []), current
+        current = self.refresh_mesh() if refresh else self.mesh.version
+        return self.mesh.changes_since(version), current
 
     def update_mesh(self) -> MeshUpdate:
         """The chunks changed since the previous `update_mesh` call (incremental publishing)."""
@@ -161,35 +157,27 @@ class Mapper:
     def chunk_meshes(self) -> dict[ChunkKey, Mesh]:
         """The current mesh of every non-empty chunk (after bringing it up to date)."""
         self.refresh_mesh()
-        return dict(self._chunk_meshes)
+        return self.mesh.chunks()
 
     def extract_mesh(self, refresh: bool = True) -> Mesh:
         """The whole map as one welded mesh, world frame (without re-meshing: `refresh=False`)."""
-        chunks = self.chunk_meshes() if refresh else dict(self._chunk_meshes)
-        mesh = Mesh.concatenate([chunks[k] for k in sorted(chunks)])
-        return mesh.welded(1e-3 * self.config.map.voxel_size_m)
+        chunks = self.chunk_meshes() if refresh else self.mesh.chunks()
+        return weld_chunks(chunks, self.config.map.voxel_size_m)
 
     def extract_points(self, refresh: bool = True) -> Mesh:
         """Surface points (the welded mesh vertices) with colour, label and confidence."""
-        mesh = self.extract_mesh(refresh)
-        return Mesh(mesh.vertices, np.zeros((0, 3), np.int32), mesh.colors, mesh.labels, mesh.confidence)
+        return points_of(self.extract_mesh(refresh))
 
     def set_mesh_config(self, mesh_config: MeshConfig) -> None:
         """Change the outlier threshold, colour mode or chunk size; the next update re-meshes all."""
         self.config = dataclasses.replace(self.config, mesh=mesh_config)
-        self.mesher = ChunkMesher(self.map, mesh_config, self.label_map)
-        self._generation += 1
-        removed = list(self._chunk_meshes)
-        self._chunk_meshes = {}
-        self._pending_removed.extend(removed)
-        self.map.dirty |= self.map.active
+        self.mesh.clear(ChunkMesher(self.map, mesh_config, self.label_map))
+        self.map.mark_all_changed()
 
     def reset(self) -> None:
         """Forget the whole map."""
         self.map.reset()
-        self._generation += 1
-        self._pending_removed.extend(self._chunk_meshes)
-        self._chunk_meshes = {}
+        self.mesh.clear()
         self.n_frames = 0
 
     # ------------------------------------------------------------------ persistence
@@ -222,7 +210,10 @@ class Mapper:
         if not path.is_file():
             raise MapFileError(f"map file not found: {path}")
         try:
-            with np.load(path, allow_pickle=False) as data:
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):  # a .npy gives one array
+                raise MapFileError(f"{path}: not a map file (a single .npy array, not the .npz that save writes)")
+            with data:
                 arrays = {k: data[k] for k in data.files}
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
             raise MapFileError(f"{path}: not a readable map file ({exc})") from None
@@ -235,6 +226,13 @@ class Mapper:
         missing = [k for k in required if k not in a]
         if missing:
             raise MapFileError(f"{path}: not a map file (missing {', '.join(missing)})")
+        for key in ("format_version", "voxel_size_m", "truncation_m", "block_size", "n_frames"):
+            if key in a and (a[key].size != 1 or a[key].dtype.kind not in "iuf"):
+                raise MapFileError(f"{path}: {key} must be one number, got an array of shape {a[key].shape}")
+        for key, kinds in (("block_coords", "iu"), ("labels", "iu"), ("colors", "iu"), ("values", "f"),
+                           ("weights", "f"), ("scores", "f")):
+            if a[key].dtype.kind not in kinds:
+                raise MapFileError(f"{path}: {key} has dtype {a[key].dtype}")
         if int(a["format_version"]) != MAP_FORMAT_VERSION:
             raise MapFileError(f"{path}: map format {int(a['format_version'])}, expected {MAP_FORMAT_VERSION}")
         for key, ours in (("voxel_size_m", cfg.voxel_size_m), ("truncation_m", cfg.truncation_m),
@@ -249,8 +247,17 @@ class Mapper:
                 raise MapFileError(f"{path}: {key} has shape {a[key].shape}, expected {shape}")
         if n > cfg.max_blocks:
             raise MapFileError(f"{path}: {n} blocks exceed the memory budget of {cfg.max_blocks}")
-        if not (np.isfinite(a["values"]).all() and np.isfinite(a["weights"]).all()):
-            raise MapFileError(f"{path}: map values are not finite")
+        if not (np.isfinite(a["values"]).all() and np.isfinite(a["weights"]).all() and np.isfinite(a["scores"]).all()):
+            raise MapFileError(f"{path}: map values, weights or scores are not finite")
+        if n and (a["weights"].min() < 0 or a["scores"].min() < 0):
+            raise MapFileError(f"{path}: negative weights or label scores")
+        if n and (a["colors"].min() < 0 or a["colors"].max() > 255):
+            raise MapFileError(f"{path}: colours outside 0..255")
+        known = np.asarray(self.label_map.ids)
+        if n and not np.isin(np.unique(a["labels"]), known).all():
+            bad = np.setdiff1d(np.unique(a["labels"]), known)
+            raise MapFileError(f"{path}: labels {bad[:5].tolist()} are not in the label map (ids {known.min()}.."
+                               f"{known.max()})")
         self.reset()
         coords = torch.from_numpy(a["block_coords"].astype(np.int64)).to(self.map.compute_device)
         if torch.unique(pack_block_keys(coords)).shape[0] != n:

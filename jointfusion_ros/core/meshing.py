@@ -162,14 +162,6 @@ class ChunkMesher:
         chunks = unpack_block_keys(keys)
         return [tuple(int(v) for v in c) for c in chunks.cpu().tolist()]
 
-    def all_chunks(self) -> list[ChunkKey]:
-        slots = self.map.active_slots()
-        return self.chunks_of_blocks(self.map.block_coords[slots])
-
-    def mesh_chunks(self, chunks: list[ChunkKey]) -> dict[ChunkKey, Mesh]:
-        """Mesh each chunk; chunks without surface map to an empty mesh."""
-        return self.mesh_volumes(self.volumes(chunks))
-
     def volumes(self, chunks: list[ChunkKey]) -> list[tuple[ChunkKey, "_ChunkVolume"]]:
         """Copies of the voxel data the chunks' meshes need (fast; the part that reads the map)."""
         out = []

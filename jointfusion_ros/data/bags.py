@@ -24,6 +24,11 @@ IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POSE = "geometry_msgs/msg/PoseStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+
+# REP 103: the optical frame (x right, y down, z forward) in the camera body frame (x forward,
+# y left, z up): T_link_optical.
+T_LINK_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
 class BagError(RuntimeError):
@@ -78,9 +83,24 @@ def pose_stamped(T_W_C: np.ndarray, stamp_ns: int, frame_id: str):  # noqa: ANN2
     return t[POSE](header=_header(stamp_ns, frame_id), pose=pose)
 
 
+def tf_message(links: Iterable[tuple[str, str, np.ndarray]], stamp_ns: int):  # noqa: ANN201
+    """A tf2_msgs/TFMessage of (parent, child, T_parent_child) links, all at one stamp."""
+    t = TYPESTORE.types
+    transforms = []
+    for parent, child, T in links:
+        q = quaternion_from_matrix(T[:3, :3])
+        transforms.append(t["geometry_msgs/msg/TransformStamped"](
+            header=_header(stamp_ns, parent), child_frame_id=child,
+            transform=t["geometry_msgs/msg/Transform"](
+                translation=t["geometry_msgs/msg/Vector3"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+                rotation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                                           w=float(q[3])))))
+    return t[TF_MESSAGE](transforms=transforms)
+
+
 def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics = BagTopics(),
               depth_encoding: str = "16UC1", storage: str = "mcap", camera_frame: str = "camera_optical",
-              world_frame: str = "map") -> Path:
+              world_frame: str = "map", tf_link: str | None = None) -> Path:
     """Write a rosbag2 directory with depth, colour, camera info, pose and semantic topics.
 
     Args:
@@ -89,6 +109,11 @@ def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics
         topics: topic names.
         depth_encoding: "16UC1" (millimetres) or "32FC1" (metres).
         storage: "mcap" or "sqlite3".
+        camera_frame: the images' `frame_id` (the optical frame whose pose is `T_W_C`).
+        world_frame: the poses' `frame_id`.
+        tf_link: also write `/tf` (`world_frame -> tf_link`, per frame) and `/tf_static`
+            (`tf_link -> camera_frame`, the REP 103 optical rotation), as a robot's driver
+            publishes them; None writes no TF.
     """
     if depth_encoding not in ("16UC1", "32FC1"):
         raise ValueError(f"depth_encoding must be 16UC1 or 32FC1, got {depth_encoding!r}")
@@ -102,8 +127,14 @@ def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics
                 conns[topic] = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
             writer.write(conns[topic], stamp, TYPESTORE.serialize_cdr(msg, msgtype))
 
-        for f in frames:
+        for i, f in enumerate(frames):
             h, w = f.depth_m.shape
+            if tf_link is not None:
+                if i == 0:
+                    put("/tf_static", TF_MESSAGE, tf_message([(tf_link, camera_frame, T_LINK_OPTICAL)], f.stamp_ns),
+                        f.stamp_ns)
+                put("/tf", TF_MESSAGE, tf_message([(world_frame, tf_link, f.T_W_C @ np.linalg.inv(T_LINK_OPTICAL))],
+                                                  f.stamp_ns), f.stamp_ns)
             if depth_encoding == "16UC1":
                 depth = np.clip(np.round(np.nan_to_num(f.depth_m, nan=0.0) * 1000.0), 0, 65535).astype(np.uint16)
             else:
@@ -119,7 +150,52 @@ def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics
             if f.confidence is not None:
                 put(topics.confidence, IMAGE, image(f.confidence.astype(np.float32), "32FC1", f.stamp_ns,
                                                     camera_frame), f.stamp_ns)
+    if plugin == StoragePlugin.MCAP:
+        for mcap_file in path.glob("*.mcap"):
+            add_chunk_crcs(mcap_file)
     return path
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def add_chunk_crcs(mcap_path: Path) -> int:
+    """Fill in the CRC-32 of every uncompressed chunk of an MCAP file, in place; returns how many.
+
+    rosbags' MCAP writer stores 0 ("no checksum") there, so a damaged bag would replay silently with a
+    different map; `ros2 bag record` and the `mcap` library store the checksum, and readers
+    (rosbags, mcap) verify it. Chunk layout (MCAP spec): opcode 0x06, u64 length, then u64 start,
+    u64 end, u64 uncompressed size, u32 crc, string compression, u64 size, records.
+    """
+    import struct
+    from binascii import crc32
+
+    n = 0
+    with mcap_path.open("r+b") as f:
+        if f.read(8) != MCAP_MAGIC:
+            raise BagError(f"{mcap_path}: not an MCAP file")
+        while True:
+            head = f.read(9)
+            if len(head) < 9:
+                break
+            op, length = head[0], struct.unpack("<Q", head[1:])[0]
+            body_at = f.tell()
+            if op == 0x06:
+                f.seek(body_at + 24)
+                crc_at = f.tell()
+                f.seek(4, 1)
+                (clen,) = struct.unpack("<I", f.read(4))
+                compression = f.read(clen)
+                (size,) = struct.unpack("<Q", f.read(8))
+                if compression == b"":
+                    crc = crc32(f.read(size))
+                    f.seek(crc_at)
+                    f.write(struct.pack("<I", crc))
+                    n += 1
+            elif op == 0x02:  # footer
+                break
+            f.seek(body_at + length)
+    return n
 
 
 @dataclass(frozen=True)

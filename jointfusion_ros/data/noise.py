@@ -1,6 +1,6 @@
 """Seeded, composable depth sensor noise models with presets.
 
-Constants from the literature (see ../shared/reference/datasets.md §4):
+Constants from the literature (each model names its source):
 - Kinect / structured light (Nguyen, Izadi & Lovell 2012): axial sigma = 0.0012 + 0.0019 (z - 0.4)^2 m
   plus (0.0001 / sqrt(z)) theta^2 / (pi/2 - theta)^2 near grazing; lateral sigma = 0.8 + 0.035
   theta / (pi/2 - theta) pixels; disparity quantised to 1/8 pixel (f b / z).

@@ -31,6 +31,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     gt, pred = _read(args.gt), _read(args.mesh)
     if gt.n_faces == 0:
         raise CliError(f"{args.gt}: the ground truth must be a mesh with faces")
+    if len(pred.vertices) == 0:
+        raise CliError(f"{args.mesh}: the prediction is empty (no vertices): nothing to score")
     label_map = load_label_map()
     if args.labels:
         try:

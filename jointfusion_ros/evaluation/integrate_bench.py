@@ -31,6 +31,7 @@ from jointfusion_ros.resources import load_label_map
 
 STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "total_ms")
 MODES = ("projective", "projective_unfiltered", "ray_splat", "extract+integrate")
+BENCH_WINDOW = 9  # samples per ray extracted and integrated by the stand-in network: the shipped v1's 9 of 9
 
 
 @dataclass(frozen=True)
@@ -109,9 +110,8 @@ def _mapper(mode: str, kernels: str, s: IntegrateBenchSettings) -> Mapper:
                           mesh=MeshConfig(min_weight=s.min_weight))
     fusion = None
     if mode == "extract+integrate":
-        icfg = config.integrator
-        net = ProjectiveSdfNet(icfg.n_samples, s.voxel_size_m, s.truncation_m).to(s.device)
-        fusion = NetworkFusion(net, icfg.n_samples, icfg.n_tail)
+        net = ProjectiveSdfNet(BENCH_WINDOW, s.voxel_size_m, s.truncation_m).to(s.device)
+        fusion = NetworkFusion(net, BENCH_WINDOW, BENCH_WINDOW)
     return Mapper(config, load_label_map(), fusion=fusion)
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from jointfusion_ros.core.meshing import Mesh
 
@@ -15,23 +14,48 @@ class MeshFileError(ValueError):
 
 
 def read_labelled_ply(path: str | Path) -> Mesh:
-    """A PLY mesh (or point set) with optional per-vertex `label` and `confidence` properties."""
+    """A PLY mesh or point set (`points.ply`: vertices only) with optional per-vertex colour,
+    `label` and `confidence` properties. Polygon faces are split into triangles (fans).
+
+    Raises:
+        MeshFileError: missing or unreadable file, no x/y/z, non-finite vertices, bad face indices.
+    """
+    from plyfile import PlyData, PlyParseError
+
     path = Path(path)
     if not path.is_file():
         raise MeshFileError(f"mesh file not found: {path}")
     try:
-        loaded = trimesh.load(path, process=False, force="mesh")
-    except Exception as exc:  # trimesh raises many types on bad files
-        raise MeshFileError(f"{path}: not a readable PLY mesh ({exc.__class__.__name__}: {exc})") from None
-    vertices = np.asarray(loaded.vertices, dtype=np.float32)
-    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int32).reshape(-1, 3)
-    raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-    names = raw.dtype.names if raw is not None and raw.dtype.names else ()
-    n = len(vertices)
-    labels = np.asarray(raw["label"], np.int64) if "label" in names else np.zeros(n, np.int64)
-    conf = np.asarray(raw["confidence"], np.float32) if "confidence" in names else np.zeros(n, np.float32)
+        ply = PlyData.read(str(path))
+        v = ply["vertex"]
+        names = v.data.dtype.names or ()
+        xyz = np.stack([np.asarray(v["x"]), np.asarray(v["y"]), np.asarray(v["z"])], 1).astype(np.float32)
+    except (PlyParseError, ValueError, KeyError, OSError, EOFError, IndexError) as exc:
+        raise MeshFileError(f"{path}: not a readable PLY mesh with vertex x, y, z "
+                            f"({exc.__class__.__name__}: {exc})") from None
+    n = len(xyz)
+    bad = ~np.isfinite(xyz).all(1)
+    if bad.any():
+        raise MeshFileError(f"{path}: {int(bad.sum())} of {n} vertices are not finite (NaN or inf)")
+    faces = np.zeros((0, 3), np.int32)
+    if "face" in ply and len(ply["face"].data):
+        try:
+            raw = ply["face"]["vertex_indices"]
+        except (KeyError, ValueError):
+            raise MeshFileError(f"{path}: faces without vertex_indices") from None
+        tris = []
+        for size in sorted({len(f) for f in raw}):
+            group = np.stack([np.asarray(f, np.int64) for f in raw if len(f) == size]) if size >= 3 else None
+            if group is not None:
+                tris += [group[:, [0, j, j + 1]] for j in range(1, size - 1)]
+        if tris:
+            faces = np.concatenate(tris)
+            if faces.min() < 0 or faces.max() >= n:
+                raise MeshFileError(f"{path}: face indices outside the {n} vertices")
+            faces = faces.astype(np.int32)
+    labels = np.asarray(v["label"], np.int64) if "label" in names else np.zeros(n, np.int64)
+    conf = np.asarray(v["confidence"], np.float32) if "confidence" in names else np.zeros(n, np.float32)
     colors = np.zeros((n, 3), np.uint8)
-    vc = getattr(getattr(loaded, "visual", None), "vertex_colors", None)
-    if vc is not None and len(vc) == n:
-        colors = np.asarray(vc)[:, :3].astype(np.uint8)
-    return Mesh(vertices, faces, colors, labels, conf)
+    if all(c in names for c in ("red", "green", "blue")):
+        colors = np.stack([np.asarray(v[c]) for c in ("red", "green", "blue")], 1).astype(np.uint8)
+    return Mesh(xyz, faces, colors, labels, conf)

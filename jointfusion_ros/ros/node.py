@@ -7,7 +7,7 @@ Callbacks convert a message, hand it to the synchroniser and return; a worker th
 from __future__ import annotations
 
 import collections
-import dataclasses
+import signal
 import statistics
 import sys
 import threading
@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
@@ -30,15 +31,16 @@ from visualization_msgs.msg import MarkerArray
 
 from jointfusion_ros.core.frame import FrameArrays, FrameError
 from jointfusion_ros.core.kernel_runtime import KernelError
-from jointfusion_ros.core.mapper import Mapper, MapFileError
+from jointfusion_ros.core.mapper import Mapper, MapFileError, MapRangeError, points_of, weld_chunks
 from jointfusion_ros.core.occupancy import occupancy_grid
 from jointfusion_ros.models.checkpoint import CheckpointError
 from jointfusion_ros.models.factory import make_fusion
 from jointfusion_ros.models.segmenter import Segmenter
-from jointfusion_ros.outputs import write_outputs
+from jointfusion_ros.outputs import check_output_dir, write_outputs
 from jointfusion_ros.resources import load_label_map
-from jointfusion_ros.ros import cdr, decode, encode
-from jointfusion_ros.ros.params import PARAMS, help_text, mapper_config_from
+from jointfusion_ros.ros import decode, encode
+from jointfusion_ros.ros.mesh_publisher import MeshPublisher
+from jointfusion_ros.ros.params import PARAMS, coerce, help_text, mapper_config_from, unknown_names, validate
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -47,6 +49,9 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 # (a late subscriber also gets a full resend as soon as the node sees it).
 MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                       history=HistoryPolicy.KEEP_LAST)
+
+
+LOSSLESS_QUEUE = 1000  # synchroniser buffers with queue_policy all [messages per input]
 
 
 class StartupError(RuntimeError):
@@ -58,17 +63,19 @@ class MapperNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("mapper", **kwargs)
+        # dynamic typing: a wrong type is our one-line error, not rclpy's traceback
         for p in PARAMS:
-            self.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description, read_only=p.read_only))
-        self.p = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+            self.declare_parameter(p.name, p.default, ParameterDescriptor(description=p.description, read_only=p.read_only,
+                                                                          dynamic_typing=True))
+        for name in unknown_names(getattr(self, "_parameter_overrides", {})):
+            self.get_logger().warning(f"unknown parameter {name}: ignored")
+        self.p = coerce({p.name: self.get_parameter(p.name).value for p in PARAMS})
         try:
+            validate(self.p)
             config = mapper_config_from(self.p)
-        except ValueError as exc:
+            check_output_dir(self.p["output_dir"])
+        except (ValueError, TypeError, RuntimeError) as exc:  # torch.device raises RuntimeError
             raise StartupError(f"bad parameter: {exc}") from None
-        if self.p["semantics"] not in ("none", "topic", "net"):
-            raise StartupError(f"semantics must be none, topic or net, got {self.p['semantics']!r}")
-        if self.p["queue_policy"] not in ("latest", "all"):
-            raise StartupError(f"queue_policy must be latest or all, got {self.p['queue_policy']!r}")
         try:
             label_map = load_label_map(str(self.p["label_map"]))
             fusion = make_fusion(config, str(self.p["checkpoint"]) or None)
@@ -86,7 +93,7 @@ class MapperNode(Node):
             if self.p["load_map_path"]:
                 self.mapper.load(self.p["load_map_path"])
                 self.get_logger().info(f"continuing from {self.p['load_map_path']} ({self.mapper.map.n_blocks} blocks)")
-        except (MapFileError, CheckpointError, KernelError, FileNotFoundError, ValueError) as exc:
+        except (MapFileError, CheckpointError, KernelError, FileNotFoundError, ValueError, RuntimeError) as exc:
             raise StartupError(str(exc)) from None
 
         self.lock = threading.Lock()  # guards the mapper
@@ -94,8 +101,13 @@ class MapperNode(Node):
         want = ("color",) if self.p["color_topic"] else ()
         if self.p["semantics"] == "topic":
             want += ("labels", "confidence") if self.p["confidence_topic"] else ("labels",)
+        # lossless: a burst may bring one stream far ahead of the others (poses decode faster than
+        # depth images); buffers keep only what is still to be matched
+        queue = int(self.p["queue_size"]) if self.p["queue_policy"] == "latest" else max(int(self.p["queue_size"]),
+                                                                                        LOSSLESS_QUEUE)
         self.sync = FrameSynchronizer(int(self.p["sync_tolerance_s"] * 1e9), int(self.p["sync_timeout_s"] * 1e9),
-                                      int(self.p["queue_size"]), want)
+                                      queue, want, clock=time.monotonic_ns,
+                                      max_stamp_jump_ns=int(self.p["max_stamp_jump_s"] * 1e9))
         self.pose_filter = PoseJumpFilter(float(self.p["max_pose_jump_m"]))
         self.drops: collections.Counter[str] = collections.Counter()
         self.errors: collections.Counter[str] = collections.Counter()
@@ -109,37 +121,36 @@ class MapperNode(Node):
         self.frame_times: collections.deque[float] = collections.deque(maxlen=50)
         self.latencies_ms: collections.deque[float] = collections.deque(maxlen=50)
         self.last_warn: dict[str, float] = {}
-        self.marker_ids = encode.MarkerIds()
-        self.mesh_subscribers = 0
-        self.mesh_version = 0  # the mesh version the marker stream has published
-        self.full_resend = False
 
-        # one group per output so a slow mesh update never starves diagnostics or the others
-        inputs = MutuallyExclusiveCallbackGroup()
+        # one group per input and per output: a burst of depth images never starves the pose
+        # stream (each callback runs in order with itself), a slow mesh update never the others
         services = MutuallyExclusiveCallbackGroup()
         if self.p["input_qos"] == "sensor":
             qos = qos_profile_sensor_data
-        else:  # lossless replays: the reader keeps as many messages as the synchroniser does
+        elif self.p["queue_policy"] == "all":  # the lossless recipe: DDS keeps every message until it is taken
+            qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
+        else:
             qos = QoSProfile(depth=max(10, int(self.p["queue_size"])), reliability=ReliabilityPolicy.RELIABLE,
                              history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Image, self.p["depth_topic"], self._on_depth, qos, callback_group=inputs)
-        self.create_subscription(CameraInfo, self.p["info_topic"], self._on_info, qos, callback_group=inputs)
+        self.create_subscription(Image, self.p["depth_topic"], self._on_depth, qos, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(CameraInfo, self.p["info_topic"], self._on_info, qos, callback_group=MutuallyExclusiveCallbackGroup())
         if self.p["pose_type"] == "odometry":
-            self.create_subscription(Odometry, self.p["pose_topic"], self._on_odometry, qos, callback_group=inputs)
+            self.create_subscription(Odometry, self.p["pose_topic"], self._on_odometry, qos, callback_group=MutuallyExclusiveCallbackGroup())
         else:
-            self.create_subscription(PoseStamped, self.p["pose_topic"], self._on_pose, qos, callback_group=inputs)
+            self.create_subscription(PoseStamped, self.p["pose_topic"], self._on_pose, qos, callback_group=MutuallyExclusiveCallbackGroup())
         if "color" in want:
             self.create_subscription(Image, self.p["color_topic"], self._image_cb("color", decode.rgb_from_image), qos,
-                                     callback_group=inputs)
+                                     callback_group=MutuallyExclusiveCallbackGroup())
         if "labels" in want:
             self.create_subscription(Image, self.p["label_topic"], self._image_cb("labels", decode.labels_from_image),
-                                     qos, callback_group=inputs)
+                                     qos, callback_group=MutuallyExclusiveCallbackGroup())
         if "confidence" in want:
             self.create_subscription(Image, self.p["confidence_topic"],
                                      self._image_cb("confidence", decode.confidence_from_image), qos,
-                                     callback_group=inputs)
+                                     callback_group=MutuallyExclusiveCallbackGroup())
 
         self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", MESH_QOS)
+        self.mesh_stream = MeshPublisher(self.mesh_pub, self.p["world_frame"])
         self.points_pub = self.create_publisher(PointCloud2, "~/points", LATCHED)
         self.occupancy_pub = self.create_publisher(OccupancyGrid, "~/occupancy", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -148,6 +159,9 @@ class MapperNode(Node):
                          (self.p["diagnostics_rate_hz"], self._publish_diagnostics)):
             if rate > 0:
                 self.create_timer(1.0 / rate, self._guarded(fn), callback_group=MutuallyExclusiveCallbackGroup())
+        # frames waiting for a message that never comes time out on the wall clock even when no
+        # further message arrives (else the last frame of a stream could wait, uncounted, forever)
+        self.create_timer(0.2, self._guarded(self._expire_pending), callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, "~/save_map", self._on_save, callback_group=services)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
         self.create_service(Trigger, "~/resend_mesh", self._on_resend, callback_group=services)
@@ -160,15 +174,44 @@ class MapperNode(Node):
             f"on {config.map.device} ({self.p['queue_policy']} policy)")
 
     # ------------------------------------------------------------------ inputs
-    def _warn(self, reason: str, text: str) -> None:
+    def _warn(self, reason: str, text: str, count: int | None = None) -> None:
         now = time.monotonic()
         if now - self.last_warn.get(reason, -1e9) > 2.0:
             self.last_warn[reason] = now
-            self.get_logger().warning(f"{text} ({self.drops[reason] + self.errors[reason]} so far)")
+            n = self.drops[reason] + self.errors[reason] if count is None else count
+            self.get_logger().warning(f"{text} ({n} so far)")
 
     def _drop(self, reason: str, text: str) -> None:
         self.drops[reason] += 1
         self._warn(reason, text)
+
+    def _ignore(self, reason: str, text: str) -> None:
+        """A message left out (the frame it belonged to may still be integrated)."""
+        self.errors[reason] += 1
+        self._warn(reason, text)
+
+    SYNC_REASONS = {"no_pose": "no pose within sync_tolerance_s", "no_camera_info": "no camera info received",
+                    "size_mismatch": "image size differs from the camera info", "out_of_order": "stamp not after the "
+                    "last integrated frame", "sync_overflow": "synchroniser queue full", "stamp_jump": "stamp far "
+                    "from the depth stream (max_stamp_jump_s)"}
+
+    def _expire_pending(self) -> None:
+        with self.sync_lock:
+            if self.sync.pending:
+                self._poll_sync()
+
+    def _poll_sync(self) -> None:
+        """Match what can be matched (under sync_lock) and log new synchroniser drops, throttled."""
+        before = dict(self.sync.drops)
+        rejected = dict(self.sync.rejected)
+        self._enqueue(self.sync.poll())
+        for reason, n in self.sync.drops.items():
+            if n > before.get(reason, 0):
+                self._warn(reason, f"dropped depth image: {self.SYNC_REASONS.get(reason, reason)}", n)
+        for stream, n in self.sync.rejected.items():
+            if n > rejected.get(stream, 0):
+                self._warn(f"rejected_{stream}", f"ignored a {stream} message stamped far from its stream "
+                           "(max_stamp_jump_s)", n)
 
     def _on_depth(self, msg: Image) -> None:
         self.received["depth"] += 1
@@ -183,29 +226,29 @@ class MapperNode(Node):
             self.receipt_wall.pop(next(iter(self.receipt_wall)))
         with self.sync_lock:
             self.sync.add_depth(stamp, depth)
-            self._enqueue(self.sync.poll())
+            self._poll_sync()
 
     def _on_info(self, msg: CameraInfo) -> None:
         self.received["camera_info"] += 1
         try:
             K, w, h = decode.intrinsics_from_camera_info(msg)
         except decode.ConversionError as exc:
-            self._drop("bad_camera_info", f"ignored camera info: {exc}")
+            self._ignore("bad_camera_info", f"ignored camera info: {exc}")
             return
         with self.sync_lock:
             self.sync.add_info(K, w, h)
-            self._enqueue(self.sync.poll())
+            self._poll_sync()
 
     def _add_pose(self, stamp: int, pose: Any) -> None:
         self.received["pose"] += 1
         try:
             T = decode.matrix_from_pose(pose)
         except decode.ConversionError as exc:
-            self._drop("bad_pose", f"ignored pose: {exc}")
+            self._ignore("bad_pose", f"ignored pose: {exc}")
             return
         with self.sync_lock:
             self.sync.add("pose", stamp, T)
-            self._enqueue(self.sync.poll())
+            self._poll_sync()
 
     def _on_pose(self, msg: PoseStamped) -> None:
         self._add_pose(decode.stamp_ns(msg.header), msg.pose)
@@ -218,12 +261,12 @@ class MapperNode(Node):
             self.received[stream] += 1
             try:
                 pixels = convert(msg)
-            except decode.ConversionError as exc:
-                self._drop(f"bad_{stream}", f"ignored {stream} image: {exc}")
+            except decode.ConversionError as exc:  # the frame goes on without it: not a dropped frame
+                self._ignore(f"bad_{stream}", f"ignored {stream} image: {exc}")
                 return
             with self.sync_lock:
                 self.sync.add(stream, decode.stamp_ns(msg.header), pixels)
-                self._enqueue(self.sync.poll())
+                self._poll_sync()
 
         return callback
 
@@ -256,12 +299,19 @@ class MapperNode(Node):
             except FrameError as exc:
                 self._drop("bad_frame", f"dropped frame: {exc}")
                 continue
+            valid = np.isfinite(s.depth_m) & (s.depth_m > 0)
+            if not valid.any():
+                self._drop("empty_depth", "dropped frame: no valid depth pixel (all zero or NaN)")
+                continue
             t0 = time.monotonic()
             try:
                 if self.segmenter is not None:
                     frame = self.segmenter.label_frame(frame)  # outside the lock: publishers keep going
                 with self.lock:
                     self.mapper.integrate(frame)
+            except MapRangeError as exc:
+                self._drop("out_of_range", f"dropped frame: {exc}")
+                continue
             except Exception as exc:  # never lose the map or the node to one bad frame
                 self._drop("integration_error", f"frame {s.stamp_ns} failed to integrate: {exc}")
                 continue
@@ -298,40 +348,17 @@ class MapperNode(Node):
     def _stamp(self) -> int:
         return self.get_clock().now().nanoseconds
 
-    def _refresh_mesh(self) -> None:
-        """Re-mesh touched chunks, holding the mapper lock only to copy and to install."""
-        with self.lock:
-            job = self.mapper.begin_mesh_refresh()
-        meshes = self.mapper.mesher.mesh_volumes(job.volumes)
-        with self.lock:
-            self.mapper.finish_mesh_refresh(job, meshes)
-
     def _publish_mesh(self) -> None:
-        subs = self.mesh_pub.get_subscription_count()
-        resend = self.full_resend or subs > self.mesh_subscribers
-        self.mesh_subscribers = subs
-        self.full_resend = False
-        self._refresh_mesh()
-        with self.lock:
-            update, version = self.mapper.mesh_changes_since(0 if resend else self.mesh_version, refresh=False)
-            if resend and self.mesh_version > 0:  # also clear chunks the new subscriber never saw removed
-                removed = self.mapper.mesh_changes_since(self.mesh_version, refresh=False)[0].removed
-                update = dataclasses.replace(update, removed=removed)
-        self.mesh_version = version
-        if not update.updated and not update.removed:
-            return
-        for key in list(update.updated) + list(update.removed):
-            self.marker_ids.get(key)
-        raw = cdr.mesh_marker_array_cdr(update.updated, update.removed, self.marker_ids.known(), self._stamp(),
-                                        self.p["world_frame"])
-        self.mesh_pub.publish(raw)
+        self.mesh_stream.frame_id = self.p["world_frame"]
+        self.mesh_stream.publish(self.mapper, self.lock, self._stamp())
 
     def _publish_points(self) -> None:
         if self.mapper.n_frames == 0:
             return
-        self._refresh_mesh()
-        with self.lock:
-            points = self.mapper.extract_points(refresh=False)
+        self.mesh_stream.refresh(self.mapper, self.lock)
+        with self.lock:  # a snapshot of the chunk meshes; welding runs outside the lock
+            chunks = self.mapper.mesh.chunks()
+        points = points_of(weld_chunks(chunks, self.mapper.config.map.voxel_size_m))
         self.points_pub.publish(encode.pointcloud2_msg(points, self._stamp(), self.p["world_frame"]))
 
     def _publish_occupancy(self) -> None:
@@ -362,6 +389,8 @@ class MapperNode(Node):
         }
         values.update({f"dropped_{k}": v for k, v in sorted(drops.items())})
         values.update({f"errors_{k}": v for k, v in sorted(self.errors.items())})
+        with self.sync_lock:
+            values.update({f"errors_stamp_jump_{k}": v for k, v in sorted(self.sync.rejected.items())})
         values.update({f"rate_hz_{k}": f"{v / elapsed:.2f}" for k, v in sorted(self.received.items())})
         status = DiagnosticStatus(name="jointfusion_ros: mapper", hardware_id=str(self.mapper.map.compute_device),
                                   level=DiagnosticStatus.WARN if drops else DiagnosticStatus.OK,
@@ -389,12 +418,14 @@ class MapperNode(Node):
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self.lock:
             self.mapper.reset()
+        with self.sync_lock:
+            self.sync.reset()
         self.pose_filter.reset()
         response.success, response.message = True, "map cleared"
         return response
 
     def _on_resend(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self.full_resend = True
+        self.mesh_stream.request_resend()
         response.success, response.message = True, "the whole mesh goes out with the next update"
         return response
 
@@ -403,12 +434,14 @@ class MapperNode(Node):
         for prm in params:
             if prm.name in new:
                 new[prm.name] = prm.value
+        new = coerce(new)
         try:
+            validate(new)
             mesh = mapper_config_from(new).mesh
-        except ValueError as exc:
+            if new["output_dir"] != self.p["output_dir"]:
+                check_output_dir(new["output_dir"])
+        except (ValueError, TypeError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        if new["queue_policy"] not in ("latest", "all"):
-            return SetParametersResult(successful=False, reason="queue_policy must be latest or all")
         if mesh != self.mapper.config.mesh:
             with self.lock:
                 self.mapper.set_mesh_config(mesh)
@@ -461,10 +494,21 @@ def main(args: list[str] | None = None) -> int:
         print(f"mapper: error: {exc}", file=sys.stderr)
         code = 1
     finally:
+        # a second SIGINT / SIGTERM while the queue drains and the map is saved must not lose it
+        def _shutting_down(signum: int, _frame: object) -> None:
+            print(f"[mapper] {signal.Signals(signum).name} again: already shutting down, finishing the save",
+                  file=sys.stderr)
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _shutting_down)
         if executor is not None:
             executor.shutdown(timeout_sec=2.0)
         if node is not None:
-            node.shutdown()
+            try:
+                node.shutdown()
+            except OSError as exc:
+                print(f"mapper: error: could not save the map: {exc}", file=sys.stderr)
+                code = 1
             node.destroy_node()
         rclpy.try_shutdown()
     return code

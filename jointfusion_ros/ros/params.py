@@ -82,13 +82,13 @@ PARAMS: tuple[Param, ...] = (
     Param("queue_policy", "latest", "latest (drop backlog, live robots) | all (every frame, replay)"),
     Param("queue_size", 8, "synchroniser buffer per input [messages]", True),
     Param("max_pose_jump_m", 1.0, "frames whose pose jumps farther within 1 s are dropped [m]"),
+    Param("max_stamp_jump_s", 10.0, "messages whose stamp jumps from their stream by more than this (beyond the "
+          "time that passed) are dropped; 3 in a row start a new timeline [s]; 0 = off"),
     # persistence
     Param("output_dir", "jointfusion_output", "where ~/save_map writes mesh.ply, map.npz, ..."),
     Param("save_on_shutdown", False, "save the map to output_dir on SIGINT / SIGTERM"),
     Param("load_map_path", "", "map.npz to continue from at start; empty = new map", True),
 )
-
-PARAM_BY_NAME = {p.name: p for p in PARAMS}
 
 
 def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
@@ -127,6 +127,78 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             label_vote_radius=int(v["label_vote_radius"]),
         ),
     )
+
+
+CHOICES = {"input_qos": ("sensor", "reliable"), "pose_type": ("pose", "odometry"), "queue_policy": ("latest", "all"),
+           "semantics": ("none", "topic", "net"), "color_mode": ("label", "rgb")}
+POSITIVE = ("sync_timeout_s", "occupancy_resolution_m", "queue_size")
+NON_NEGATIVE = ("sync_tolerance_s", "max_pose_jump_m", "max_stamp_jump_s", "mesh_rate_hz", "points_rate_hz",
+                "occupancy_rate_hz", "diagnostics_rate_hz")
+NON_EMPTY = ("world_frame", "depth_topic", "info_topic", "pose_topic", "output_dir")
+
+
+def coerce(values: dict[str, Any]) -> dict[str, Any]:
+    """Integers given for float parameters become floats (`voxel_size_m:=1` is 1.0)."""
+    out = dict(values)
+    for p in PARAMS:
+        v = out.get(p.name)
+        if isinstance(p.default, float) and isinstance(v, int) and not isinstance(v, bool):
+            out[p.name] = float(v)
+    return out
+
+
+def unknown_names(names: Any) -> list[str]:
+    """Names that are not parameters of the node, each with the nearest known name when one is close."""
+    import difflib
+
+    known = [p.name for p in PARAMS]
+    out = []
+    for name in sorted(set(names) - set(known)):
+        near = difflib.get_close_matches(name, known, n=1)
+        out.append(f"{name} (did you mean {near[0]}?)" if near else name)
+    return out
+
+
+def validate(values: dict[str, Any]) -> None:
+    """Check the parameter values the core does not check itself (types, ranges, choices), and
+    that they build a core configuration.
+
+    Raises:
+        ValueError: one line naming the parameter, its value and what it must be.
+    """
+    import math
+
+    for p in PARAMS:
+        if p.name not in values:
+            continue
+        v, d = values[p.name], p.default
+        if isinstance(d, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(d, (int, float)):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (isinstance(d, float) or isinstance(v, int))
+        else:
+            ok = isinstance(v, type(d))
+        if not ok:
+            raise ValueError(f"{p.name} must be a {type(d).__name__} (default {d!r}), got {v!r}")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"{p.name} must be finite, got {v!r}")
+    for name, allowed in CHOICES.items():
+        if name in values and values[name] not in allowed:
+            raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {values[name]!r}")
+    for name in POSITIVE:
+        if name in values and not values[name] > 0:
+            raise ValueError(f"{name} must be positive, got {values[name]!r}")
+    for name in NON_NEGATIVE:
+        if name in values and not values[name] >= 0:
+            raise ValueError(f"{name} must not be negative, got {values[name]!r}")
+    for name in NON_EMPTY:
+        if name in values and not str(values[name]).strip():
+            raise ValueError(f"{name} must not be empty")
+    import re
+
+    if "device" in values and not re.fullmatch(r"cpu|cuda(:\d+)?", str(values["device"])):
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {values['device']!r}")
+    mapper_config_from(values)  # the core's own checks (voxel size, block size, fusion, ...)
 
 
 def help_text() -> str:

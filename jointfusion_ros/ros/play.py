@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import importlib
+import sys
 import time
 from typing import Any
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
@@ -15,9 +17,13 @@ from jointfusion_ros.data.bags import bag_topics, read_bag
 
 
 def message_class(msgtype: str) -> Any:
-    """'sensor_msgs/msg/Image' -> the rclpy message class."""
+    """'sensor_msgs/msg/Image' -> the rclpy message class, or None where its package is not installed
+    (e.g. tf2_msgs: no wheel of it exists here)."""
     pkg, kind, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    try:
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ImportError, AttributeError):
+        return None
 
 
 def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, max_loops: int | None = None,
@@ -32,9 +38,16 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, m
         if missing:
             raise ValueError(f"topics not in the bag: {', '.join(missing)}")
         types = {t: types[t] for t in topics}
-    node = Node("jointfusion_play")
-    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
     classes = {t: message_class(ty) for t, ty in types.items()}
+    for t in [t for t, c in classes.items() if c is None]:
+        print(f"jointfusion play: skipping {t}: its message type {types[t]} has no Python package here",
+              file=sys.stderr)
+        del classes[t], types[t]
+    if not types:
+        raise ValueError(f"{bag}: no topic of the bag has a message type installed here")
+    node = Node("jointfusion_play")
+    # every message reaches a reliable subscriber, however fast the bag is played (publish waits)
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
     pubs = {t: node.create_publisher(classes[t], t, qos) for t in types}
     # wait (at most wait_s) until every image topic that somebody subscribes to is matched:
     # first for any subscriber, then a moment for the others to finish discovery
@@ -74,6 +87,10 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, m
             if not loop or (max_loops is not None and loop_index >= max_loops):
                 break
     finally:
+        # reliable delivery needs the writer alive until its readers have acknowledged: the last
+        # frame's messages were lost when the player exited at once
+        for pub in pubs.values():
+            pub.wait_for_all_acked(Duration(seconds=5))
         node.destroy_node()
     return count
 

@@ -7,13 +7,17 @@ is deterministic.
 
 from __future__ import annotations
 
+import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+import numpy as np
+
 from jointfusion_ros.core.frame import Frame, FrameError
-from jointfusion_ros.core.mapper import Mapper
-from jointfusion_ros.data.bags import CAMERA_INFO, IMAGE, ODOMETRY, POSE, bag_topics, read_bag
+from jointfusion_ros.core.mapper import Mapper, MapRangeError
+from jointfusion_ros.data.bags import CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagError, bag_topics, read_bag
+from jointfusion_ros.data.tf_buffer import TfBuffer, TfError
 from jointfusion_ros.outputs import RunStats
 from jointfusion_ros.ros import decode
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
@@ -27,11 +31,13 @@ class TopicError(ValueError):
 class ReplayTopics:
     depth: str
     info: str
-    pose: str
-    pose_type: str
+    pose: str | None
+    pose_type: str  # "pose", "odometry" or "tf"
     color: str | None = None
     labels: str | None = None
     confidence: str | None = None
+    world_frame: str | None = None  # tf: the fixed frame (default: the root of the camera's TF tree)
+    camera_frame: str | None = None  # tf: the camera's optical frame (default: the depth image's frame_id)
 
 
 def _pick(role: str, candidates: list[str], all_topics: dict[str, str], keywords: tuple[str, ...],
@@ -46,8 +52,13 @@ def _pick(role: str, candidates: list[str], all_topics: dict[str, str], keywords
 
 
 def detect_topics(bag: str, depth: str | None = None, color: str | None = None, info: str | None = None,
-                  pose: str | None = None, semantics: str = "none") -> ReplayTopics:
-    """Topics by message type (images disambiguated by name) unless given."""
+                  pose: str | None = None, semantics: str = "none", pose_source: str = "auto",
+                  world_frame: str | None = None, camera_frame: str | None = None) -> ReplayTopics:
+    """Topics by message type (images disambiguated by name) unless given.
+
+    `pose_source`: "topic" (a PoseStamped or Odometry topic), "tf" (the bag's /tf and /tf_static),
+    or "auto": a pose topic when the bag has one, else TF when it has /tf.
+    """
     types = bag_topics(bag)
     listing = ", ".join(f"{t} ({ty})" for t, ty in sorted(types.items())) or "none"
     for given, role in ((depth, "depth"), (color, "rgb"), (info, "info"), (pose, "pose")):
@@ -63,12 +74,21 @@ def detect_topics(bag: str, depth: str | None = None, color: str | None = None, 
     if info is None:
         raise TopicError(f"no camera info topic found; pass --info-topic. Bag topics: {listing}")
     poses = [t for t, ty in types.items() if ty in (POSE, ODOMETRY)]
-    if pose is None:
+    has_tf = types.get("/tf") == TF_MESSAGE
+    if pose_source not in ("auto", "topic", "tf"):
+        raise TopicError(f"--pose-source must be auto, topic or tf, got {pose_source!r}")
+    if pose_source == "auto":
+        pose_source = "topic" if (pose is not None or poses or not has_tf) else "tf"
+    if pose_source == "tf":
+        if not has_tf:
+            raise TopicError(f"--pose-source tf needs a /tf topic (tf2_msgs/TFMessage). Bag topics: {listing}")
+        pose = None
+    elif pose is None:
         if len(poses) != 1:
-            raise TopicError(f"{'no' if not poses else 'several'} pose topics (PoseStamped or Odometry); "
+            raise TopicError(f"{'no' if not poses else 'several'} pose topics (PoseStamped or Odometry) and no /tf; "
                              f"pass --pose-topic. Bag topics: {listing}")
         pose = poses[0]
-    if types[pose] not in (POSE, ODOMETRY):
+    if pose is not None and types[pose] not in (POSE, ODOMETRY):
         raise TopicError(f"{pose} is {types[pose]}, not a PoseStamped or Odometry")
     others = [t for t in images if t != depth]
     color = color or _pick("rgb", others, types, ("color", "colour", "rgb"))
@@ -80,16 +100,66 @@ def detect_topics(bag: str, depth: str | None = None, color: str | None = None, 
             raise TopicError(f"--semantics topic needs a label image topic. Bag topics: {listing}")
     if semantics == "net" and color is None:
         raise TopicError(f"--semantics net needs a colour image topic; pass --rgb-topic. Bag topics: {listing}")
-    return ReplayTopics(depth=depth, info=info, pose=pose, pose_type="odometry" if types[pose] == ODOMETRY else "pose",
-                        color=color, labels=labels, confidence=confidence)
+    pose_type = "tf" if pose is None else ("odometry" if types[pose] == ODOMETRY else "pose")
+    return ReplayTopics(depth=depth, info=info, pose=pose, pose_type=pose_type, color=color, labels=labels,
+                        confidence=confidence, world_frame=world_frame, camera_frame=camera_frame)
 
 
-def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 0.02, max_pose_jump_m: float = 1.0,
-           progress: bool = False, label_frame: Callable[[Frame], Frame] | None = None) -> RunStats:
-    """Integrate every frame of the bag; returns per-frame results and drop counts.
+def tf_buffer_of_bag(bag: str, tolerance_ns: int) -> TfBuffer:
+    """Every transform of the bag's /tf and /tf_static."""
+    buffer = TfBuffer(tolerance_ns=tolerance_ns)
+    types = bag_topics(bag)
+    tf_topics = [t for t in ("/tf", "/tf_static") if types.get(t) == TF_MESSAGE]
+    for m in read_bag(bag, tf_topics):
+        try:
+            msg = m.decode()
+        except Exception as exc:  # rosbags raises several types on undecodable CDR
+            raise BagError(f"{bag}: undecodable {m.topic} message at log time {m.log_time_ns * 1e-9:.3f} s "
+                           f"({exc.__class__.__name__})") from None
+        buffer.add_message(msg, static=m.topic == "/tf_static")
+    return buffer
 
-    `label_frame` (e.g. `Segmenter.label_frame`) adds labels to each frame before integration.
-    """
+
+class _TfPoses:
+    """Camera poses from the bag's TF tree, looked up at depth stamps."""
+
+    def __init__(self, bag: str, topics: ReplayTopics, tolerance_ns: int) -> None:
+        try:
+            self.buffer = tf_buffer_of_bag(bag, tolerance_ns)
+        except TfError as exc:
+            raise TopicError(f"{bag}: {exc}") from None
+        self.topics = topics
+        self.checked: set[tuple[str, str]] = set()
+        self.failures = 0
+        self.first_failure = ""
+
+    def lookup(self, camera_frame_id: str, stamp_ns: int) -> np.ndarray | None:
+        camera = (self.topics.camera_frame or camera_frame_id).lstrip("/")
+        if not camera:
+            raise TopicError("the depth images have no frame_id; pass --camera-frame")
+        world = (self.topics.world_frame or self.buffer.root_of(camera)).lstrip("/")
+        if (world, camera) not in self.checked:  # a broken chain is an error, not a drop per frame
+            known = self.buffer.frames
+            for name, f in (("--camera-frame", camera), ("--world-frame", world)):
+                if f not in known:
+                    raise TopicError(f"TF has no frame {f!r} ({name}); frames in /tf and /tf_static: "
+                                     f"{', '.join(sorted(known)) or 'none'}")
+            if not self.buffer.can_connect(world, camera):
+                raise TopicError(f"no TF chain from {world!r} to {camera!r}: they are in trees rooted at "
+                                 f"{self.buffer.root_of(world)!r} and {self.buffer.root_of(camera)!r} "
+                                 "(a link is missing)")
+            self.checked.add((world, camera))
+        try:
+            return self.buffer.lookup(world, camera, stamp_ns)
+        except TfError as exc:
+            self.failures += 1
+            self.first_failure = self.first_failure or str(exc)
+            return None
+
+
+def bag_frames(bag: str, topics: ReplayTopics, stats: RunStats, tolerance_s: float = 0.02,
+               max_pose_jump_m: float = 1.0, progress: bool = False) -> Iterator[Frame]:
+    """The bag's frames in log-time order, as the node assembles them; drops are added to `stats`."""
     from tqdm import tqdm
 
     want: tuple[str, ...] = ()
@@ -101,8 +171,10 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
     sync = FrameSynchronizer(int(tolerance_s * 1e9), timeout_ns=10**18, queue_size=1 << 30, want=want,
                              streams_known=True)
     pose_filter = PoseJumpFilter(max_pose_jump_m)
-    stats = RunStats()
-    roles = {topics.depth: "depth", topics.info: "info", topics.pose: "pose"}
+    roles = {topics.depth: "depth", topics.info: "info"}
+    if topics.pose is not None:
+        roles[topics.pose] = "pose"
+    tf_poses = _TfPoses(bag, topics, int(tolerance_s * 1e9)) if topics.pose_type == "tf" else None
     for name in ("color", "labels", "confidence"):
         if getattr(topics, name):
             roles[getattr(topics, name)] = name
@@ -111,9 +183,8 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
     bad = {"depth": 0}
     n_depth = sum(1 for _ in read_bag(bag, [topics.depth]))
     bar = tqdm(total=n_depth, desc="replay", unit="frame", disable=not progress)
-    t0 = time.perf_counter()
 
-    def integrate_ready(flush: bool = False) -> None:
+    def ready(flush: bool = False) -> Iterator[Frame]:
         for s in sync.poll(flush=flush):
             if not pose_filter.accept(s.stamp_ns, s.T_W_C):
                 stats.frames_dropped += 1
@@ -123,18 +194,27 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
             except FrameError:
                 stats.frames_dropped += 1
                 continue
-            if label_frame is not None:
-                frame = label_frame(frame)
-            stats.results.append(mapper.integrate(frame))
+            yield frame
 
     for m in read_bag(bag, list(roles)):
         role = roles[m.topic]
         if role == "depth":
             bar.update(1)
-        msg = m.decode()
+        try:
+            msg = m.decode()
+        except Exception as exc:  # rosbags raises several types on undecodable CDR
+            raise BagError(f"{bag}: undecodable {m.topic} message ({m.msgtype}) at log time "
+                           f"{m.log_time_ns * 1e-9:.3f} s ({exc.__class__.__name__})") from None
         try:
             if role == "depth":
-                sync.add_depth(decode.stamp_ns(msg.header), decode.depth_from_image(msg))
+                stamp = decode.stamp_ns(msg.header)
+                if tf_poses is not None:
+                    T = tf_poses.lookup(str(msg.header.frame_id), stamp)
+                    if T is None:
+                        bad["depth"] += 1
+                        continue
+                    sync.add("pose", stamp, T)
+                sync.add_depth(stamp, decode.depth_from_image(msg))
             elif role == "info":
                 sync.add_info(*decode.intrinsics_from_camera_info(msg))
             elif role == "pose":
@@ -145,12 +225,43 @@ def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 
         except decode.ConversionError:
             bad["depth"] += role == "depth"
             continue
-        integrate_ready()
+        yield from ready()
     # everything is in: match what is left (no more messages can arrive)
     sync.now_ns = 2**62
-    integrate_ready(flush=True)
+    yield from ready(flush=True)
     bar.close()
+    if tf_poses is not None and tf_poses.failures:
+        logging.getLogger("jointfusion").warning("%d depth images had no TF pose and were dropped (first: %s)",
+                                                 tf_poses.failures, tf_poses.first_failure)
+    stats.frames_dropped += sum(sync.drops.values()) + bad["depth"]
+
+
+def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 0.02, max_pose_jump_m: float = 1.0,
+           progress: bool = False, label_frame: Callable[[Frame], Frame] | None = None) -> RunStats:
+    """Integrate every frame of the bag; returns per-frame results and drop counts.
+
+    `label_frame` (e.g. `Segmenter.label_frame`) adds labels to each frame before integration.
+    """
+    stats = RunStats()
+    t0 = time.perf_counter()
+    out_of_range = 0
+    for frame in bag_frames(bag, topics, stats, tolerance_s, max_pose_jump_m, progress):
+        if label_frame is not None:
+            frame = label_frame(frame)
+        try:
+            stats.results.append(mapper.integrate(frame))
+        except MapRangeError as exc:
+            out_of_range += 1
+            if out_of_range == 1:
+                logging.getLogger("jointfusion").warning("dropped frame at %.3f s: %s", frame.stamp_ns * 1e-9, exc)
+    stats.frames_dropped += out_of_range
     stats.wall_s = time.perf_counter() - t0
-    dropped_in_sync = sum(sync.drops.values())
-    stats.frames_dropped += dropped_in_sync + bad["depth"]
     return stats
+
+
+def camera_views(bag: str, topics: ReplayTopics, tolerance_s: float = 0.02) -> Iterator[tuple[np.ndarray, np.ndarray,
+                                                                                            int, int]]:
+    """(K, T_W_C, width, height) of every frame of the bag (for culling ground truth to what was seen)."""
+    for frame in bag_frames(bag, topics, RunStats(), tolerance_s, max_pose_jump_m=float("inf")):
+        h, w = frame.depth_m.shape[-2:]
+        yield frame.K.cpu().numpy().astype(np.float64), frame.T_W_C.cpu().numpy().astype(np.float64), int(w), int(h)

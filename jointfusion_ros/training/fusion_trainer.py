@@ -34,6 +34,7 @@ from jointfusion_ros.models.fusion_nets import FusionNet, FusionNetConfig, count
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import SceneStream
+from jointfusion_ros.training.state_file import load_training_state
 
 
 @dataclass(frozen=True)
@@ -204,7 +205,7 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda u: max(0.0, 1.0 - u / n_updates) ** config.poly_power)
     step, seconds = 0, 0.0
     if resume and state_path.is_file():
-        state = torch.load(state_path, map_location=device, weights_only=True)
+        state = load_training_state(state_path, device)
         saved = FusionTrainConfig.from_json(state["config"])
         if saved.net != config.net:
             raise ValueError(f"{state_path}: the checkpoint's network {saved.net} differs from the one asked for")
@@ -220,8 +221,7 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     # 4^3 blocks: the same voxels, but far less copying per frame for the sparse rays of small images
     mcfg = MapConfig(voxel_size_m=config.voxel_size_m, truncation_m=config.net.truncation_m, device=device,
                      block_size=4, max_blocks=1_000_000)
-    icfg = IntegratorConfig(fusion=config.net.variant, n_samples=config.net.n_samples, n_tail=config.net.n_tail,
-                            kernels=config.kernels)
+    icfg = IntegratorConfig(fusion=config.net.variant, kernels=config.kernels)
     fusion = _TrainingFusion(forward, config.net.n_samples, config.net.n_tail)
     mapper = Mapper(MapperConfig(map=mcfg, integrator=icfg), load_label_map(), fusion=fusion)
     # the data stream depends on (seed, rank, step): a resumed run continues with fresh scenes

@@ -28,6 +28,7 @@ from jointfusion_ros.data.scenes import generate_scene
 from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state, segmentation_loss
 from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import TEST_SEEDS_START
+from jointfusion_ros.training.state_file import load_training_state
 
 
 @dataclass(frozen=True)
@@ -200,7 +201,7 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     net = SegNet(config.net).to(device)
     for path, modality in ((init_rgb, "rgb"), (init_depth, "depth")):
         if path:
-            st = torch.load(path, map_location=device, weights_only=True)
+            st = load_training_state(path, device)
             missing = net.load_state_dict(encoder_state(_net_from_state(st), modality), strict=False)
             assert not missing.unexpected_keys
     if init:
@@ -293,7 +294,7 @@ def make_optimizer(config: SegTrainConfig, params: list[nn.Parameter]) -> torch.
 
 def _same_net_state(path: str | Path, config: SegTrainConfig, device: str) -> dict:
     """A run's state.pt, checked to hold the network that `config` asks for."""
-    st = torch.load(path, map_location=device, weights_only=True)
+    st = load_training_state(path, device)
     if SegTrainConfig.from_json(st["config"]).net != config.net:
         raise ValueError(f"{path}: the checkpoint's network differs from the one asked for")
     return st

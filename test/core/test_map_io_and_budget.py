@@ -77,6 +77,41 @@ def test_bad_map_files_give_one_line_errors(label_map, frames, tmp_path):
     assert a.map.n_blocks == n
 
 
+@pytest.mark.parametrize("change, message", [
+    ("npy", "single .npy array"), ("vector_voxel", "voxel_size_m must be one number"),
+    ("label_30000", "labels [30000] are not in the label map"), ("nan_scores", "not finite"),
+    ("negative_weights", "negative weights"), ("float_labels", "labels has dtype float64"),
+])
+def test_map_files_are_validated_on_load(label_map, frames, tmp_path, change, message):
+    """Labels 30000, NaN scores or negative weights used to load and reach the mesh; a .npy or a
+    vector voxel size raised a TypeError."""
+    a = make_mapper(label_map)
+    a.integrate(frames[0])
+    a.save(tmp_path / "map.npz")
+    with np.load(tmp_path / "map.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    path = tmp_path / "bad.npz"
+    if change == "npy":
+        path = tmp_path / "bad.npy"
+        np.save(path, arrays["values"])
+    else:
+        if change == "vector_voxel":
+            arrays["voxel_size_m"] = np.array([0.02, 0.02])
+        elif change == "label_30000":
+            arrays["labels"][0, 0] = 30000
+        elif change == "nan_scores":
+            arrays["scores"][0, 3] = np.nan
+        elif change == "negative_weights":
+            arrays["weights"][0, 3] = -1.0
+        elif change == "float_labels":
+            arrays["labels"] = arrays["labels"].astype(np.float64)
+        np.savez(path, **arrays)
+    m = make_mapper(label_map)
+    with pytest.raises(MapFileError, match=message.replace("[", r"\[").replace("]", r"\]")) as exc:
+        m.load(path)
+    assert "\n" not in str(exc.value) and m.map.n_blocks == 0
+
+
 def test_memory_budget_evicts_far_blocks_with_a_warning(label_map, frames, caplog):
     free = make_mapper(label_map)
     for f in frames:
@@ -225,3 +260,33 @@ def test_device_storage_and_rgb_colours(label_map):
     left, right = mesh.colors[cam_x < -0.05], mesh.colors[cam_x > 0.05]
     assert len(left) > 20 and len(right) > 20
     assert np.abs(left.astype(int) - (200, 30, 10)).max() <= 2 and np.abs(right.astype(int) - (10, 40, 220)).max() <= 2
+
+
+def test_reset_and_a_mesh_config_change_between_copy_and_publish_keep_the_mesh_state_consistent(label_map, frames):
+    """`reset()` and `set_mesh_config()` left stale chunk versions, so the next
+    `mesh_changes_since(refresh=False)` raised KeyError (a ~/reset or `ros2 param set min_weight`
+    landing between the node's lock sections made that publish fail)."""
+    from jointfusion_ros.core.config import MeshConfig
+
+    for change in ("reset", "mesh_config"):
+        m = make_mapper(label_map)
+        m.integrate(frames[0])
+        update, v1 = m.mesh_changes_since(0)
+        assert update.updated
+        job = m.begin_mesh_refresh()  # a refresh copied before the change...
+        m.integrate(frames[1])
+        if change == "reset":
+            m.reset()
+        else:
+            m.set_mesh_config(MeshConfig(min_weight=0.2))
+        m.finish_mesh_refresh(job, m.mesh.build(job))  # ...and installed after it: discarded
+        assert m.mesh_changes_since(0, refresh=False)[0].updated == {}  # a late subscriber's resend (KeyError)
+        update, v2 = m.mesh_changes_since(v1, refresh=False)
+        assert update.updated == {}
+        update, v3 = m.mesh_changes_since(v1)  # the next refresh: every old chunk goes out as removed
+        assert v3 > v1 and set(update.removed) >= set(m.mesh_changes_since(0, refresh=False)[0].updated) - set(
+            update.updated)
+        if change == "reset":
+            assert not update.updated and update.removed and m.mesh.chunks() == {}
+        else:
+            assert update.updated  # re-meshed with the new threshold

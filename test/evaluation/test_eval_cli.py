@@ -41,3 +41,27 @@ def test_eval_writes_scores_upper_bound_and_figures(tmp_path):
     for name in ("iou_per_class.png", "precision_recall.png", "topdown.png"):
         img = mpimg.imread(tmp_path / "fig" / name)
         assert img.shape[0] > 200 and img.shape[1] > 300 and img.std() > 0.05  # a real picture, not blank
+
+
+def test_eval_scores_a_point_set_and_refuses_empty_or_broken_predictions(tmp_path):
+    """The node's points.ply read as 0 vertices (rc 0, "accuracy inf"); NaN vertices gave a traceback."""
+    from jointfusion_ros.cli import main
+
+    gt = _room_mesh()
+    write_ply(tmp_path / "gt.ply", gt)
+    write_ply(tmp_path / "points.ply", _room_mesh(), with_faces=False)
+    assert main(["eval", "--gt", str(tmp_path / "gt.ply"), str(tmp_path / "points.ply"), "--samples", "20000",
+                 "--out", str(tmp_path / "s.json")]) == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["geometry"]["precision"][0] > 99 and s["semantics"]["miou"] > 95  # the vertices lie on the surface
+    empty = Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8),
+                 np.zeros(0, np.int64), np.zeros(0, np.float32))
+    write_ply(tmp_path / "empty.ply", empty)
+    bad = _room_mesh()
+    bad.vertices[5] = np.nan
+    write_ply(tmp_path / "nan.ply", bad)
+    for name, message in (("empty.ply", "the prediction is empty"), ("nan.ply", "1 of")):
+        r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "eval", "--gt", tmp_path / "gt.ply",
+                            tmp_path / name], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1

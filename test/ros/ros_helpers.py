@@ -186,3 +186,36 @@ class Listener:
         self.executor.shutdown()
         self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.context)
+
+
+class Publisher:
+    """Reliable publishers of depth, camera info and pose in the listener's context (raw CDR)."""
+
+    def __init__(self, listener: Listener) -> None:
+        from geometry_msgs.msg import PoseStamped
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image
+
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL)
+        n = listener.node
+        self.listener = listener
+        self.depth = n.create_publisher(Image, "/camera/depth/image_raw", qos)
+        self.info = n.create_publisher(CameraInfo, "/camera/depth/camera_info", qos)
+        self.pose = n.create_publisher(PoseStamped, "/camera/pose", qos)
+
+    def wait_matched(self, timeout_s: float = 15.0) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and min(p.get_subscription_count() for p in (self.depth, self.info, self.pose)) == 0:
+            self.listener.spin_until(lambda: False, 0.1)
+
+    def frame(self, f, depth_stamp=None, pose_stamp=None) -> None:  # noqa: ANN001
+        from jointfusion_ros.data.bags import TYPESTORE, camera_info, image, pose_stamped
+
+        h, w = f.depth_m.shape
+        d = np.clip(np.round(np.nan_to_num(f.depth_m) * 1000), 0, 65535).astype(np.uint16)
+        ds = f.stamp_ns if depth_stamp is None else depth_stamp
+        ps = f.stamp_ns if pose_stamp is None else pose_stamp
+        ser = TYPESTORE.serialize_cdr
+        self.info.publish(ser(camera_info(f.K, w, h, ds, "cam"), "sensor_msgs/msg/CameraInfo").tobytes())
+        self.pose.publish(ser(pose_stamped(f.T_W_C, ps, "map"), "geometry_msgs/msg/PoseStamped").tobytes())
+        self.depth.publish(ser(image(d, "16UC1", ds, "cam"), "sensor_msgs/msg/Image").tobytes())

@@ -212,3 +212,79 @@ def test_fast_marker_serialisation_matches_rclpy():
     assert len(back.markers) == 3 and back.markers[2].action == 2
     assert np.allclose([[p.x, p.y, p.z] for p in back.markers[0].points], mesh.vertices[mesh.faces.reshape(-1)])
     assert deserialize_message(mesh_marker_array_cdr({}, [], {}, 0, "map"), MarkerArray) == MarkerArray()
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0
+
+    def __call__(self) -> int:
+        return self.t
+
+
+def test_a_stamp_far_from_its_stream_is_rejected_and_does_not_block_it():
+    """A pose or a depth image stamped a day ahead used to end the node's mapping for good
+    (every later frame no_pose / out_of_order)."""
+    depth = np.ones((3, 4), np.float32)
+    day = 86_400 * 10**9
+    clock = _Clock()
+    s = FrameSynchronizer(tolerance_ns=10**7, timeout_ns=10**9, queue_size=8, clock=clock,
+                          max_stamp_jump_ns=10 * 10**9)
+    s.add_info(np.eye(3), 4, 3)
+    out = []
+    for i in range(10):
+        clock.t = i * 10**8
+        stamp = 10**12 + i * 10**8
+        if i == 3:
+            s.add("pose", stamp + day, np.eye(4))  # a future pose
+            s.add_depth(stamp + day, depth)  # and a future frame
+        s.add("pose", stamp, np.eye(4))
+        s.add_depth(stamp, depth)
+        out += s.poll()
+    assert len(out) == 10 and s.drops == {"stamp_jump": 1} and s.rejected == {"pose": 1}
+
+
+def test_three_consistent_messages_on_a_new_timeline_are_followed():
+    depth = np.ones((3, 4), np.float32)
+    clock = _Clock()
+    s = FrameSynchronizer(10**7, 10**9, 8, clock=clock, max_stamp_jump_ns=10 * 10**9)
+    s.add_info(np.eye(3), 4, 3)
+    out = []
+    for i in range(8):  # the driver restarts at i = 4 with a clock an hour behind
+        clock.t = i * 10**8
+        stamp = 10**13 + i * 10**8 - (3600 * 10**9 if i >= 4 else 0)
+        s.add("pose", stamp, np.eye(4))
+        s.add_depth(stamp, depth)
+        out += s.poll()
+    assert s.timeline_changes == {"depth": 1, "pose": 1}
+    assert len(out) == 6 and s.drops["stamp_jump"] == 2  # 0-3, then the new timeline from its third frame on
+
+
+def test_live_timeouts_count_from_arrival_and_reset_clears_the_synchroniser():
+    depth = np.ones((3, 4), np.float32)
+    clock = _Clock()
+    s = FrameSynchronizer(10**7, 10**9, 1000, clock=clock)
+    s.add_info(np.eye(3), 4, 3)
+    # a burst: 50 depth images (50 s of stamps) arrive before any pose, all within a moment
+    for i in range(50):
+        s.add_depth(i * 10**9, depth)
+    assert s.poll() == [] and not s.drops  # stamp time would have expired all but the last
+    for i in range(50):
+        s.add("pose", i * 10**9, np.eye(4))
+    assert len(s.poll()) == 50
+    assert len(s.buffers["pose"].stamps) == 1  # matched poses are forgotten
+    s.add_depth(5 * 10**9, depth)
+    assert s.drops["out_of_order"] == 1  # before ~/reset an earlier stamp is refused
+    s.add_depth(60 * 10**9, depth)  # a frame in flight at ~/reset (its pose comes after)
+    s.reset()
+    assert s.last_emitted_ns is None and len(s.pending) == 1  # frames in flight are kept
+    s.add("pose", 5 * 10**9, np.eye(4))  # an earlier timeline after ~/reset is fine
+    s.add_depth(5 * 10**9, depth)
+    s.add("pose", 60 * 10**9, np.eye(4))
+    assert [f.stamp_ns for f in s.poll()] == [5 * 10**9, 60 * 10**9]
+    # no camera info at all: depth images pushed out of a full queue say why
+    s2 = FrameSynchronizer(10, 1000, 2)
+    for i in range(4):
+        s2.add("pose", i, np.eye(4))
+        s2.add_depth(i, depth)
+    assert s2.drops == {"no_camera_info": 2}

@@ -6,13 +6,14 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from ros_helpers import Listener, NodeProcess, make_room_bag, play, random_domain, room_gt_mesh, scene_frames
 
 from jointfusion_ros.data.analytic import demo_room
-from jointfusion_ros.evaluation.metrics import mesh_scores, point_mesh_distance
+from jointfusion_ros.evaluation.metrics import mesh_scores
 
 BASE = {"voxel_size_m": 0.02, "min_weight": 0.5, "input_qos": "reliable", "mesh_rate_hz": 2.0,
         "points_rate_hz": 1.0, "occupancy_rate_hz": 1.0, "diagnostics_rate_hz": 2.0}
@@ -295,4 +296,31 @@ def test_help_and_bad_parameters_exit_cleanly(tmp_path):
     node.proc.wait(60)
     log = node.stop()
     assert node.proc.returncode == 1 and "segmentation weights not found" in log and "Traceback" not in log
-    assert point_mesh_distance is not None
+
+
+def test_a_converted_dataset_bag_feeds_the_node(room, tmp_path):
+    """`convert` output plays into the node: /tf (no tf2_msgs package here) is skipped with a line,
+    the PoseStamped, images and camera info drive the mapper."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
+    import dataset_fixtures as fx
+    from ros_helpers import room_frames
+
+    from jointfusion_ros.cli import main
+
+    fx.write_scannet_export(tmp_path / "export", room_frames(n=12, size=96))
+    assert main(["convert", "scannet", str(tmp_path / "export"), "--out", str(tmp_path / "bag"), "--hz", "5",
+                 "--quiet"]) == 0
+    domain = random_domain()
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="none")
+    try:
+        with NodeProcess(domain, params, tmp_path / "node.log") as node:
+            assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
+            r = play(tmp_path / "bag", domain)
+            assert r.returncode == 0, r.stderr
+            assert "skipping /tf: its message type tf2_msgs/msg/TFMessage" in r.stderr
+            assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
+            assert node.alive()
+    finally:
+        listener.close()

@@ -175,3 +175,33 @@ def test_replay_segments_by_default_when_the_bag_has_colour(tmp_path):
         assert mesh.n_faces > 100
         labelled[key] = float((mesh.labels > 0).mean())
     assert labelled["colour"] > 0.9 and labelled["depth_only"] == 0.0  # the shipped segmenter, or no semantics
+
+
+def test_our_bags_carry_chunk_checksums_so_damage_is_an_error(tmp_path):
+    """A bag with 1 KiB zeroed in the middle replayed with rc 0 and another map: rosbags' writer
+    stores no chunk CRC. Ours now do; the mcap library validates them."""
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    bag = make_room_bag(tmp_path / "bag", n=6, size=64)
+    mcap_file = next(bag.glob("*.mcap"))
+    with mcap_file.open("rb") as f:
+        chunks = [r for r in StreamReader(f, skip_magic=False, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and all(c.uncompressed_crc != 0 for c in chunks)
+    with mcap_file.open("rb") as f:  # another tool verifies them
+        assert sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages()) == 36
+    raw = bytearray(mcap_file.read_bytes())
+    mid = len(raw) // 2
+    raw[mid: mid + 1024] = bytes(1024)
+    mcap_file.write_bytes(bytes(raw))
+    r = jf("replay", bag, "--out", tmp_path / "o", "--fusion", "tsdf", "--quiet")
+    assert r.returncode == 2 and "checksum mismatch" in r.stderr.lower() and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_replay_checks_its_output_folder_before_mapping(bags, tmp_path):
+    (tmp_path / "file").write_text("x")
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "file" / "out", "--fusion", "tsdf", "--quiet")
+    assert r.returncode == 2 and "is a file, not a folder" in r.stderr and "Traceback" not in r.stderr
+    assert "frames integrated" not in r.stdout  # refused before the replay ran

@@ -73,3 +73,19 @@ def test_a_fine_tuning_stage_starts_from_the_whole_earlier_network(tmp_path):
     # another network's checkpoint is a one-line error
     r = _cli("train-seg", "--out", tmp_path / "c", *TINY, "--init", tmp_path / "a" / "state.pt", "--modality", "rgb")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "differs" in r.stderr
+
+
+class _Payload:
+    """Unpickling this would run a command: weights_only loading must refuse it."""
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+def test_a_malicious_state_file_is_refused_with_one_line(tmp_path):
+    torch.save({"model": _Payload()}, tmp_path / "state.pt")
+    r = _cli("train-seg", "--out", tmp_path / "x", *TINY, "--init", tmp_path / "state.pt")
+    assert r.returncode == 2 and "not a readable training state, refused" in r.stderr
+    assert "Traceback" not in r.stderr and r.stderr.count("\n") == 1

@@ -1,0 +1,110 @@
+# Replica's 101 classes (habitat/info_semantic.json class ids; Replica-Dataset) -> ScanNet-20
+# (config/labels/scannet20.yaml). Rows: [replica id, replica name, target name or null]. Ids not
+# listed, and null targets, map to 0 (unlabeled: ignored by the benchmark). A comment gives the
+# reason where the match is not by name. Used by `convert replica` (Semantic-NeRF labels) and
+# `convert-gt replica`.
+source: replica
+target: scannet20
+map:
+  - [0, other, null]
+  - [1, backpack, null]
+  - [2, base-cabinet, cabinet]
+  - [3, basket, null]
+  - [4, bathtub, bathtub]
+  - [5, beam, null]
+  - [6, beanbag, otherfurniture]  # ScanNet files bean bags under otherfurniture
+  - [7, bed, bed]
+  - [8, bench, otherfurniture]  # nyu40 has no bench class; ScanNet's tsv files benches as otherfurniture
+  - [9, bike, null]
+  - [10, bin, otherfurniture]  # trash cans are otherfurniture in ScanNet-20
+  - [11, blanket, null]
+  - [12, blinds, null]  # nyu40 blinds (13) is not a benchmark class
+  - [13, book, null]
+  - [14, bottle, null]
+  - [15, box, null]
+  - [16, bowl, null]
+  - [17, camera, null]
+  - [18, cabinet, cabinet]
+  - [19, candle, null]
+  - [20, chair, chair]
+  - [21, chopping-board, null]
+  - [22, clock, null]
+  - [23, cloth, null]
+  - [24, clothing, null]
+  - [25, coaster, null]
+  - [26, comforter, null]
+  - [27, computer-keyboard, null]
+  - [28, cup, null]
+  - [29, cushion, null]  # nyu40 pillow (18) is not a benchmark class
+  - [30, curtain, curtain]
+  - [31, ceiling, null]  # nyu40 ceiling (22) is not a benchmark class
+  - [32, cooktop, null]
+  - [33, countertop, counter]
+  - [34, desk, desk]
+  - [35, desk-organizer, null]
+  - [36, desktop-computer, null]
+  - [37, door, door]
+  - [38, exercise-ball, null]
+  - [39, faucet, null]
+  - [40, floor, floor]
+  - [41, handbag, null]
+  - [42, hair-dryer, null]
+  - [43, handrail, null]
+  - [44, indoor-plant, null]
+  - [45, knife-block, null]
+  - [46, kitchen-utensil, null]
+  - [47, lamp, null]  # nyu40 lamp (35) is not a benchmark class
+  - [48, laptop, null]
+  - [49, major-appliance, null]  # ovens and dishwashers have no benchmark class
+  - [50, mat, null]  # nyu40 floor mat (20) is not a benchmark class
+  - [51, microwave, null]
+  - [52, monitor, null]  # nyu40 television (25) is not a benchmark class
+  - [53, mouse, null]
+  - [54, nightstand, null]  # nyu40 night stand (32) is not a benchmark class
+  - [55, pan, null]
+  - [56, panel, null]
+  - [57, paper-towel, null]
+  - [58, phone, null]
+  - [59, picture, picture]
+  - [60, pillar, null]
+  - [61, pillow, null]  # nyu40 pillow (18) is not a benchmark class
+  - [62, pipe, null]
+  - [63, plant-stand, otherfurniture]  # a stand is furniture
+  - [64, plate, null]
+  - [65, pot, null]
+  - [66, rack, otherfurniture]  # racks are furniture, not shelves of books
+  - [67, refrigerator, refrigerator]
+  - [68, remote-control, null]
+  - [69, scarf, null]
+  - [70, sculpture, null]
+  - [71, shelf, bookshelf]  # nyu40 'shelves' (15) is not a benchmark class; Replica's shelves hold books and objects like ScanNet's bookshelves
+  - [72, shoe, null]
+  - [73, shower-stall, null]  # a stall is not a shower curtain
+  - [74, sink, sink]
+  - [75, small-appliance, null]
+  - [76, sofa, sofa]
+  - [77, stair, null]
+  - [78, stool, chair]  # NYUv2 files stools under chair
+  - [79, switch, null]
+  - [80, table, table]
+  - [81, table-runner, null]
+  - [82, tablet, null]
+  - [83, tissue-paper, null]
+  - [84, toilet, toilet]
+  - [85, toothbrush, null]
+  - [86, towel, null]
+  - [87, tv-screen, null]  # nyu40 television (25) is not a benchmark class
+  - [88, tv-stand, otherfurniture]  # ScanNet files tv stands as otherfurniture
+  - [89, umbrella, null]
+  - [90, utensil-holder, null]
+  - [91, vase, null]
+  - [92, vent, null]
+  - [93, wall, wall]
+  - [94, wall-cabinet, cabinet]  # kitchen wall cabinets are cabinets
+  - [95, wall-plug, null]
+  - [96, wardrobe, cabinet]  # a tall cabinet with doors: the project's cabinet class covers wardrobes
+  - [97, window, window]
+  - [98, rug, null]  # nyu40 floor mat (20) is not a benchmark class
+  - [99, logo, null]
+  - [100, bag, null]
+  - [101, set-of-clothing, null]

@@ -1,0 +1,61 @@
+"""The `~/mesh` marker stream: incremental chunk updates, stable marker ids, full resends for
+late subscribers. The mesh itself lives in the core's `MeshLayer`; this is its ROS consumer."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any
+
+from jointfusion_ros.core.mapper import Mapper
+from jointfusion_ros.ros import cdr, encode
+
+
+class MeshPublisher:
+    """Publishes the chunks changed since the last publish as one MarkerArray (raw CDR).
+
+    Args:
+        publisher: an rclpy publisher of visualization_msgs/MarkerArray.
+        frame_id: the markers' frame.
+    """
+
+    def __init__(self, publisher: Any, frame_id: str) -> None:
+        self.publisher = publisher
+        self.frame_id = frame_id
+        self.marker_ids = encode.MarkerIds()
+        self.subscribers = 0
+        self.version = 0  # the mesh version this stream has published
+        self.full_resend = False
+
+    def request_resend(self) -> None:
+        self.full_resend = True
+
+    def refresh(self, mapper: Mapper, lock: threading.Lock) -> None:
+        """Re-mesh touched chunks, holding the mapper lock only to copy and to install."""
+        with lock:
+            job = mapper.mesh.copy_dirty(mapper.map)
+        meshes = mapper.mesh.build(job)
+        with lock:
+            mapper.mesh.install(job, meshes)
+
+    def publish(self, mapper: Mapper, lock: threading.Lock, stamp_ns: int) -> int:
+        """Refresh and publish; returns the number of chunks sent (updated + removed)."""
+        subs = self.publisher.get_subscription_count()
+        resend = self.full_resend or subs > self.subscribers
+        self.subscribers, self.full_resend = subs, False
+        self.refresh(mapper, lock)
+        with lock:
+            layer = mapper.mesh
+            version = layer.version
+            update = layer.changes_since(0 if resend else self.version)
+            if resend and self.version > 0:  # also clear chunks the new subscriber never saw removed
+                update = dataclasses.replace(update, removed=layer.changes_since(self.version).removed)
+        self.version = version
+        if not update.updated and not update.removed:
+            return 0
+        for key in list(update.updated) + list(update.removed):
+            self.marker_ids.get(key)
+        raw = cdr.mesh_marker_array_cdr(update.updated, update.removed, self.marker_ids.known(), stamp_ns,
+                                        self.frame_id)
+        self.publisher.publish(raw)
+        return len(update.updated) + len(update.removed)

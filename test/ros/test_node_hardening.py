@@ -1,0 +1,153 @@
+"""The node against a hostile user: bursts with the lossless recipe, stamps far in the future,
+two signals, bad parameters and output paths (DDS on loopback, a random domain per test)."""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+from ros_helpers import Listener, NodeProcess, Publisher, random_domain, room_frames
+
+BASE = {"voxel_size_m": 0.05, "fusion": "tsdf", "semantics": "none", "min_weight": 0.5, "diagnostics_rate_hz": 4.0,
+        "mesh_rate_hz": 0.5, "points_rate_hz": 0.0, "occupancy_rate_hz": 0.0}
+DAY_NS = 86_400 * 10**9
+
+
+def _counts(listener: Listener) -> tuple[int, int]:
+    d = listener.diagnostics
+    return int(d.get("frames_integrated", 0)), int(d.get("frames_dropped", 0))
+
+
+@pytest.fixture
+def live(tmp_path):
+    """(listener, publisher, start(params) -> NodeProcess); everything is closed afterwards."""
+    domain = random_domain()
+    listener = Listener(domain)
+    listener.subscribe_outputs()
+    pub = Publisher(listener)
+    nodes = []
+
+    def start(params: dict) -> NodeProcess:
+        node = NodeProcess(domain, dict(BASE, **params), tmp_path / f"node{len(nodes)}.log")
+        nodes.append(node)
+        assert listener.spin_until(lambda: bool(listener.diagnostics), 40), f"node not discovered\n{node.stop()}"
+        pub.wait_matched()
+        return node
+
+    yield listener, pub, start
+    for node in nodes:
+        node.stop()
+    listener.close()
+
+
+def test_a_burst_with_the_lossless_recipe_integrates_every_frame(live):
+    """queue_policy all + reliable inputs: 200 frames published at once are all integrated (it was
+    12 integrated, 3 counted, 185 lost)."""
+    listener, pub, start = live
+    node = start({"queue_policy": "all", "input_qos": "reliable"})
+    frames = room_frames(n=200, size=32, period_ns=50_000_000, with_semantics=False)
+    for f in frames:
+        pub.frame(f)
+    assert listener.spin_until(lambda: sum(_counts(listener)) >= 200, 90), listener.diagnostics
+    listener.spin_until(lambda: False, 1.0)
+    assert _counts(listener) == (200, 0), listener.diagnostics
+    assert node.alive()
+
+
+def test_stamps_a_day_ahead_are_dropped_and_counted_and_reset_clears_the_synchroniser(live):
+    """A future pose made every later frame no_pose, a future frame every later one out_of_order,
+    and ~/reset did not help."""
+    listener, pub, start = live
+    node = start({"queue_policy": "all", "input_qos": "reliable"})
+    frames = room_frames(n=24, size=32, period_ns=100_000_000, with_semantics=False)  # 0.29 m apart
+    for i, f in enumerate(frames[:6]):
+        if i == 2:
+            pub.frame(f, pose_stamp=f.stamp_ns + DAY_NS)  # a future pose (its frame then has no pose)
+        elif i == 4:
+            pub.frame(f, depth_stamp=f.stamp_ns + DAY_NS, pose_stamp=f.stamp_ns + DAY_NS)  # a future frame
+        else:
+            pub.frame(f)
+        listener.spin_until(lambda: False, 0.1)
+    assert listener.spin_until(lambda: _counts(listener) == (4, 2), 20), \
+        {k: v for k, v in listener.diagnostics.items() if "drop" in k or "err" in k}
+    d = listener.diagnostics
+    assert d["dropped_no_pose"] == "1" and d["dropped_stamp_jump"] == "1" and d["errors_stamp_jump_pose"] == "2"
+    # ~/reset: the map and the synchroniser start over; an earlier timeline is accepted again
+    assert listener.trigger("/mapper/reset").success
+    for f in frames[:6]:
+        pub.frame(f)
+        listener.spin_until(lambda: False, 0.1)
+    assert listener.spin_until(lambda: _counts(listener)[0] == 10, 20), \
+        {k: v for k, v in listener.diagnostics.items() if "drop" in k or "err" in k}
+    assert node.alive()
+
+
+def test_a_second_sigint_still_saves_the_map(live, tmp_path):
+    listener, pub, start = live
+    out = tmp_path / "saved"
+    node = start({"queue_policy": "all", "input_qos": "reliable", "save_on_shutdown": True, "output_dir": str(out)})
+    for f in room_frames(n=10, size=32, period_ns=100_000_000, with_semantics=False):
+        pub.frame(f)
+    assert listener.spin_until(lambda: _counts(listener)[0] == 10, 30), listener.diagnostics
+    node.proc.send_signal(signal.SIGINT)
+    time.sleep(0.5)
+    node.proc.send_signal(signal.SIGINT)
+    node.proc.wait(60)
+    log = node.stop()
+    assert (out / "mesh.ply").is_file() and (out / "map.npz").is_file(), log
+    assert "Traceback" not in log and "terminate called" not in log and "map saved" in log
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"output_dir": "FILE/map"}, "is a file, not a folder"),
+    ({"output_dir": "/"}, "root folder"),
+    ({"voxel_size_m": -1}, "voxel_size_m"),
+    ({"voxel_size_m": "abc"}, "voxel_size_m must be a float"),
+    ({"device": "tpu"}, "device must be cpu, cuda or cuda:N"),
+    ({"queue_size": 0}, "queue_size must be positive"),
+    ({"input_qos": "fast"}, "input_qos must be one of sensor, reliable"),
+    ({"pose_type": "tf"}, "pose_type must be one of pose, odometry"),
+])
+def test_bad_parameters_and_output_paths_are_refused_at_start(tmp_path, params, message):
+    (tmp_path / "FILE").write_text("a regular file")
+    params = {k: (str(tmp_path / v) if isinstance(v, str) and v.startswith("FILE") else v) for k, v in params.items()}
+    node = NodeProcess(random_domain(), dict(BASE, **params), tmp_path / "node.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and message in log and "Traceback" not in log, log
+    assert sum("mapper: error:" in line for line in log.splitlines()) == 1
+
+
+def test_unknown_parameters_are_warned_about_and_run_time_values_are_validated(live):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    listener, pub, start = live
+    node = start({"voxel_sise_m": 0.02})
+    client = listener.node.create_client(SetParameters, "/mapper/set_parameters")
+    assert client.wait_for_service(timeout_sec=20)
+
+    def set_one(name: str, value: object) -> bool:
+        v = ParameterValue()
+        if isinstance(value, str):
+            v.type, v.string_value = ParameterType.PARAMETER_STRING, value
+        else:
+            v.type, v.double_value = ParameterType.PARAMETER_DOUBLE, float(value)
+        future = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=v)]))
+        assert listener.spin_until(future.done, 20)
+        return future.result().results[0].successful
+
+    assert not set_one("sync_tolerance_s", -1.0)
+    assert not set_one("occupancy_resolution_m", 0.0)
+    assert not set_one("world_frame", "")
+    assert not set_one("max_pose_jump_m", math.nan)
+    assert not set_one("min_weight", "heavy")
+    assert set_one("min_weight", 1.5)
+    for f in room_frames(n=4, size=32, period_ns=100_000_000, with_semantics=False):
+        pub.frame(f)
+    assert listener.spin_until(lambda: _counts(listener)[0] >= 1, 30), listener.diagnostics  # still mapping
+    log = node.stop()
+    assert "unknown parameter voxel_sise_m (did you mean voxel_size_m?)" in log
