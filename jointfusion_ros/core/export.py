@@ -85,3 +85,29 @@ def ply_bytes(mesh: Mesh, with_faces: bool = True) -> bytes:
 def write_ply(path: str | Path, mesh: Mesh, with_faces: bool = True) -> None:
     """Write `mesh.ply` (with faces) or `points.ply` (vertices only), atomically."""
     atomic_write_bytes(path, ply_bytes(mesh, with_faces))
+
+
+def triangulate_polygons(faces: list[np.ndarray], n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """A PLY file's polygon faces as (T, 3) int64 triangles (fans: a quad [a, b, c, d] gives
+    [a, b, c] and [a, c, d]), in face order, and the (T,) index of each triangle's face.
+
+    Raises:
+        ValueError: an index outside the `n_vertices` vertices.
+    """
+    lengths = np.fromiter((len(f) for f in faces), np.int64, len(faces))
+    tris, src = [], []
+    for n in np.unique(lengths):
+        if n < 3:
+            continue
+        ks = np.nonzero(lengths == n)[0]
+        block = np.stack([faces[k] for k in ks]).astype(np.int64)  # (F_n, n)
+        for j in range(1, n - 1):
+            tris.append(block[:, [0, j, j + 1]])
+            src.append(ks)
+    if not tris:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    order = np.argsort(np.concatenate(src), kind="stable")
+    triangles, source = np.concatenate(tris)[order], np.concatenate(src)[order]
+    if triangles.min() < 0 or triangles.max() >= n_vertices:
+        raise ValueError(f"face indices outside the {n_vertices} vertices")
+    return triangles, source

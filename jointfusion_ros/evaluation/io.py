@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jointfusion_ros.core.export import triangulate_polygons
 from jointfusion_ros.core.meshing import Mesh
 
 
@@ -43,16 +44,10 @@ def read_labelled_ply(path: str | Path) -> Mesh:
             raw = ply["face"]["vertex_indices"]
         except (KeyError, ValueError):
             raise MeshFileError(f"{path}: faces without vertex_indices") from None
-        tris = []
-        for size in sorted({len(f) for f in raw}):
-            group = np.stack([np.asarray(f, np.int64) for f in raw if len(f) == size]) if size >= 3 else None
-            if group is not None:
-                tris += [group[:, [0, j, j + 1]] for j in range(1, size - 1)]
-        if tris:
-            faces = np.concatenate(tris)
-            if faces.min() < 0 or faces.max() >= n:
-                raise MeshFileError(f"{path}: face indices outside the {n} vertices")
-            faces = faces.astype(np.int32)
+        try:
+            faces = triangulate_polygons([np.asarray(f) for f in raw], n)[0].astype(np.int32)
+        except ValueError as exc:
+            raise MeshFileError(f"{path}: {exc}") from None
     labels = np.asarray(v["label"], np.int64) if "label" in names else np.zeros(n, np.int64)
     conf = np.asarray(v["confidence"], np.float32) if "confidence" in names else np.zeros(n, np.float32)
     colors = np.zeros((n, 3), np.uint8)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from jointfusion_ros.core.export import triangulate_polygons
 from jointfusion_ros.core.labels import LabelMap
 from jointfusion_ros.core.meshing import Mesh
 from jointfusion_ros.data.datasets.sequence import DatasetError
@@ -79,25 +80,11 @@ def _vertices_faces(ply, path: Path) -> tuple[np.ndarray, list[np.ndarray], np.n
 
 
 def triangulate(faces: list[np.ndarray], n_vertices: int, path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Polygon faces -> (T, 3) triangles (fans: a quad [a,b,c,d] gives [a,b,c], [a,c,d]) and, per
-    triangle, the index of its source face."""
-    lengths = np.fromiter((len(f) for f in faces), np.int64, len(faces))
-    tris, src = [], []
-    for n in np.unique(lengths):
-        if n < 3:
-            continue
-        ks = np.nonzero(lengths == n)[0]
-        block = np.stack([faces[k] for k in ks]).astype(np.int64)  # (F_n, n)
-        for j in range(1, n - 1):
-            tris.append(block[:, [0, j, j + 1]])
-            src.append(ks)
-    order = np.argsort(np.concatenate(src), kind="stable") if src else np.zeros(0, np.int64)
-    tris = np.concatenate(tris)[order] if tris else np.zeros((0, 3), np.int64)
-    src = np.concatenate(src)[order] if src else np.zeros(0, np.int64)
-    tri = tris
-    if len(tri) and (tri.min() < 0 or tri.max() >= n_vertices):
-        raise DatasetError(f"{path}: face indices outside the {n_vertices} vertices")
-    return tri, src
+    """`triangulate_polygons`, with a one-line error naming the file."""
+    try:
+        return triangulate_polygons(faces, n_vertices)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {exc}") from None
 
 
 def split_by_face_label(vertices: np.ndarray, triangles: np.ndarray, face_labels: np.ndarray
