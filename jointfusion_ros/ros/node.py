@@ -121,6 +121,8 @@ class MapperNode(Node):
         self.frame_times: collections.deque[float] = collections.deque(maxlen=50)
         self.latencies_ms: collections.deque[float] = collections.deque(maxlen=50)
         self.last_warn: dict[str, float] = {}
+        self.camera_frame: str | None = None  # the first image's frame_id: all images should share it
+        self.frame_warned: set[tuple[str, str]] = set()
 
         # one group per input and per output: a burst of depth images never starves the pose
         # stream (each callback runs in order with itself), a slow mesh update never the others
@@ -213,8 +215,22 @@ class MapperNode(Node):
                 self._warn(f"rejected_{stream}", f"ignored a {stream} message stamped far from its stream "
                            "(max_stamp_jump_s)", n)
 
+    def _check_frame(self, stream: str, frame_id: str, expected: str | None) -> None:
+        """Warn once per stream and frame when a message's frame_id is not the one the map assumes
+        (the node does no TF: a pose in `odom` is used as if it were in `world_frame`)."""
+        frame_id = frame_id.lstrip("/")
+        if expected is None:  # images: all in the depth image's frame
+            expected = self.camera_frame = self.camera_frame or frame_id
+        if frame_id != expected and (stream, frame_id) not in self.frame_warned:
+            self.frame_warned.add((stream, frame_id))
+            self.errors[f"frame_mismatch_{stream}"] += 1
+            what = "world_frame" if stream == "pose" else "the depth image's frame"
+            self.get_logger().warning(f"{stream} messages are in frame {frame_id!r}, but {what} is {expected!r}: used "
+                                      "as they are (the node does not transform between frames)")
+
     def _on_depth(self, msg: Image) -> None:
         self.received["depth"] += 1
+        self._check_frame("depth", msg.header.frame_id, None)
         try:
             depth = decode.depth_from_image(msg)
             stamp = decode.stamp_ns(msg.header)
@@ -230,6 +246,7 @@ class MapperNode(Node):
 
     def _on_info(self, msg: CameraInfo) -> None:
         self.received["camera_info"] += 1
+        self._check_frame("camera_info", msg.header.frame_id, None)
         try:
             K, w, h = decode.intrinsics_from_camera_info(msg)
         except decode.ConversionError as exc:
@@ -251,14 +268,17 @@ class MapperNode(Node):
             self._poll_sync()
 
     def _on_pose(self, msg: PoseStamped) -> None:
+        self._check_frame("pose", msg.header.frame_id, self.p["world_frame"].lstrip("/"))
         self._add_pose(decode.stamp_ns(msg.header), msg.pose)
 
     def _on_odometry(self, msg: Odometry) -> None:
+        self._check_frame("pose", msg.header.frame_id, self.p["world_frame"].lstrip("/"))
         self._add_pose(decode.stamp_ns(msg.header), msg.pose.pose)
 
     def _image_cb(self, stream: str, convert: Callable[[Any], Any]) -> Callable[[Image], None]:
         def callback(msg: Image) -> None:
             self.received[stream] += 1
+            self._check_frame(stream, msg.header.frame_id, None)
             try:
                 pixels = convert(msg)
             except decode.ConversionError as exc:  # the frame goes on without it: not a dropped frame

@@ -208,7 +208,7 @@ class Publisher:
         while time.monotonic() < end and min(p.get_subscription_count() for p in (self.depth, self.info, self.pose)) == 0:
             self.listener.spin_until(lambda: False, 0.1)
 
-    def frame(self, f, depth_stamp=None, pose_stamp=None) -> None:  # noqa: ANN001
+    def frame(self, f, depth_stamp=None, pose_stamp=None, pose_frame="map") -> None:  # noqa: ANN001
         from jointfusion_ros.data.bags import TYPESTORE, camera_info, image, pose_stamped
 
         h, w = f.depth_m.shape
@@ -217,5 +217,5 @@ class Publisher:
         ps = f.stamp_ns if pose_stamp is None else pose_stamp
         ser = TYPESTORE.serialize_cdr
         self.info.publish(ser(camera_info(f.K, w, h, ds, "cam"), "sensor_msgs/msg/CameraInfo").tobytes())
-        self.pose.publish(ser(pose_stamped(f.T_W_C, ps, "map"), "geometry_msgs/msg/PoseStamped").tobytes())
+        self.pose.publish(ser(pose_stamped(f.T_W_C, ps, pose_frame), "geometry_msgs/msg/PoseStamped").tobytes())
         self.depth.publish(ser(image(d, "16UC1", ds, "cam"), "sensor_msgs/msg/Image").tobytes())

@@ -151,3 +151,16 @@ def test_unknown_parameters_are_warned_about_and_run_time_values_are_validated(l
     assert listener.spin_until(lambda: _counts(listener)[0] >= 1, 30), listener.diagnostics  # still mapping
     log = node.stop()
     assert "unknown parameter voxel_sise_m (did you mean voxel_size_m?)" in log
+
+
+def test_a_pose_in_another_frame_than_world_frame_is_warned_about(live):
+    """A pose in `odom` while world_frame is `map` was accepted without a word."""
+    listener, pub, start = live
+    node = start({"queue_policy": "all", "input_qos": "reliable"})
+    for f in room_frames(n=24, size=32, period_ns=100_000_000, with_semantics=False)[:4]:
+        pub.frame(f, pose_frame="odom")
+    assert listener.spin_until(lambda: _counts(listener)[0] == 4, 20), listener.diagnostics
+    assert listener.diagnostics.get("errors_frame_mismatch_pose") == "1"  # once, not per message
+    log = node.stop()
+    assert "pose messages are in frame 'odom', but world_frame is 'map'" in log
+
