@@ -22,6 +22,10 @@ class TfError(LookupError):
     """A transform that the buffer cannot give (one line: which frames, which stamp, why)."""
 
 
+class TfTimeError(TfError):
+    """The frames are connected, but a link of the chain has no sample near the stamp."""
+
+
 @dataclass
 class _Link:
     parent: str
@@ -159,7 +163,7 @@ class TfBuffer:
             T_p_c = link.at(stamp_ns, self.tolerance_ns)
             if T_p_c is None:
                 first, last = link.stamps[0], link.stamps[-1]
-                raise TfError(f"no transform {link.parent} -> {child} at {stamp_ns * 1e-9:.3f} s "
+                raise TfTimeError(f"no transform {link.parent} -> {child} at {stamp_ns * 1e-9:.3f} s "
                               f"(the link has stamps {first * 1e-9:.3f} .. {last * 1e-9:.3f} s)")
             T = T_p_c @ T
         return T
@@ -168,7 +172,8 @@ class TfBuffer:
         """T_target_source (4, 4): maps points in `source` coordinates to `target` coordinates.
 
         Raises:
-            TfError: the frames are not connected, or a link on the chain has no sample near the stamp.
+            TfTimeError: a link on the chain has no sample near the stamp.
+            TfError: the frames are unknown or not connected.
         """
         target, source = target.lstrip("/"), source.lstrip("/")
         if target == source:

@@ -40,7 +40,7 @@ from jointfusion_ros.outputs import check_output_dir, write_outputs
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.ros import decode, encode
 from jointfusion_ros.ros.mesh_publisher import MeshPublisher
-from jointfusion_ros.ros.params import PARAMS, coerce, help_text, mapper_config_from, unknown_names, validate
+from jointfusion_ros.ros.params import PARAMS, coerce, help_text, unknown_names, validate
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -71,8 +71,7 @@ class MapperNode(Node):
             self.get_logger().warning(f"unknown parameter {name}: ignored")
         self.p = coerce({p.name: self.get_parameter(p.name).value for p in PARAMS})
         try:
-            validate(self.p)
-            config = mapper_config_from(self.p)
+            config = validate(self.p)
             check_output_dir(self.p["output_dir"])
         except (ValueError, TypeError, RuntimeError) as exc:  # torch.device raises RuntimeError
             raise StartupError(f"bad parameter: {exc}") from None
@@ -456,8 +455,7 @@ class MapperNode(Node):
                 new[prm.name] = prm.value
         new = coerce(new)
         try:
-            validate(new)
-            mesh = mapper_config_from(new).mesh
+            mesh = validate(new).mesh
             if new["output_dir"] != self.p["output_dir"]:
                 check_output_dir(new["output_dir"])
         except (ValueError, TypeError) as exc:

@@ -159,9 +159,9 @@ def unknown_names(names: Any) -> list[str]:
     return out
 
 
-def validate(values: dict[str, Any]) -> None:
+def validate(values: dict[str, Any]) -> MapperConfig:
     """Check the parameter values the core does not check itself (types, ranges, choices), and
-    that they build a core configuration.
+    build the core configuration from them (which runs the core's own checks).
 
     Raises:
         ValueError: one line naming the parameter, its value and what it must be.
@@ -198,7 +198,7 @@ def validate(values: dict[str, Any]) -> None:
 
     if "device" in values and not re.fullmatch(r"cpu|cuda(:\d+)?", str(values["device"])):
         raise ValueError(f"device must be cpu, cuda or cuda:N, got {values['device']!r}")
-    mapper_config_from(values)  # the core's own checks (voxel size, block size, fusion, ...)
+    return mapper_config_from(values)
 
 
 def help_text() -> str:

@@ -17,7 +17,7 @@ import numpy as np
 from jointfusion_ros.core.frame import Frame, FrameError
 from jointfusion_ros.core.mapper import Mapper, MapRangeError
 from jointfusion_ros.data.bags import CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagError, bag_topics, read_bag
-from jointfusion_ros.data.tf_buffer import TfBuffer, TfError
+from jointfusion_ros.data.tf_buffer import TfBuffer, TfError, TfTimeError
 from jointfusion_ros.outputs import RunStats
 from jointfusion_ros.ros import decode
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
@@ -129,32 +129,28 @@ class _TfPoses:
         except TfError as exc:
             raise TopicError(f"{bag}: {exc}") from None
         self.topics = topics
-        self.checked: set[tuple[str, str]] = set()
         self.failures = 0
         self.first_failure = ""
 
     def lookup(self, camera_frame_id: str, stamp_ns: int) -> np.ndarray | None:
+        """T_world_camera at the stamp, or None (counted) where a link has no sample near it.
+
+        Raises:
+            TopicError: unknown frames or a broken chain (an error for the whole bag, not a drop).
+        """
         camera = (self.topics.camera_frame or camera_frame_id).lstrip("/")
         if not camera:
             raise TopicError("the depth images have no frame_id; pass --camera-frame")
         world = (self.topics.world_frame or self.buffer.root_of(camera)).lstrip("/")
-        if (world, camera) not in self.checked:  # a broken chain is an error, not a drop per frame
-            known = self.buffer.frames
-            for name, f in (("--camera-frame", camera), ("--world-frame", world)):
-                if f not in known:
-                    raise TopicError(f"TF has no frame {f!r} ({name}); frames in /tf and /tf_static: "
-                                     f"{', '.join(sorted(known)) or 'none'}")
-            if not self.buffer.can_connect(world, camera):
-                raise TopicError(f"no TF chain from {world!r} to {camera!r}: they are in trees rooted at "
-                                 f"{self.buffer.root_of(world)!r} and {self.buffer.root_of(camera)!r} "
-                                 "(a link is missing)")
-            self.checked.add((world, camera))
         try:
             return self.buffer.lookup(world, camera, stamp_ns)
-        except TfError as exc:
+        except TfTimeError as exc:
             self.failures += 1
             self.first_failure = self.first_failure or str(exc)
             return None
+        except TfError as exc:
+            raise TopicError(f"{exc} (world frame {world!r}, camera frame {camera!r}; --world-frame, "
+                             "--camera-frame)") from None
 
 
 def bag_frames(bag: str, topics: ReplayTopics, stats: RunStats, tolerance_s: float = 0.02,

@@ -148,6 +148,7 @@ class FrameSynchronizer:
         if new_timeline:
             self.timeline_changes[stream] += 1
             if stream == "depth":  # the whole input restarted on another clock: start over
+                self.drops["stamp_jump"] += len(self.pending)  # the old timeline's waiting frames
                 self.pending.clear()
                 self.last_emitted_ns = None
                 self.now_ns = stamp

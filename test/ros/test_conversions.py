@@ -288,3 +288,16 @@ def test_live_timeouts_count_from_arrival_and_reset_clears_the_synchroniser():
         s2.add("pose", i, np.eye(4))
         s2.add_depth(i, depth)
     assert s2.drops == {"no_camera_info": 2}
+
+
+def test_frames_still_waiting_when_the_depth_stream_changes_timeline_are_counted():
+    depth = np.ones((3, 4), np.float32)
+    clock = _Clock()
+    s = FrameSynchronizer(10**7, 10**9, 8, clock=clock, max_stamp_jump_ns=10 * 10**9)
+    s.add_info(np.eye(3), 4, 3)
+    s.add_depth(10**13, depth)  # waits for its pose, which never comes
+    for i in range(1, 4):  # the driver restarts an hour behind: the third message starts the new timeline
+        clock.t = i * 10**8
+        s.add_depth(10**13 - 3600 * 10**9 + i * 10**8, depth)
+    assert s.timeline_changes["depth"] == 1
+    assert s.drops["stamp_jump"] == 2 + 1 and len(s.pending) == 1  # two rejected, one left waiting, counted
