@@ -14,7 +14,7 @@ import numpy as np
 from jointfusion_ros.core.config import LABEL_UPDATES, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.kernel_runtime import KernelError
-from jointfusion_ros.core.mapper import Mapper, MapFileError
+from jointfusion_ros.core.mapper import MapFileError
 from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.data import analytic
 from jointfusion_ros.outputs import check_output_dir, stage_table, write_outputs
@@ -47,13 +47,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from jointfusion_ros.data.bags import write_bag
     from jointfusion_ros.data.noise import noise_preset
     from jointfusion_ros.data.scenes import generate_scene
-    from jointfusion_ros.models.checkpoint import CheckpointError
-    from jointfusion_ros.models.factory import make_fusion
+    from jointfusion_ros.pipeline import PipelineError, build_pipeline
     from jointfusion_ros.ros.replay import detect_topics, replay
 
     out = check_output_dir(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    label_map = load_label_map()
     scene = generate_scene(args.seed, n_frames=args.frames)
     K = analytic.pinhole(args.size, args.size, 90.0)
     noise = noise_preset(args.noise)
@@ -70,11 +68,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     config = MapperConfig(map=MapConfig(voxel_size_m=args.voxel_size), integrator=IntegratorConfig(fusion=args.fusion),
                           mesh=MeshConfig(min_weight=args.min_weight))
     try:
-        mapper = Mapper(config, label_map, fusion=make_fusion(config))
-    except CheckpointError as exc:
+        pipeline = build_pipeline(config, semantics="topic")
+    except PipelineError as exc:
         raise CliError(str(exc)) from None
+    mapper = pipeline.mapper
     with reproducible():
-        stats = replay(str(bag), mapper, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
+        stats = replay(str(bag), pipeline, detect_topics(str(bag), semantics="topic"), progress=sys.stderr.isatty())
     paths = write_outputs(mapper, out, stats)
     mesh = mapper.extract_mesh()
     if mesh.n_vertices == 0:
@@ -173,8 +172,7 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from jointfusion_ros.data.bags import BagError
-    from jointfusion_ros.models.checkpoint import CheckpointError
-    from jointfusion_ros.models.factory import make_fusion
+    from jointfusion_ros.pipeline import PipelineError, build_pipeline
     from jointfusion_ros.ros.replay import detect_topics, replay
 
     if not Path(args.bag).exists():
@@ -189,33 +187,29 @@ def cmd_replay(args: argparse.Namespace) -> int:
             if not topics.color:
                 logging.getLogger("jointfusion").info("no colour image topic: mapping without semantics")
         config = MapperConfig(
-            map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device),
+            map=MapConfig(voxel_size_m=args.voxel_size, truncation_m=args.truncation, device=args.device,
+                          origin_m=tuple(args.map_origin)),
             integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update,
                                         classic_mode=args.classic_mode, kernels=args.kernels,
                                         fusion_resolution=args.fusion_resolution),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
-        mapper = Mapper(config, load_label_map(args.label_map), fusion=make_fusion(config, args.checkpoint))
-        if mapper.fusion_semantics and args.semantics == "none":
-            logging.getLogger("jointfusion").warning(
-                "fusion %s takes a semantic input, but --semantics is none: it will see every pixel as unlabeled",
-                args.fusion)
-        label_frame = None
-        if args.semantics == "net":
-            from jointfusion_ros.models.segmenter import Segmenter
-
-            label_frame = Segmenter(source=args.seg_checkpoint or "light", device=args.device,
-                                    flip=args.seg_flip).label_frame
+        pipeline = build_pipeline(config, args.label_map, args.checkpoint, args.semantics, args.seg_checkpoint,
+                                  args.seg_flip)
         with reproducible():  # bit-identical maps from run to run
-            stats = replay(args.bag, mapper, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
-                           label_frame=label_frame)
-    except (BagError, CheckpointError) as exc:
+            stats = replay(args.bag, pipeline, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
+                           skip_corrupt=args.skip_corrupt)
+    except (BagError, PipelineError) as exc:
         raise CliError(str(exc)) from None
+    mapper = pipeline.mapper
     write_outputs(mapper, args.out, stats)
     summary = stats.summary(mapper)
-    print(f"{summary['frames_processed']} frames integrated, {summary['frames_dropped']} dropped, "
-          f"{summary['fps_integration']:.2f} frames/s; outputs in {args.out}/")
+    dropped = ", ".join(f"{k}: {v}" for k, v in summary["dropped"].items())
+    skipped = ", ".join(f"{k}: {v}" for k, v in summary["errors"].items())
+    print(f"{summary['frames_processed']} frames integrated, {summary['frames_dropped']} dropped"
+          f"{f' ({dropped})' if dropped else ''}, {summary['fps_integration']:.2f} frames/s"
+          f"{f'; messages left out: {skipped}' if skipped else ''}; outputs in {args.out}/")
     return 0
 
 
@@ -336,6 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="--pose-source tf: the fixed frame (default: the root of the camera's TF tree)")
     rep.add_argument("--camera-frame", default=None,
                      help="--pose-source tf: the camera's optical frame (default: the depth image's frame_id)")
+    rep.add_argument("--map-origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                     help="world position of the map origin in metres (as the node's map_origin_m): poses far from "
+                          "the world origin (UTM) keep full precision; outputs stay in world coordinates")
+    rep.add_argument("--skip-corrupt", action="store_true",
+                     help="skip and count undecodable messages and MCAP chunks that fail their checksum "
+                          "(default: stop with an error naming them)")
     rep.add_argument("--quiet", action="store_true", help="no progress bar")
     rep.set_defaults(func=cmd_replay)
 

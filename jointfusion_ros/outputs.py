@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +20,8 @@ class RunStats:
     results: list[IntegrationResult] = field(default_factory=list)
     frames_dropped: int = 0
     wall_s: float = 0.0
+    drops: Counter[str] = field(default_factory=Counter)  # lost frames by reason (the node's dropped_*)
+    errors: Counter[str] = field(default_factory=Counter)  # messages left out by reason (errors_*)
 
     def summary(self, mapper: Mapper) -> dict:
         stage_names = [f for f in StageTimings.__dataclass_fields__]
@@ -30,6 +33,8 @@ class RunStats:
         return {
             "frames_processed": len(self.results),
             "frames_dropped": self.frames_dropped,
+            "dropped": dict(sorted(self.drops.items())),
+            "errors": dict(sorted(self.errors.items())),
             "median_stage_ms": medians,
             "fps_integration": (len(self.results) / total_s) if total_s > 0 else 0.0,
             "fps_wall": (len(self.results) / self.wall_s) if self.wall_s > 0 else 0.0,
@@ -76,8 +81,8 @@ def write_outputs(mapper: Mapper, out_dir: str | Path, stats: RunStats | None = 
         "labels": out / "labels.json",
         "map": out / "map.npz",
     }
-    write_ply(paths["mesh"], mesh, with_faces=True)
-    write_ply(paths["points"], mesh, with_faces=False)
+    write_ply(paths["mesh"], mesh, with_faces=True, origin_m=mapper.origin_m)  # world coordinates
+    write_ply(paths["points"], mesh, with_faces=False, origin_m=mapper.origin_m)
     atomic_write_bytes(paths["labels"], json.dumps(mapper.label_map.to_dict(), indent=1).encode())
     mapper.save(paths["map"])
     if stats is not None:

@@ -77,6 +77,9 @@ class BlockMap:
         self.storage_device = self.compute_device if on_device else torch.device("cpu")
         self._pin = (not on_device) and self.compute_device.type == "cuda"
         self._value_dtype = torch.float16 if config.storage_dtype == "float16" else torch.float32
+        # blocks count as changed (for meshing) only where an update can move the mesh: see dirty_rule
+        self.dirty_min_weight = 0.0  # the mesh's outlier threshold (the Mapper sets it)
+        self.dirty_near_m = 0.999 * config.truncation_m  # |tsdf| below: inside the band, not capped free space
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -167,8 +170,7 @@ class BlockMap:
         new_slots = self._take_slots(n_missing)
         self._init_slots(new_slots)
         self.block_coords[new_slots] = coords[missing]
-        self.active[new_slots] = True
-        self.dirty[new_slots] = True
+        self.active[new_slots] = True  # not dirty: an empty block changes no mesh
         slots[missing] = new_slots
         self._insert_keys(pack_block_keys(coords[missing]), new_slots)
         return AllocationResult(slots, n_missing, n_evicted)
@@ -239,6 +241,37 @@ class BlockMap:
         self.dirty[:] = False
         return dirty, evicted
 
+    def mark_changed(self, slots: torch.Tensor) -> None:
+        """Blocks at (M,) slots count as changed (for meshing)."""
+        self.dirty[slots.to(self.dirty.device)] = True
+
+    def dirty_rule(self, slots: torch.Tensor, values: torch.Tensor, weights: torch.Tensor, labels: torch.Tensor,
+                   scores: torch.Tensor, colors: torch.Tensor) -> torch.Tensor:
+        """Which of the blocks at (M,) slots an update to the given stored-dtype rows changes for the
+        mesh (the eager twin of the kernels' `mesh_relevant`): a voxel whose weight crossed
+        `dirty_min_weight`, or one at or above it with |tsdf| < `dirty_near_m` before or after
+        whose value, label, score or colour changed. Free-space carving (capped values) and
+        voxels below the outlier threshold re-mesh nothing.
+
+        Args:
+            slots: (M,) int64 slots; the other arguments are the new (M, B^3[, 3]) rows.
+
+        Returns:
+            (M,) bool.
+        """
+        idx = slots.to(self.storage_device)
+        dev = values.device
+        w_old, w_new = self.weights.index_select(0, idx).to(dev), weights
+        v_old, v_new = self.values.index_select(0, idx).to(dev).float(), values.float()
+        other = ((self.labels.index_select(0, idx).to(dev) != labels)
+                 | (self.scores.index_select(0, idx).to(dev) != scores)
+                 | (self.colors.index_select(0, idx).to(dev) != colors).any(dim=-1))
+        m = self.dirty_min_weight
+        crossed = (w_old >= m) != (w_new >= m)
+        near = (v_old.abs() < self.dirty_near_m) | (v_new.abs() < self.dirty_near_m)
+        relevant = crossed | ((w_new >= m) & near & ((v_old != v_new) | other))
+        return relevant.any(dim=1)
+
     def mark_all_changed(self) -> None:
         """Every active block counts as changed (to re-mesh all after a mesh configuration change)."""
         self.dirty |= self.active
@@ -279,15 +312,13 @@ class BlockMap:
         idx = ws.slots.to(self.storage_device)
         dev = self.storage_device
 
-        def put(t: torch.Tensor, src: torch.Tensor) -> None:
-            t.index_copy_(0, idx, src.to(dtype=t.dtype).to(dev))
-
-        put(self.values, ws.values)
-        put(self.weights, ws.weights)
-        put(self.labels, ws.labels.clamp(0, 32767))
-        put(self.scores, ws.scores)
-        put(self.colors, ws.colors.round().clamp(0, 255))
-        self.dirty[ws.slots] = True
+        new = [ws.values.to(self.values.dtype), ws.weights.to(self.weights.dtype),
+               ws.labels.clamp(0, 32767).to(self.labels.dtype), ws.scores.to(self.scores.dtype),
+               ws.colors.round().clamp(0, 255).to(self.colors.dtype)]
+        changed = self.dirty_rule(ws.slots, *new)
+        for t, src in zip((self.values, self.weights, self.labels, self.scores, self.colors), new):
+            t.index_copy_(0, idx, src.to(dev))
+        self.mark_changed(ws.slots[changed])
 
     # ------------------------------------------------------------------ voxel access
     def read_voxels(self, voxels: torch.Tensor) -> "VoxelData":

@@ -36,6 +36,9 @@ class MapConfig:
         max_blocks: memory budget in blocks; past it the blocks farthest from the camera are
             evicted with a warning.
         max_weight: cap of the accumulated weight per voxel, so the map keeps adapting.
+        origin_m: world position of the map's origin (x, y, z) [m]. The map is stored relative
+            to it, so that poses far from the world origin (UTM-referenced robots) keep full
+            precision; outputs are given in world coordinates again.
     """
 
     voxel_size_m: float = 0.01
@@ -46,8 +49,13 @@ class MapConfig:
     device: str = "cpu"
     max_blocks: int = 400_000
     max_weight: float = 1000.0
+    origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        origin = tuple(self.origin_m)
+        if len(origin) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in origin):
+            raise ValueError(f"origin_m must be three finite numbers (x, y, z in metres), got {self.origin_m!r}")
+        object.__setattr__(self, "origin_m", tuple(float(v) for v in origin))
         if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
             raise ValueError(f"voxel_size_m must be a positive number, got {self.voxel_size_m}")
         if not self.truncation_m >= self.voxel_size_m:

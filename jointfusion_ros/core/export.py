@@ -27,6 +27,7 @@ _VERTEX_DTYPE = np.dtype(
         ("confidence", "<f4"),
     ]
 )
+_VERTEX_DTYPE_F64 = np.dtype([(name, "<f8" if name in "xyz" else dt) for name, dt in _VERTEX_DTYPE.descr])
 _FACE_DTYPE = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
 
 
@@ -50,10 +51,16 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
-def ply_bytes(mesh: Mesh, with_faces: bool = True) -> bytes:
-    """The binary little-endian PLY encoding of a mesh (or of its vertices alone)."""
-    vertex = np.empty(mesh.n_vertices, dtype=_VERTEX_DTYPE)
-    vertex["x"], vertex["y"], vertex["z"] = mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.vertices[:, 2]
+def ply_bytes(mesh: Mesh, with_faces: bool = True, origin_m: np.ndarray | None = None) -> bytes:
+    """The binary little-endian PLY encoding of a mesh (or of its vertices alone).
+
+    With a map origin away from zero (`origin_m`, (3,) float64), vertices (map coordinates) are
+    moved back to world coordinates and written as doubles, which keep millimetres at 1000 km.
+    """
+    far = origin_m is not None and bool(np.any(np.asarray(origin_m) != 0.0))
+    vertex = np.empty(mesh.n_vertices, dtype=_VERTEX_DTYPE_F64 if far else _VERTEX_DTYPE)
+    xyz = mesh.vertices.astype(np.float64) + np.asarray(origin_m, dtype=np.float64) if far else mesh.vertices
+    vertex["x"], vertex["y"], vertex["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     vertex["red"], vertex["green"], vertex["blue"] = mesh.colors[:, 0], mesh.colors[:, 1], mesh.colors[:, 2]
     vertex["label"] = np.clip(mesh.labels, 0, 65535)
     vertex["confidence"] = mesh.confidence
@@ -62,9 +69,7 @@ def ply_bytes(mesh: Mesh, with_faces: bool = True) -> bytes:
         "format binary_little_endian 1.0",
         "comment jointfusion_ros map, world frame, metres",
         f"element vertex {mesh.n_vertices}",
-        "property float x",
-        "property float y",
-        "property float z",
+        *(f"property {'double' if far else 'float'} {axis}" for axis in "xyz"),
         "property uchar red",
         "property uchar green",
         "property uchar blue",
@@ -82,9 +87,9 @@ def ply_bytes(mesh: Mesh, with_faces: bool = True) -> bytes:
     return ("\n".join(header) + "\n").encode("ascii") + b"".join(body)
 
 
-def write_ply(path: str | Path, mesh: Mesh, with_faces: bool = True) -> None:
-    """Write `mesh.ply` (with faces) or `points.ply` (vertices only), atomically."""
-    atomic_write_bytes(path, ply_bytes(mesh, with_faces))
+def write_ply(path: str | Path, mesh: Mesh, with_faces: bool = True, origin_m: np.ndarray | None = None) -> None:
+    """Write `mesh.ply` (with faces) or `points.ply` (vertices only), atomically (see `ply_bytes`)."""
+    atomic_write_bytes(path, ply_bytes(mesh, with_faces, origin_m))
 
 
 def triangulate_polygons(faces: list[np.ndarray], n_vertices: int) -> tuple[np.ndarray, np.ndarray]:

@@ -93,33 +93,6 @@ def sample_points_vox(rays: Rays, offsets_vox: torch.Tensor, voxel_size_m: float
     return centre[:, None, :] + offsets[None, :, None] * rays.dirs_W[:, None, :]
 
 
-# The 8 corners of a unit cube, in the order (dx, dy, dz) with dz fastest.
-CORNER_OFFSETS = torch.tensor(
-    [[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.int64
-)
-
-
-def trilinear_corners(points_vox: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Correct trilinear interpolation stencil (voxel centres at integer coordinates).
-
-    Args:
-        points_vox: (..., 3) positions in voxel coordinates.
-
-    Returns:
-        corners: (..., 8, 3) int64 voxel indices, `floor(p) + CORNER_OFFSETS`.
-        weights: (..., 8) float32 weights, products of `1 - f` and `f` per axis with
-            `f = p - floor(p)`; they sum to 1 and reproduce linear fields exactly.
-    """
-    if points_vox.shape[-1] != 3:
-        raise ValueError(f"points_vox must end in 3, got {tuple(points_vox.shape)}")
-    base = torch.floor(points_vox)
-    frac = (points_vox - base).to(torch.float32)
-    offsets = CORNER_OFFSETS.to(points_vox.device)
-    corners = base.to(torch.int64)[..., None, :] + offsets
-    w_axis = torch.where(offsets.bool(), frac[..., None, :], 1.0 - frac[..., None, :])
-    return corners, w_axis.prod(dim=-1)
-
-
 def incidence_cosines(depth_m: torch.Tensor, K: torch.Tensor, rays: Rays, max_rel_jump: float = 0.05,
                       min_cos: float = 0.15) -> torch.Tensor:
     """|cos| of the angle between each ray and the surface normal estimated from the depth image.

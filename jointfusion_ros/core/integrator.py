@@ -125,6 +125,7 @@ class Integrator:
         self._acc = _Accumulators(block_map.compute_device)
         self._kernels = None
         self._warned_fallback = False
+        self._row_changed = torch.zeros(0, dtype=torch.int32, device=block_map.compute_device)  # per frame block
         self._threads = config.kernel_threads or (os.cpu_count() or 1)
         if config.kernels == "warp":
             cap = block_map.config.max_blocks * block_map.config.voxels_per_block * 3
@@ -171,6 +172,10 @@ class Integrator:
         blocks.slots = alloc.slots[ok].to(torch.int32)
         blocks.table[blocks.lin] = torch.arange(blocks.n_rows, dtype=torch.int32, device=dev)
         store = _Store.open(self.map, blocks.slots)
+        if self._row_changed.shape[0] < blocks.n_rows or self._row_changed.device != dev:
+            self._row_changed = torch.zeros(max(blocks.n_rows, 2 * self._row_changed.shape[0]), dtype=torch.int32,
+                                            device=dev)
+        self._row_changed.zero_()
         t2 = time.perf_counter()
 
         try:
@@ -191,7 +196,7 @@ class Integrator:
             self._acc.discard()
             raise
         store.close(self.map)
-        self.map.dirty[alloc.slots[ok]] = True
+        self.map.mark_changed(blocks.slots.to(torch.int64)[self._row_changed[: blocks.n_rows].bool()])
         t5 = time.perf_counter()
         return integration_result(frame, rays.n, blocks.n_rows, alloc.n_new, alloc.n_evicted, self.map.n_blocks,
                                   (t0, t1, t2, t3, t4, t5))
@@ -266,8 +271,8 @@ class Integrator:
         kr.launch(k.apply_accumulators, blocks.n_rows * nv, per,
                   [self.map.config.block_size, store.row_slot, store.values, store.weights,
                    store.colors, store.labels, store.scores, self.map.config.max_weight,
-                   int(cfg.label_update == "vote"), cfg.label_score_max, int(has_color), int(has_labels), *acc], dev,
-                  self._threads)
+                   int(cfg.label_update == "vote"), cfg.label_score_max, int(has_color), int(has_labels), *acc,
+                   *self._dirty_args()], dev, self._threads)
 
     def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: "_Store") -> None:
         wp, k = kr.warp_module(), self._kernels
@@ -288,8 +293,12 @@ class Integrator:
                    frame.depth_m.to(dev).reshape(-1).contiguous(), cfg.min_depth_m, cfg.max_depth_m,
                    mcfg.voxel_size_m, mcfg.truncation_m, self.label_band_vox * mcfg.voxel_size_m, mcfg.max_weight,
                    store.values, store.weights, int(has_color), rgb, store.colors, int(has_labels), key,
-                   store.labels, store.scores, int(cfg.label_update == "vote"), cfg.label_score_max], dev,
-                  self._threads)
+                   store.labels, store.scores, int(cfg.label_update == "vote"), cfg.label_score_max,
+                   *self._dirty_args()], dev, self._threads)
+
+    def _dirty_args(self) -> list:
+        """The kernels' arguments of the mesh-relevance rule (`BlockMap.dirty_rule`)."""
+        return [self.map.dirty_min_weight, self.map.dirty_near_m, self._row_changed]
 
 
 @dataclass

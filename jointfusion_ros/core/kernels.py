@@ -249,8 +249,43 @@ def update_label(stored_score: float, stored_label: int, key: wp.int64, vote: in
 
 
 @wp.func
-def store_color(colors: wp.array(dtype=wp.uint8), idx: int, value: float):
-    colors[idx] = wp.uint8(int(wp.clamp(wp.rint(value), 0.0, 255.0)))
+def store_color(colors: wp.array(dtype=wp.uint8), idx: int, value: float) -> int:
+    """Store one colour channel; 1 where the stored byte changed."""
+    new = wp.uint8(int(wp.clamp(wp.rint(value), 0.0, 255.0)))
+    changed = int(0)
+    if new != colors[idx]:
+        changed = 1
+    colors[idx] = new
+    return changed
+
+
+@wp.func
+def store_label(labels: wp.array(dtype=wp.int16), scores: wp.array(dtype=Any), idx: int, key: wp.int64, vote: int,
+                score_max: float) -> int:
+    """The label rule on one voxel; 1 where its stored label or score changed."""
+    ls = update_label(float(scores[idx]), int(labels[idx]), key, vote, score_max)
+    label = wp.int16(wp.clamp(int(ls[0]), 0, 32767))
+    score = scores.dtype(ls[1])
+    changed = int(0)
+    if label != labels[idx] or score != scores[idx]:
+        changed = 1
+    labels[idx] = label
+    scores[idx] = score
+    return changed
+
+
+@wp.func
+def mesh_relevant(w_old: float, w_new: float, v_old: float, v_new: float, other_changed: int, min_weight: float,
+                  near_m: float) -> int:
+    """1 where a voxel's update can change the mesh: its weight crossed the outlier threshold, or a
+    voxel at or above it, inside the truncation band (not capped free space), changed its value,
+    colour or label (`BlockMap.dirty_rule`, the eager twin)."""
+    if (w_old >= min_weight) != (w_new >= min_weight):
+        return 1
+    if w_new >= min_weight and (wp.abs(v_old) < near_m or wp.abs(v_new) < near_m):
+        if v_old != v_new or other_changed != 0:
+            return 1
+    return 0
 
 
 @wp.kernel
@@ -259,9 +294,10 @@ def apply_accumulators(first_item: int, n_items: int, per_thread: int, block_siz
                        colors: wp.array(dtype=wp.uint8), labels: wp.array(dtype=wp.int16),
                        scores: wp.array(dtype=Any), max_weight: float, vote: int, score_max: float,
                        has_color: int, has_labels: int,
-                       acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64)):
+                       acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64),
+                       min_weight: float, near_m: float, row_changed: wp.array(dtype=wp.int32)):
     """Running averages and the label rule on every voxel a frame touched; zeroes the
-    accumulators it read."""
+    accumulators it read; `row_changed[row] = 1` where an update matters for the mesh."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
     first = first_item + tid * per_thread  # per_thread divides nv: one row per thread
@@ -275,25 +311,27 @@ def apply_accumulators(first_item: int, n_items: int, per_thread: int, block_siz
             if aw > 0.0:
                 idx = base + a
                 w_old = weights[idx]
+                v_old = float(values[idx])
+                other = int(0)
                 if has_color == 1:
                     ac = acc_c[a]
                     if ac[3] > 0.0:
                         den = w_old + ac[3]
-                        store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
-                        store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
-                        store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
+                        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
+                        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
+                        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
                         acc_c[a] = wp.vec4(0.0)
                 w_new = w_old + aw
-                values[idx] = values.dtype((w_old * float(values[idx]) + acc[1]) / w_new)
+                values[idx] = values.dtype((w_old * v_old + acc[1]) / w_new)
                 weights[idx] = wp.min(w_new, max_weight)
                 acc_w[a] = wp.vec2(0.0)
                 if has_labels == 1:
                     key = acc_key[a]
                     if key >= wp.int64(0):
-                        ls = update_label(float(scores[idx]), int(labels[idx]), key, vote, score_max)
-                        labels[idx] = wp.int16(wp.clamp(int(ls[0]), 0, 32767))
-                        scores[idx] = scores.dtype(ls[1])
+                        other += store_label(labels, scores, idx, key, vote, score_max)
                         acc_key[a] = wp.int64(-1)
+                if mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight, near_m) == 1:
+                    row_changed[row] = 1
 
 
 @wp.kernel
@@ -306,11 +344,12 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                          values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
                          has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
                          has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
-                         scores: wp.array(dtype=Any), vote: int, score_max: float):
+                         scores: wp.array(dtype=Any), vote: int, score_max: float,
+                         min_weight: float, near_m: float, row_changed: wp.array(dtype=wp.int32)):
     """Voxel-projective TSDF fusion (Curless-Levoy / KinectFusion): every voxel of the frame's
     blocks is projected to its nearest pixel and updated with `clamp(d(u, v) - z, max=trunc)`,
     weight 1; voxels more than `truncation_m` behind the surface are left alone. Colour and the
-    label rule apply where |sdf| <= `band_m`."""
+    label rule apply where |sdf| <= `band_m`; `row_changed` as in `apply_accumulators`."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
     first = first_item + tid * per_thread  # per_thread divides nv: one row per thread
@@ -338,22 +377,26 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                             tsdf = wp.min(sdf, truncation_m)
                             idx = slot_base + local
                             w_old = weights[idx]
+                            v_old = float(values[idx])
                             w_new = w_old + 1.0
                             near = wp.abs(sdf) <= band_m
+                            other = int(0)
                             if has_color == 1 and near:
-                                store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
-                                store_color(colors, idx * 3 + 1,
-                                            (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
-                                store_color(colors, idx * 3 + 2,
-                                            (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
-                            values[idx] = values.dtype((w_old * float(values[idx]) + tsdf) / w_new)
+                                other += store_color(colors, idx * 3,
+                                                     (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
+                                other += store_color(colors, idx * 3 + 1,
+                                                     (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
+                                other += store_color(colors, idx * 3 + 2,
+                                                     (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
+                            values[idx] = values.dtype((w_old * v_old + tsdf) / w_new)
                             weights[idx] = wp.min(w_new, max_weight)
                             if has_labels == 1 and near:
                                 key = pixel_key[pix]
                                 if key >= wp.int64(0):
-                                    ls = update_label(float(scores[idx]), int(labels[idx]), key, vote, score_max)
-                                    labels[idx] = wp.int16(wp.clamp(int(ls[0]), 0, 32767))
-                                    scores[idx] = scores.dtype(ls[1])
+                                    other += store_label(labels, scores, idx, key, vote, score_max)
+                            if mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight,
+                                             near_m) == 1:
+                                row_changed[row] = 1
 
 
 # Explicit overloads for both storage dtypes, so that ahead-of-time compilation (CUDA code

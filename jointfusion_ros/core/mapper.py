@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +65,7 @@ class Mapper:
         self._far_warned = False
         self.fusion = fusion
         self.map = BlockMap(config.map)
+        self.map.dirty_min_weight = config.mesh.min_weight
         self.integrator = Integrator(self.map, config.integrator)
         self.mesh = MeshLayer(ChunkMesher(self.map, config.mesh, label_map))
         self._update_version = 0
@@ -80,8 +80,18 @@ class Mapper:
 
     # ------------------------------------------------------------------ step API
     @property
+    def origin_m(self) -> np.ndarray:
+        """(3,) float64 world position of the map origin; map coordinates are world minus it."""
+        return np.asarray(self.config.map.origin_m, dtype=np.float64)
+
+    @property
+    def has_origin(self) -> bool:
+        """Whether the map origin is away from the world origin (outputs then add it back)."""
+        return bool(np.any(self.origin_m != 0.0))
+
+    @property
     def coordinate_limits_m(self) -> tuple[float, float]:
-        """(precision, range) limits on world coordinates [m].
+        """(precision, range) limits on coordinates relative to the map origin [m].
 
         Block keys hold ±2**20 blocks per axis; world coordinates are float32, whose step exceeds a
         sixteenth of a voxel beyond `voxel_size_m * 2**19` (5.2 km at 1 cm), so the map loses detail
@@ -99,19 +109,24 @@ class Mapper:
             MapRangeError: the camera is so far from the world origin that the frame's blocks fall
                 outside the block key range (and float32 coordinates are useless there anyway).
         """
+        if self.has_origin:  # in float64, before anything rounds to float32
+            T_M_C = frame.T_W_C.clone()
+            T_M_C[:3, 3] -= torch.as_tensor(self.origin_m, dtype=T_M_C.dtype, device=T_M_C.device)
+            frame = dataclasses.replace(frame, T_W_C=T_M_C)
         t = frame.T_W_C[:3, 3].detach().cpu().double()
         distance = float(t.abs().max())
         precision_m, range_m = self.coordinate_limits_m
+        where = "map origin (map_origin_m)" if self.has_origin else "world origin"
         if distance > range_m:
-            raise MapRangeError(f"camera at {distance / 1000:.1f} km from the world origin, beyond the map's "
-                                f"{range_m / 1000:.1f} km; re-centre the poses near the origin")
+            raise MapRangeError(f"camera at {distance / 1000:.1f} km from the {where}, beyond the map's "
+                                f"{range_m / 1000:.1f} km; set map_origin_m near the robot's area")
         if distance > precision_m and not self._far_warned:
             self._far_warned = True
             import logging
 
             logging.getLogger("jointfusion").warning(
-                "camera at %.1f km from the world origin: float32 coordinates lose detail beyond %.1f km at %.3g m "
-                "voxels; re-centre the poses near the origin", distance / 1000, precision_m / 1000,
+                "camera at %.1f km from the %s: float32 coordinates lose detail beyond %.1f km at %.3g m "
+                "voxels; set map_origin_m near the robot's area", distance / 1000, where, precision_m / 1000,
                 self.config.map.voxel_size_m)
         result = self.integrator.integrate(frame, self.fusion)
         self.n_frames += 1
@@ -171,6 +186,7 @@ class Mapper:
     def set_mesh_config(self, mesh_config: MeshConfig) -> None:
         """Change the outlier threshold, colour mode or chunk size; the next update re-meshes all."""
         self.config = dataclasses.replace(self.config, mesh=mesh_config)
+        self.map.dirty_min_weight = mesh_config.min_weight
         self.mesh.clear(ChunkMesher(self.map, mesh_config, self.label_map))
         self.map.mark_all_changed()
 
@@ -194,6 +210,7 @@ class Mapper:
             voxel_size_m=np.float64(cfg.voxel_size_m),
             truncation_m=np.float64(cfg.truncation_m),
             block_size=np.int64(cfg.block_size),
+            origin_m=self.origin_m,
             n_frames=np.int64(self.n_frames),
             block_coords=m.block_coords[slots].cpu().numpy().astype(np.int32),
             values=m.values.index_select(0, idx).cpu().numpy(),
@@ -239,6 +256,12 @@ class Mapper:
                           ("block_size", cfg.block_size)):
             if not np.isclose(float(a[key]), ours):
                 raise MapFileError(f"{path}: {key} is {float(a[key])}, but the mapper uses {ours}")
+        origin = a.get("origin_m", np.zeros(3))  # maps written before the origin existed: the world origin
+        if origin.shape != (3,) or origin.dtype.kind != "f" or not np.isfinite(origin).all():
+            raise MapFileError(f"{path}: origin_m must be three finite numbers, got {origin!r}")
+        if not np.array_equal(origin.astype(np.float64), self.origin_m):
+            raise MapFileError(f"{path}: the map's origin is {origin.tolist()}, but the mapper uses "
+                               f"{self.origin_m.tolist()} (map_origin_m)")
         n, v = a["block_coords"].shape[0], cfg.voxels_per_block
         shapes = {"block_coords": (n, 3), "values": (n, v), "weights": (n, v), "labels": (n, v),
                   "scores": (n, v), "colors": (n, v, 3)}
@@ -269,4 +292,5 @@ class Mapper:
         m.labels.index_copy_(0, idx, torch.from_numpy(a["labels"]).to(torch.int16).to(m.storage_device))
         m.scores.index_copy_(0, idx, torch.from_numpy(a["scores"]).to(m.scores.dtype).to(m.storage_device))
         m.colors.index_copy_(0, idx, torch.from_numpy(a["colors"]).to(torch.uint8).to(m.storage_device))
+        m.mark_all_changed()  # allocation leaves blocks clean: the loaded ones all need meshing
         self.n_frames = int(a.get("n_frames", 0))

@@ -10,8 +10,14 @@ import math
 from collections import defaultdict
 
 import numpy as np
+import torch
 
 Voxel = tuple[int, int, int]
+
+# The 8 corners of a unit cube, in the order (dx, dy, dz) with dz fastest.
+CORNER_OFFSETS = torch.tensor(
+    [[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], dtype=torch.int64
+)
 
 
 def trilinear_reference(p: tuple[float, float, float]) -> list[tuple[Voxel, float]]:
@@ -27,6 +33,28 @@ def trilinear_reference(p: tuple[float, float, float]) -> list[tuple[Voxel, floa
                     w *= f if d else 1.0 - f
                 out.append(((base[0] + dx, base[1] + dy, base[2] + dz), w))
     return out
+
+
+def trilinear_corners(points_vox: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The trilinear stencil, vectorised (test-only: the kernels inline it; tests check it against
+    `trilinear_reference` and linear fields).
+
+    Args:
+        points_vox: (..., 3) positions in voxel coordinates.
+
+    Returns:
+        corners: (..., 8, 3) int64 voxel indices, `floor(p) + CORNER_OFFSETS`.
+        weights: (..., 8) float32 weights, products of `1 - f` and `f` per axis with
+            `f = p - floor(p)`; they sum to 1 and reproduce linear fields exactly.
+    """
+    if points_vox.shape[-1] != 3:
+        raise ValueError(f"points_vox must end in 3, got {tuple(points_vox.shape)}")
+    base = torch.floor(points_vox)
+    frac = (points_vox - base).to(torch.float32)
+    offsets = CORNER_OFFSETS.to(points_vox.device)
+    corners = base.to(torch.int64)[..., None, :] + offsets
+    w_axis = torch.where(offsets.bool(), frac[..., None, :], 1.0 - frac[..., None, :])
+    return corners, w_axis.prod(dim=-1)
 
 
 class ReferenceMap:

@@ -218,8 +218,74 @@ def bag_topics(path: str | Path) -> dict[str, str]:
         raise BagError(f"cannot open bag {path}: {exc}") from None
 
 
-def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-    """Messages in log-time order (raw CDR; `BagMessage.decode` deserialises)."""
+@dataclass
+class BagDamage:
+    """What `read_bag(..., damage=...)` skipped: MCAP chunks whose checksum or compression is broken."""
+
+    chunks: int = 0
+    first: str = ""
+
+    def add(self, text: str) -> None:
+        self.chunks += 1
+        self.first = self.first or text
+
+
+def _mcap_files(path: Path) -> list[Path]:
+    return [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap")) if path.is_dir() else []
+
+
+def _read_mcap_skipping(files: list[Path], topics: set[str] | None, damage: BagDamage) -> Iterator[BagMessage]:
+    """Messages of MCAP files in log-time order, chunk by chunk from the summary's chunk index;
+    a chunk that fails its CRC or does not decompress is skipped and counted (the mcap library
+    stops at the first bad chunk, which would lose the rest of the bag)."""
+    import heapq
+
+    from mcap.reader import make_reader
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+    from mcap.data_stream import ReadDataStream
+
+    for file in files:
+        with file.open("rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None or not summary.chunk_indexes:
+                raise BagError(f"{file}: no chunk index, cannot skip damaged chunks (replay without --skip-corrupt)")
+            channels = {cid: c for cid, c in summary.channels.items() if topics is None or c.topic in topics}
+            msgtype = {cid: summary.schemas[c.schema_id].name for cid, c in channels.items()}
+            heap: list[tuple[int, int, BagMessage]] = []
+            seq = 0
+            for index in sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)):
+                while heap and heap[0][0] < index.message_start_time:
+                    yield heapq.heappop(heap)[2]
+                try:
+                    f.seek(index.chunk_start_offset + 1 + 8)
+                    records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+                except Exception as exc:  # CRC mismatch, truncation; zstd and lz4 raise their own types
+                    damage.add(f"chunk at byte {index.chunk_start_offset}, log time "
+                               f"{index.message_start_time * 1e-9:.3f}-{index.message_end_time * 1e-9:.3f} s: {exc}")
+                    continue
+                for r in records:
+                    if isinstance(r, Message) and r.channel_id in channels:
+                        seq += 1
+                        heapq.heappush(heap, (r.log_time, seq, BagMessage(channels[r.channel_id].topic,
+                                                                          msgtype[r.channel_id], int(r.log_time),
+                                                                          bytes(r.data))))
+            while heap:
+                yield heapq.heappop(heap)[2]
+
+
+def read_bag(path: str | Path, topics: Iterable[str] | None = None,
+             damage: BagDamage | None = None) -> Iterator[BagMessage]:
+    """Messages in log-time order (raw CDR; `BagMessage.decode` deserialises).
+
+    With `damage`, MCAP chunks that fail their checksum are skipped and counted there instead of
+    ending the read with a `BagError`.
+    """
+    files = _mcap_files(Path(path)) if damage is not None else []
+    if files:
+        yield from _read_mcap_skipping(files, set(topics) if topics is not None else None, damage)
+        return
     try:
         reader = Reader(Path(path))
         reader.open()

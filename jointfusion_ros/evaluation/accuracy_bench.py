@@ -34,6 +34,7 @@ from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, 
 from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.models.factory import make_fusion
 from jointfusion_ros.models.fusion_nets import count_parameters
+from jointfusion_ros.pipeline import build_pipeline, build_segmenter
 from jointfusion_ros.resources import load_label_map
 
 
@@ -129,8 +130,7 @@ def _config(method: Method, settings: BenchSettings, min_weight: float) -> Mappe
 
 
 def _mapper(method: Method, settings: BenchSettings, min_weight: float, label_map) -> Mapper:  # noqa: ANN001
-    config = _config(method, settings, min_weight)
-    return Mapper(config, label_map, fusion=make_fusion(config, method.checkpoint))
+    return build_pipeline(_config(method, settings, min_weight), label_map, method.checkpoint).mapper
 
 
 def _strip_labels(f: Frame) -> Frame:
@@ -149,10 +149,8 @@ class _FrameSets:
             if semantics == "none":
                 self._sets[semantics] = [_strip_labels(f) for f in self.frames]
             else:
-                from jointfusion_ros.models.segmenter import Segmenter
-
                 st = self.settings
-                seg = Segmenter(source=st.seg_weights, device=st.device, flip=st.seg_flip)
+                seg = build_segmenter(st.seg_weights, st.device, st.seg_flip)
                 self._sets[semantics] = [seg.label_frame(_strip_labels(f)) for f in self.frames]
         return self._sets[semantics]
 

@@ -64,13 +64,14 @@ class CdrWriter:
         self.string(frame_id)
 
 
-def _marker(w: CdrWriter, mesh: Mesh | None, marker_id: int, stamp_ns: int, frame_id: str, ns: str) -> None:
+def _marker(w: CdrWriter, mesh: Mesh | None, marker_id: int, stamp_ns: int, frame_id: str, ns: str,
+            origin: tuple[float, float, float]) -> None:
     w.header(stamp_ns, frame_id)
     w.string(ns)
     w.i32(marker_id)
     w.i32(_TRIANGLE_LIST if mesh is not None else 0)
     w.i32(_ADD if mesh is not None else _DELETE)
-    w.f64s(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # pose
+    w.f64s(*origin, 0.0, 0.0, 0.0, 1.0)  # pose: the map origin (points are in map coordinates)
     w.f64s(*((1.0, 1.0, 1.0) if mesh is not None else (0.0, 0.0, 0.0)))  # scale
     w.f32s(*((1.0, 1.0, 1.0, 1.0) if mesh is not None else (0.0, 0.0, 0.0, 0.0)))  # color
     w.i32(0)  # lifetime
@@ -99,16 +100,20 @@ def _marker(w: CdrWriter, mesh: Mesh | None, marker_id: int, stamp_ns: int, fram
 
 
 def mesh_marker_array_cdr(updated: dict[ChunkKey, Mesh], removed: list[ChunkKey], ids: dict[ChunkKey, int],
-                          stamp_ns: int, frame_id: str, ns: str = "mesh") -> bytes:
+                          stamp_ns: int, frame_id: str, ns: str = "mesh",
+                          origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
     """Serialised visualization_msgs/MarkerArray: ADD per updated chunk, DELETE per removed one.
 
     Args:
         ids: the marker id of every chunk key used.
+        origin_m: the map origin in `frame_id`, the markers' pose (their points are relative to
+            it, so float64 world coordinates stay exact far from the world origin).
     """
     w = CdrWriter()
     w.u32(len(updated) + len(removed))
+    origin = tuple(float(v) for v in origin_m)
     for key in sorted(updated):
-        _marker(w, updated[key], ids[key], stamp_ns, frame_id, ns)
+        _marker(w, updated[key], ids[key], stamp_ns, frame_id, ns, origin)
     for key in sorted(removed):
-        _marker(w, None, ids[key], stamp_ns, frame_id, ns)
+        _marker(w, None, ids[key], stamp_ns, frame_id, ns, origin)
     return bytes(w.buf)

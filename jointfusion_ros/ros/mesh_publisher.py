@@ -56,6 +56,6 @@ class MeshPublisher:
         for key in list(update.updated) + list(update.removed):
             self.marker_ids.get(key)
         raw = cdr.mesh_marker_array_cdr(update.updated, update.removed, self.marker_ids.known(), stamp_ns,
-                                        self.frame_id)
+                                        self.frame_id, origin_m=tuple(mapper.origin_m))
         self.publisher.publish(raw)
         return len(update.updated) + len(update.removed)

@@ -6,7 +6,8 @@ This module imports nothing from ROS, so `mapper --help` and the tests can read 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from typing import Any
 
 from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
@@ -20,75 +21,100 @@ class Param:
     read_only: bool = False
 
 
-PARAMS: tuple[Param, ...] = (
+def _param(default: Any, description: str, read_only: bool = False) -> Any:
+    return field(default=default, metadata={"description": description, "read_only": read_only})
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """The node's parameters, typed and validated (`validate`): the one table (name, default,
+    description, read-only) that `PARAMS`, `mapper --help` and `config/mapper.yaml` mirror."""
+
     # map (structural: fixed at start)
-    Param("voxel_size_m", 0.01, "voxel edge length [m]", True),
-    Param("truncation_m", 0.1, "TSDF truncation distance [m]", True),
-    Param("block_size", 8, "voxels per block edge", True),
-    Param("storage_dtype", "float16", "storage of TSDF values and label scores: float16 | float32", True),
-    Param("storage", "host", "host (touched blocks move per frame) | device (all on the compute device)", True),
-    Param("device", "cpu", "compute device: cpu | cuda | cuda:N", True),
-    Param("max_blocks", 400000, "memory budget [blocks]; farthest blocks are evicted past it", True),
-    Param("max_weight", 1000.0, "cap of the accumulated weight per voxel", True),
+    voxel_size_m: float = _param(0.01, "voxel edge length [m]", True)
+    truncation_m: float = _param(0.1, "TSDF truncation distance [m]", True)
+    block_size: int = _param(8, "voxels per block edge", True)
+    storage_dtype: str = _param("float16", "storage of TSDF values and label scores: float16 | float32", True)
+    storage: str = _param("host", "host (touched blocks move per frame) | device (all on the compute device)", True)
+    device: str = _param("cpu", "compute device: cpu | cuda | cuda:N", True)
+    max_blocks: int = _param(400000, "memory budget [blocks]; farthest blocks are evicted past it", True)
+    max_weight: float = _param(1000.0, "cap of the accumulated weight per voxel", True)
+    map_origin_m: tuple[float, float, float] = _param((0.0, 0.0, 0.0), "world position [x, y, z] of the map's "
+          "origin [m]: the map is stored relative to it (UTM-sized poses keep full precision); outputs are in "
+          "world coordinates", True)
     # fusion
-    Param("fusion", "v1", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True),
-    Param("checkpoint", "", "fusion network checkpoint; empty = the shipped weights", True),
-    Param("classic_mode", "projective", "classic fusion: projective (voxel-projective TSDF, as Open3D and nvblox) | "
-          "ray_splat (the paper's ray-sample splat)", True),
-    Param("classic_min_support", 5, "projective fusion: neighbours (of 8) within 3 % a depth pixel needs to be fused "
-          "(drops speckles and flying pixels); 0 = off", True),
-    Param("classic_distance", "ray", "ray_splat distance: ray (along the ray) | normal (tangent plane)", True),
-    Param("classic_front_m", 0.1, "classic fusion window in front of the surface [m]", True),
-    Param("classic_back_m", 0.04, "classic fusion window behind the surface [m]", True),
-    Param("fusion_resolution", 0, "learned fusion runs on the image downsampled to at most this width [px]; "
-          "0 = full image", True),
-    Param("kernels", "warp", "map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow)", True),
-    Param("kernel_threads", 2, "CPU threads of the map kernels; 0 = one per core", True),
-    Param("min_depth_m", 0.05, "depths below are invalid [m]", True),
-    Param("max_depth_m", 5.0, "depths above are invalid [m]", True),
-    Param("semantics", "net", "net (own segmenter, needs color_topic) | topic (label and confidence images from "
-          "topics) | none", True),
-    Param("seg_checkpoint", "", "segmentation weights for semantics net; empty = the shipped light net", True),
-    Param("seg_flip", True, "semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of "
-          "2D mIoU here; about 2x its time)", True),
-    Param("label_update", "max", "voxel label rule: max (most confident label, published) | vote "
-          "(confidence-weighted running vote)", True),
-    Param("label_score_max", 100.0, "cap of the vote rule's score, so that old labels can be outvoted", True),
-    Param("label_map", "scannet20", "label map name (config/labels/NAME.yaml) or path", True),
+    fusion: str = _param("v1", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True)
+    checkpoint: str = _param("", "fusion network checkpoint; empty = the shipped weights", True)
+    classic_mode: str = _param("projective", "classic fusion: projective (voxel-projective TSDF, as Open3D and nvblox) | "
+          "ray_splat (the paper's ray-sample splat)", True)
+    classic_min_support: int = _param(5, "projective fusion: neighbours (of 8) within 3 % a depth pixel needs to be fused "
+          "(drops speckles and flying pixels); 0 = off", True)
+    classic_distance: str = _param("ray", "ray_splat distance: ray (along the ray) | normal (tangent plane)", True)
+    classic_front_m: float = _param(0.1, "classic fusion window in front of the surface [m]", True)
+    classic_back_m: float = _param(0.04, "classic fusion window behind the surface [m]", True)
+    fusion_resolution: int = _param(0, "learned fusion runs on the image downsampled to at most this width [px]; "
+          "0 = full image", True)
+    kernels: str = _param("warp", "map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow)", True)
+    kernel_threads: int = _param(2, "CPU threads of the map kernels; 0 = one per core", True)
+    min_depth_m: float = _param(0.05, "depths below are invalid [m]", True)
+    max_depth_m: float = _param(5.0, "depths above are invalid [m]", True)
+    semantics: str = _param("net", "net (own segmenter, needs color_topic) | topic (label and confidence images from "
+          "topics) | none", True)
+    seg_checkpoint: str = _param("", "segmentation weights for semantics net; empty = the shipped light net", True)
+    seg_flip: bool = _param(True, "semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of "
+          "2D mIoU here; about 2x its time)", True)
+    label_update: str = _param("max", "voxel label rule: max (most confident label, published) | vote "
+          "(confidence-weighted running vote)", True)
+    label_score_max: float = _param(100.0, "cap of the vote rule's score, so that old labels can be outvoted", True)
+    label_map: str = _param("scannet20", "label map name (config/labels/NAME.yaml) or path", True)
     # meshing and outputs
-    Param("min_weight", 2.0, "outlier filter: voxels with less accumulated weight are not meshed"),
-    Param("color_mode", "label", "mesh and point colours: label (palette) | rgb (fused colour)"),
-    Param("mesh_chunk_blocks", 2, "blocks per mesh chunk edge (one marker per chunk)", True),
-    Param("label_vote_radius", 0, "label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off"),
-    Param("world_frame", "map", "frame id of the published map"),
-    Param("mesh_rate_hz", 1.0, "mesh marker publishing rate [Hz]; 0 = off", True),
-    Param("points_rate_hz", 0.5, "point cloud publishing rate [Hz]; 0 = off", True),
-    Param("occupancy_rate_hz", 0.5, "occupancy grid publishing rate [Hz]; 0 = off", True),
-    Param("diagnostics_rate_hz", 1.0, "diagnostics publishing rate [Hz]; 0 = off", True),
-    Param("occupancy_resolution_m", 0.05, "occupancy grid cell size [m]"),
-    Param("occupancy_z_min_m", 0.1, "lowest height of the occupancy band [m]"),
-    Param("occupancy_z_max_m", 1.8, "highest height of the occupancy band [m]"),
+    min_weight: float = _param(2.0, "outlier filter: voxels with less accumulated weight are not meshed")
+    color_mode: str = _param("label", "mesh and point colours: label (palette) | rgb (fused colour)")
+    mesh_chunk_blocks: int = _param(2, "blocks per mesh chunk edge (one marker per chunk)", True)
+    label_vote_radius: int = _param(0, "label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off")
+    world_frame: str = _param("map", "frame id of the published map")
+    mesh_rate_hz: float = _param(1.0, "mesh marker publishing rate [Hz]; 0 = off", True)
+    points_rate_hz: float = _param(0.5, "point cloud publishing rate [Hz]; 0 = off", True)
+    occupancy_rate_hz: float = _param(0.5, "occupancy grid publishing rate [Hz]; 0 = off", True)
+    diagnostics_rate_hz: float = _param(1.0, "diagnostics publishing rate [Hz]; 0 = off", True)
+    occupancy_resolution_m: float = _param(0.05, "occupancy grid cell size [m]")
+    occupancy_z_min_m: float = _param(0.1, "lowest height of the occupancy band [m]")
+    occupancy_z_max_m: float = _param(1.8, "highest height of the occupancy band [m]")
     # inputs
-    Param("depth_topic", "/camera/depth/image_raw", "depth image (16UC1 mm or 32FC1 m)", True),
-    Param("color_topic", "/camera/color/image_raw", "colour image (rgb8, bgr8, rgba8, bgra8); empty = none", True),
-    Param("info_topic", "/camera/depth/camera_info", "camera info of the depth image", True),
-    Param("pose_topic", "/camera/pose", "pose T_W_C of the optical frame", True),
-    Param("pose_type", "pose", "pose message: pose (PoseStamped) | odometry (nav_msgs/Odometry)", True),
-    Param("label_topic", "/camera/semantic/image_raw", "label image (mono8 or 16UC1 ids)", True),
-    Param("confidence_topic", "/camera/semantic/confidence", "label confidence (32FC1); empty = 1", True),
-    Param("input_qos", "sensor", "input QoS: sensor (best effort, matches both) | reliable", True),
-    Param("sync_tolerance_s", 0.02, "largest stamp difference of one frame's messages [s]"),
-    Param("sync_timeout_s", 1.0, "a depth image waits this long for its pose and images [s]"),
-    Param("queue_policy", "latest", "latest (drop backlog, live robots) | all (every frame, replay)"),
-    Param("queue_size", 8, "synchroniser buffer per input [messages]", True),
-    Param("max_pose_jump_m", 1.0, "frames whose pose jumps farther within 1 s are dropped [m]"),
-    Param("max_stamp_jump_s", 10.0, "messages whose stamp jumps from their stream by more than this (beyond the "
-          "time that passed) are dropped; 3 in a row start a new timeline [s]; 0 = off"),
+    depth_topic: str = _param("/camera/depth/image_raw", "depth image (16UC1 mm or 32FC1 m)", True)
+    color_topic: str = _param("/camera/color/image_raw", "colour image (rgb8, bgr8, rgba8, bgra8); empty = none", True)
+    info_topic: str = _param("/camera/depth/camera_info", "camera info of the depth image", True)
+    pose_topic: str = _param("/camera/pose", "pose T_W_C of the optical frame", True)
+    pose_type: str = _param("pose", "pose message: pose (PoseStamped) | odometry (nav_msgs/Odometry)", True)
+    label_topic: str = _param("/camera/semantic/image_raw", "label image (mono8 or 16UC1 ids)", True)
+    confidence_topic: str = _param("/camera/semantic/confidence", "label confidence (32FC1); empty = 1", True)
+    input_qos: str = _param("sensor", "input QoS: sensor (best effort, matches both) | reliable", True)
+    sync_tolerance_s: float = _param(0.02, "largest stamp difference of one frame's messages [s]")
+    sync_timeout_s: float = _param(1.0, "a depth image waits this long for its pose and images [s]")
+    queue_policy: str = _param("latest", "latest (drop backlog, live robots) | all (every frame, replay)")
+    queue_size: int = _param(8, "synchroniser buffer per input [messages]", True)
+    max_pose_jump_m: float = _param(1.0, "frames whose pose jumps farther within 1 s are dropped [m]")
+    max_stamp_jump_s: float = _param(10.0, "messages whose stamp jumps from their stream by more than this (beyond the "
+          "time that passed) are dropped; 3 in a row start a new timeline [s]; 0 = off")
     # persistence
-    Param("output_dir", "jointfusion_output", "where ~/save_map writes mesh.ply, map.npz, ..."),
-    Param("save_on_shutdown", False, "save the map to output_dir on SIGINT / SIGTERM"),
-    Param("load_map_path", "", "map.npz to continue from at start; empty = new map", True),
-)
+    output_dir: str = _param("jointfusion_output", "where ~/save_map writes mesh.ply, map.npz, ...")
+    save_on_shutdown: bool = _param(False, "save the map to output_dir on SIGINT / SIGTERM")
+    load_map_path: str = _param("", "map.npz to continue from at start; empty = new map", True)
+
+    def mapper_config(self) -> MapperConfig:
+        """The core configuration these parameters describe (runs the core's own checks)."""
+        return mapper_config_from(dataclasses.asdict(self))
+
+    def replace(self, **changes: Any) -> "NodeParams":
+        return dataclasses.replace(self, **changes)
+
+
+def _ros_default(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value  # ROS arrays are lists
+
+
+PARAMS: tuple[Param, ...] = tuple(Param(f.name, _ros_default(f.default), f.metadata["description"],
+                                        f.metadata["read_only"]) for f in dataclasses.fields(NodeParams))
 
 
 def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
@@ -104,6 +130,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             device=str(v["device"]),
             max_blocks=int(v["max_blocks"]),
             max_weight=float(v["max_weight"]),
+            origin_m=tuple(float(x) for x in v["map_origin_m"]),
         ),
         integrator=IntegratorConfig(
             fusion=str(v["fusion"]),
@@ -138,12 +165,17 @@ NON_EMPTY = ("world_frame", "depth_topic", "info_topic", "pose_topic", "output_d
 
 
 def coerce(values: dict[str, Any]) -> dict[str, Any]:
-    """Integers given for float parameters become floats (`voxel_size_m:=1` is 1.0)."""
+    """Integers given for float parameters become floats (`voxel_size_m:=1` is 1.0), number
+    arrays (ROS gives lists or `array.array`) tuples of floats."""
     out = dict(values)
     for p in PARAMS:
         v = out.get(p.name)
         if isinstance(p.default, float) and isinstance(v, int) and not isinstance(v, bool):
             out[p.name] = float(v)
+        elif isinstance(p.default, list) and not isinstance(v, (str, bytes)) and hasattr(v, "__len__"):
+            items = list(v)
+            if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in items):
+                out[p.name] = tuple(float(x) for x in items)
     return out
 
 
@@ -159,9 +191,9 @@ def unknown_names(names: Any) -> list[str]:
     return out
 
 
-def validate(values: dict[str, Any]) -> MapperConfig:
-    """Check the parameter values the core does not check itself (types, ranges, choices), and
-    build the core configuration from them (which runs the core's own checks).
+def validate(values: dict[str, Any]) -> NodeParams:
+    """Check parameter values (after `coerce`; missing ones take defaults): types, ranges and
+    choices here, the rest by building the core configuration from them.
 
     Raises:
         ValueError: one line naming the parameter, its value and what it must be.
@@ -174,13 +206,16 @@ def validate(values: dict[str, Any]) -> MapperConfig:
         v, d = values[p.name], p.default
         if isinstance(d, bool):
             ok = isinstance(v, bool)
+        elif isinstance(d, list):
+            ok = isinstance(v, tuple) and len(v) == len(d)
         elif isinstance(d, (int, float)):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (isinstance(d, float) or isinstance(v, int))
         else:
             ok = isinstance(v, type(d))
         if not ok:
-            raise ValueError(f"{p.name} must be a {type(d).__name__} (default {d!r}), got {v!r}")
-        if isinstance(v, float) and not math.isfinite(v):
+            what = f"list of {len(d)} numbers" if isinstance(d, list) else type(d).__name__
+            raise ValueError(f"{p.name} must be a {what} (default {d!r}), got {v!r}")
+        if not all(math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,)) if isinstance(x, float)):
             raise ValueError(f"{p.name} must be finite, got {v!r}")
     for name, allowed in CHOICES.items():
         if name in values and values[name] not in allowed:
@@ -198,7 +233,9 @@ def validate(values: dict[str, Any]) -> MapperConfig:
 
     if "device" in values and not re.fullmatch(r"cpu|cuda(:\d+)?", str(values["device"])):
         raise ValueError(f"device must be cpu, cuda or cuda:N, got {values['device']!r}")
-    return mapper_config_from(values)
+    params = NodeParams(**{p.name: values[p.name] for p in PARAMS if p.name in values})
+    params.mapper_config()
+    return params
 
 
 def help_text() -> str:

@@ -9,18 +9,23 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-from jointfusion_ros.core.frame import Frame, FrameError
-from jointfusion_ros.core.mapper import Mapper, MapRangeError
-from jointfusion_ros.data.bags import CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagError, bag_topics, read_bag
+from jointfusion_ros.core.frame import FrameArrays
+from jointfusion_ros.core.mapper import Mapper
+from jointfusion_ros.data.bags import (CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagDamage, BagError,
+                                       bag_topics, read_bag)
 from jointfusion_ros.data.tf_buffer import TfBuffer, TfError, TfTimeError
 from jointfusion_ros.outputs import RunStats
+from jointfusion_ros.pipeline import MappingPipeline
 from jointfusion_ros.ros import decode
+from jointfusion_ros.ros.dispatch import FrameDispatcher
 from jointfusion_ros.ros.sync import FrameSynchronizer, PoseJumpFilter
+
+_LOG = logging.getLogger("jointfusion")
 
 
 class TopicError(ValueError):
@@ -153,11 +158,70 @@ class _TfPoses:
                              "--camera-frame)") from None
 
 
-def bag_frames(bag: str, topics: ReplayTopics, stats: RunStats, tolerance_s: float = 0.02,
-               max_pose_jump_m: float = 1.0, progress: bool = False) -> Iterator[Frame]:
-    """The bag's frames in log-time order, as the node assembles them; drops are added to `stats`."""
+def _dispatch_bag(bag: str, topics: ReplayTopics, dispatch: FrameDispatcher, progress: bool = False,
+                  skip_corrupt: bool = False) -> Iterator[FrameArrays]:
+    """Feed the bag's messages, in log-time order, to `dispatch`; yields the frames it completes.
+
+    Raises:
+        BagError: an undecodable message or a damaged chunk (unless `skip_corrupt`: skipped, counted
+            as `dispatch.errors["corrupt_message"]` and `["corrupt_chunk"]`).
+    """
     from tqdm import tqdm
 
+    roles = {topics.depth: "depth", topics.info: "info"}
+    if topics.pose is not None:
+        roles[topics.pose] = "pose"
+    for name in ("color", "labels", "confidence"):
+        if getattr(topics, name):
+            roles[getattr(topics, name)] = name
+    tf_poses = _TfPoses(bag, topics, dispatch.sync.tolerance_ns) if topics.pose_type == "tf" else None
+    damage = BagDamage() if skip_corrupt else None
+    n_depth = sum(1 for _ in read_bag(bag, [topics.depth], BagDamage() if skip_corrupt else None))
+    bar = tqdm(total=n_depth, desc="replay", unit="frame", disable=not progress)
+    for m in read_bag(bag, list(roles), damage):
+        role = roles[m.topic]
+        if role == "depth":
+            bar.update(1)
+        try:
+            msg = m.decode()
+        except Exception as exc:  # rosbags raises several types on undecodable CDR
+            where = f"{m.topic} message ({m.msgtype}) at log time {m.log_time_ns * 1e-9:.3f} s"
+            if not skip_corrupt:
+                raise BagError(f"{bag}: undecodable {where} ({exc.__class__.__name__}); --skip-corrupt skips such "
+                               "messages") from None
+            dispatch.ignore("corrupt_message", f"skipped undecodable {where}")
+            continue
+        if role == "depth":
+            if tf_poses is not None:
+                try:
+                    stamp = decode.stamp_ns(msg.header)
+                except decode.ConversionError:
+                    stamp = None
+                T = None if stamp is None else tf_poses.lookup(str(msg.header.frame_id), stamp)
+                if T is None and stamp is not None:
+                    dispatch.drop("no_tf_pose", f"dropped depth image: no TF pose ({tf_poses.first_failure})")
+                    continue
+                if T is not None:
+                    dispatch.pose_matrix(stamp, T)
+            dispatch.depth(msg)
+        elif role == "info":
+            dispatch.camera_info(msg)
+        elif role == "pose":
+            dispatch.pose(msg, odometry=topics.pose_type == "odometry")
+        else:
+            dispatch.image(role, msg)
+        yield from dispatch.poll()
+    # everything is in: match what is left (no more messages can arrive)
+    dispatch.sync.now_ns = 2**62
+    yield from dispatch.poll(flush=True)
+    bar.close()
+    if damage is not None and damage.chunks:
+        dispatch.errors["corrupt_chunk"] += damage.chunks
+        _LOG.warning("skipped %d damaged chunk(s) of %s (first: %s)", damage.chunks, bag, damage.first)
+
+
+def _dispatcher(pipeline: MappingPipeline, topics: ReplayTopics, tolerance_s: float,
+                max_pose_jump_m: float) -> FrameDispatcher:
     want: tuple[str, ...] = ()
     if topics.color:
         want += ("color",)
@@ -166,98 +230,36 @@ def bag_frames(bag: str, topics: ReplayTopics, stats: RunStats, tolerance_s: flo
     # the bag lists its topics, so a first colour image that comes after its depth image is waited for
     sync = FrameSynchronizer(int(tolerance_s * 1e9), timeout_ns=10**18, queue_size=1 << 30, want=want,
                              streams_known=True)
-    pose_filter = PoseJumpFilter(max_pose_jump_m)
-    roles = {topics.depth: "depth", topics.info: "info"}
-    if topics.pose is not None:
-        roles[topics.pose] = "pose"
-    tf_poses = _TfPoses(bag, topics, int(tolerance_s * 1e9)) if topics.pose_type == "tf" else None
-    for name in ("color", "labels", "confidence"):
-        if getattr(topics, name):
-            roles[getattr(topics, name)] = name
-    convert = {"color": decode.rgb_from_image, "labels": decode.labels_from_image,
-               "confidence": decode.confidence_from_image}
-    bad = {"depth": 0}
-    n_depth = sum(1 for _ in read_bag(bag, [topics.depth]))
-    bar = tqdm(total=n_depth, desc="replay", unit="frame", disable=not progress)
-
-    def ready(flush: bool = False) -> Iterator[Frame]:
-        for s in sync.poll(flush=flush):
-            if not pose_filter.accept(s.stamp_ns, s.T_W_C):
-                stats.frames_dropped += 1
-                continue
-            try:
-                frame = s.to_frame()
-            except FrameError:
-                stats.frames_dropped += 1
-                continue
-            yield frame
-
-    for m in read_bag(bag, list(roles)):
-        role = roles[m.topic]
-        if role == "depth":
-            bar.update(1)
-        try:
-            msg = m.decode()
-        except Exception as exc:  # rosbags raises several types on undecodable CDR
-            raise BagError(f"{bag}: undecodable {m.topic} message ({m.msgtype}) at log time "
-                           f"{m.log_time_ns * 1e-9:.3f} s ({exc.__class__.__name__})") from None
-        try:
-            if role == "depth":
-                stamp = decode.stamp_ns(msg.header)
-                if tf_poses is not None:
-                    T = tf_poses.lookup(str(msg.header.frame_id), stamp)
-                    if T is None:
-                        bad["depth"] += 1
-                        continue
-                    sync.add("pose", stamp, T)
-                sync.add_depth(stamp, decode.depth_from_image(msg))
-            elif role == "info":
-                sync.add_info(*decode.intrinsics_from_camera_info(msg))
-            elif role == "pose":
-                pose = msg.pose.pose if topics.pose_type == "odometry" else msg.pose
-                sync.add("pose", decode.stamp_ns(msg.header), decode.matrix_from_pose(pose))
-            else:
-                sync.add(role, decode.stamp_ns(msg.header), convert[role](msg))
-        except decode.ConversionError:
-            bad["depth"] += role == "depth"
-            continue
-        yield from ready()
-    # everything is in: match what is left (no more messages can arrive)
-    sync.now_ns = 2**62
-    yield from ready(flush=True)
-    bar.close()
-    if tf_poses is not None and tf_poses.failures:
-        logging.getLogger("jointfusion").warning("%d depth images had no TF pose and were dropped (first: %s)",
-                                                 tf_poses.failures, tf_poses.first_failure)
-    stats.frames_dropped += sum(sync.drops.values()) + bad["depth"]
+    return FrameDispatcher(pipeline, sync, PoseJumpFilter(max_pose_jump_m), world_frame=None,
+                           warn=_LOG.warning)
 
 
-def replay(bag: str, mapper: Mapper, topics: ReplayTopics, tolerance_s: float = 0.02, max_pose_jump_m: float = 1.0,
-           progress: bool = False, label_frame: Callable[[Frame], Frame] | None = None) -> RunStats:
-    """Integrate every frame of the bag; returns per-frame results and drop counts.
-
-    `label_frame` (e.g. `Segmenter.label_frame`) adds labels to each frame before integration.
-    """
+def replay(bag: str, pipeline: MappingPipeline | Mapper, topics: ReplayTopics, tolerance_s: float = 0.02,
+           max_pose_jump_m: float = 1.0, progress: bool = False, skip_corrupt: bool = False) -> RunStats:
+    """Integrate every frame of the bag through the node's dispatch path (`FrameDispatcher`: the
+    same decoding, synchronisation and drop accounting); returns per-frame results and drops by
+    reason. A bare `Mapper` is wrapped in a pipeline without segmenter."""
+    if isinstance(pipeline, Mapper):
+        pipeline = MappingPipeline(pipeline)
+    dispatch = _dispatcher(pipeline, topics, tolerance_s, max_pose_jump_m)
     stats = RunStats()
     t0 = time.perf_counter()
-    out_of_range = 0
-    for frame in bag_frames(bag, topics, stats, tolerance_s, max_pose_jump_m, progress):
-        if label_frame is not None:
-            frame = label_frame(frame)
-        try:
-            stats.results.append(mapper.integrate(frame))
-        except MapRangeError as exc:
-            out_of_range += 1
-            if out_of_range == 1:
-                logging.getLogger("jointfusion").warning("dropped frame at %.3f s: %s", frame.stamp_ns * 1e-9, exc)
-    stats.frames_dropped += out_of_range
+    for s in _dispatch_bag(bag, topics, dispatch, progress, skip_corrupt):
+        result = dispatch.integrate(s, catch_all=False)  # offline, a failure is a bug to see, not a drop
+        if result is not None:
+            stats.results.append(result)
     stats.wall_s = time.perf_counter() - t0
+    stats.drops = dispatch.all_drops()
+    stats.errors = dispatch.all_errors()
+    stats.frames_dropped = sum(stats.drops.values())
     return stats
 
 
 def camera_views(bag: str, topics: ReplayTopics, tolerance_s: float = 0.02) -> Iterator[tuple[np.ndarray, np.ndarray,
                                                                                             int, int]]:
     """(K, T_W_C, width, height) of every frame of the bag (for culling ground truth to what was seen)."""
-    for frame in bag_frames(bag, topics, RunStats(), tolerance_s, max_pose_jump_m=float("inf")):
-        h, w = frame.depth_m.shape[-2:]
-        yield frame.K.cpu().numpy().astype(np.float64), frame.T_W_C.cpu().numpy().astype(np.float64), int(w), int(h)
+    dispatch = _dispatcher(MappingPipeline(None), topics, tolerance_s, max_pose_jump_m=float("inf"))  # no mapping
+    dispatch.warn_fn = None
+    for s in _dispatch_bag(bag, topics, dispatch):
+        h, w = s.depth_m.shape[-2:]
+        yield np.asarray(s.K, np.float64), np.asarray(s.T_W_C, np.float64), int(w), int(h)

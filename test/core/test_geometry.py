@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from jointfusion_ros.core.geometry import rays_from_depth, sample_points_vox, trilinear_corners
+from jointfusion_ros.core.geometry import rays_from_depth, sample_points_vox
+from jointfusion_ros.core.reference import trilinear_corners
 from jointfusion_ros.core.reference import trilinear_reference
 from jointfusion_ros.data.analytic import look_at, pinhole
 

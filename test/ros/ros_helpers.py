@@ -53,6 +53,27 @@ def make_room_bag(path: Path, storage="mcap", depth_encoding="16UC1", **kw) -> P
     return write_bag(path, room_frames(**kw), storage=storage, depth_encoding=depth_encoding)
 
 
+def rewrite_bag(src: Path, dst: Path, edit) -> Path:  # noqa: ANN001
+    """The bag's messages again, each raw CDR payload replaced by `edit(index_on_topic, message)`
+    (a `BagMessage`; return its `raw` to keep it). Chunk checksums are written as our bags have."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import StoragePlugin
+
+    from jointfusion_ros.data.bags import TYPESTORE, add_chunk_crcs, read_bag
+
+    conns: dict[str, object] = {}
+    seen: dict[str, int] = {}
+    with Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        for m in read_bag(src):
+            if m.topic not in conns:
+                conns[m.topic] = writer.add_connection(m.topic, m.msgtype, typestore=TYPESTORE)
+            i = seen[m.topic] = seen.get(m.topic, -1) + 1
+            writer.write(conns[m.topic], m.log_time_ns, edit(i, m))
+    for f in dst.glob("*.mcap"):
+        add_chunk_crcs(f)
+    return dst
+
+
 def room_gt_mesh(path: Path) -> Path:
     mesh = analytic.ground_truth_mesh(analytic.demo_room(), ROOM_LO, ROOM_HI, 0.02, load_label_map().palette())
     write_ply(path, mesh)
@@ -117,6 +138,7 @@ class Listener:
         from rclpy.executors import SingleThreadedExecutor
 
         self.rclpy = rclpy
+        self.domain = domain
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.node = rclpy.create_node(name, context=self.context)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from marker_oracle import mesh_marker_array
 
 from jointfusion_ros.core.meshing import Mesh
 from jointfusion_ros.core.occupancy import OccupancyGrid2D
@@ -90,18 +91,39 @@ def test_pointcloud_markers_and_occupancy_messages():
     rgb = back["rgb"].view(np.uint32)
     assert np.array_equal(np.stack([(rgb >> 16) & 255, (rgb >> 8) & 255, rgb & 255], 1), mesh.colors)
     ids = encode.MarkerIds()
-    arr = encode.mesh_marker_array({(0, 0, 0): mesh, (1, 0, 0): mesh}, [(5, 5, 5)], ids, 1, "map")
+    arr = mesh_marker_array({(0, 0, 0): mesh, (1, 0, 0): mesh}, [(5, 5, 5)], ids, 1, "map")
     assert [m.action for m in arr.markers] == [0, 0, 2]
     assert len({m.id for m in arr.markers}) == 3
     tris = encode.mesh_from_markers({arr.markers[0].id: arr.markers[0]})
     assert np.allclose(tris, mesh.vertices[mesh.faces], atol=1e-6)
     assert len(arr.markers[0].colors) == len(arr.markers[0].points) == 3 * mesh.n_faces
-    again = encode.mesh_marker_array({(1, 0, 0): mesh}, [], ids, 2, "map")
+    again = mesh_marker_array({(1, 0, 0): mesh}, [], ids, 2, "map")
     assert again.markers[0].id == arr.markers[1].id
     grid = OccupancyGrid2D(np.array([[-1, 0], [100, 0]], np.int8), (1.0, -2.0), 0.05, 0.1, 1.8)
     occ = encode.occupancy_msg(grid, 5, "map")
     assert (occ.info.width, occ.info.height) == (2, 2) and list(occ.data) == [-1, 0, 100, 0]
     assert occ.info.origin.position.x == 1.0 and occ.info.resolution == pytest.approx(0.05)
+
+
+def test_outputs_far_from_the_world_origin_are_exact_in_world_coordinates():
+    # map_origin_m: points are map-relative float32 inside, float64 world coordinates outside
+    origin = np.array([512_345.678, -4_000_000.25, 30.5])
+    mesh = _mesh()
+    cloud = encode.pointcloud2_msg(mesh, 1, "map", origin_m=origin)
+    assert [f.datatype for f in cloud.fields[:3]] == [8, 8, 8]  # PointField.FLOAT64
+    back = encode.points_from_pointcloud2(cloud)
+    xyz = np.stack([back["x"], back["y"], back["z"]], 1)
+    assert np.abs(xyz - (mesh.vertices.astype(np.float64) + origin)).max() < 1e-9
+    assert np.array_equal(back["label"], mesh.labels)
+    near = encode.points_from_pointcloud2(encode.pointcloud2_msg(mesh, 1, "map", origin_m=np.zeros(3)))
+    assert near.dtype == encode.POINT_DTYPE  # the usual float32 layout at the world origin
+    arr = mesh_marker_array({(0, 0, 0): mesh}, [], encode.MarkerIds(), 1, "map", origin_m=tuple(origin))
+    tris = encode.mesh_from_markers({0: arr.markers[0]})
+    assert np.abs(tris - (mesh.vertices[mesh.faces].astype(np.float64) + origin)).max() < 1e-9
+    grid = OccupancyGrid2D(np.zeros((2, 2), np.int8), (1.0, -2.0), 0.05, 0.1, 1.8)
+    occ = encode.occupancy_msg(grid, 5, "map", origin_m=origin)
+    assert (occ.info.origin.position.x, occ.info.origin.position.y) == (1.0 + origin[0], -2.0 + origin[1])
+    assert occ.info.origin.position.z == pytest.approx(0.1 + origin[2])
 
 
 def _sync(**kw):
@@ -203,12 +225,16 @@ def test_fast_marker_serialisation_matches_rclpy():
     updated = {(0, 0, 0): mesh, (2, -1, 3): small}
     removed = [(9, 9, 9)]
     ids = encode.MarkerIds()
-    slow = encode.mesh_marker_array(updated, removed, ids, 1_700_000_000_123_456_789, "map")
+    slow = mesh_marker_array(updated, removed, ids, 1_700_000_000_123_456_789, "map")
     fast = mesh_marker_array_cdr(updated, removed, ids.known(), 1_700_000_000_123_456_789, "map")
     # byte for byte except the padding, which rclpy leaves uninitialised
     assert len(fast) == len(serialize_message(slow))
     back = deserialize_message(fast, MarkerArray)
     assert back == deserialize_message(serialize_message(slow), MarkerArray)  # (float32 colours)
+    origin = (500_000.5, -20.25, 3.0)
+    far = mesh_marker_array(updated, removed, encode.MarkerIds(), 7, "utm", origin_m=origin)
+    assert deserialize_message(mesh_marker_array_cdr(updated, removed, ids.known(), 7, "utm", origin_m=origin),
+                               MarkerArray) == deserialize_message(serialize_message(far), MarkerArray)
     assert len(back.markers) == 3 and back.markers[2].action == 2
     assert np.allclose([[p.x, p.y, p.z] for p in back.markers[0].points], mesh.vertices[mesh.faces.reshape(-1)])
     assert deserialize_message(mesh_marker_array_cdr({}, [], {}, 0, "map"), MarkerArray) == MarkerArray()

@@ -46,55 +46,82 @@ def _node_playing(tmp_path, params, bag, rate):
         listener.close()
 
 
-def test_bag_replay_drives_the_node(room, tmp_path):
-    # classic fusion: this test is about the node's plumbing (the learned default has its own test below)
-    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="topic", output_dir=str(tmp_path / "saved"))
-    with _node_playing(tmp_path, params, room["bag"], 1.0) as (domain, node, listener):
+@pytest.fixture(scope="module")
+def played(room, tmp_path_factory):
+    """The node (classic fusion, lossless recipe) fed the room bag once; what it published, what a
+    late subscriber received, and the results of ~/save_map and ~/reset. The tests below each
+    check one part of it, so that one failure does not hide the others."""
+    tmp = tmp_path_factory.mktemp("played")
+    # classic fusion: this is about the node's plumbing (the learned default has its own test below);
+    # a long sync timeout: on a loaded machine a pose may reach the node more than 1 s after its image
+    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="topic", sync_timeout_s=5.0,
+                  output_dir=str(tmp / "saved"))
+    out = {"saved": tmp / "saved"}
+    with _node_playing(tmp, params, room["bag"], 1.0) as (domain, node, listener):
         assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
         assert listener.spin_until(lambda: listener.mesh_msgs > 0 and listener.points is not None
                                    and listener.occupancy is not None, 20)
         listener.spin_until(lambda: False, 3.0)  # the last increments (mesh at 2 Hz)
-        assert node.alive()
-
-        # the mesh assembled from the markers lies on the scene surface
-        from jointfusion_ros.ros.encode import mesh_from_markers, points_from_pointcloud2
-
-        tris = mesh_from_markers(listener.markers)
-        assert len(tris) > 1000
-        verts = tris.reshape(-1, 3)
-        faces = np.arange(len(verts)).reshape(-1, 3)
-        from jointfusion_ros.evaluation.io import read_labelled_ply
-
-        gt = read_labelled_ply(room["gt"])
-        scores = mesh_scores(verts, faces, gt.vertices, gt.faces, n_samples=40000)
-        assert scores.precision[1] > 95 and scores.fscore[1] > 40, scores  # 2 cm
-
-        # labels in the point cloud match the ground truth
-        cloud = points_from_pointcloud2(listener.points)
-        xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
-        assert len(cloud) > 1000
-        assert np.mean(demo_room().label_at(xyz) == cloud["label"]) > 0.95
-
-        occ = np.array(listener.occupancy.data, dtype=np.int8)
-        assert (occ == 100).sum() > 50 and (occ == 0).sum() > 50
-        assert listener.diagnostics["frames_dropped"] == "0"
-        assert float(listener.diagnostics["processing_fps"]) > 0
-
-        # a late subscriber still receives the whole mesh
+        out["alive"] = node.alive()
+        out.update(markers=dict(listener.markers), points=listener.points, occupancy=listener.occupancy,
+                   diagnostics=dict(listener.diagnostics))
         late = Listener(domain, "late")
         late.subscribe_outputs()
-        assert late.spin_until(lambda: len(late.markers) >= len(listener.markers) and late.points is not None, 20)
-        late_tris = mesh_from_markers(late.markers)
-        assert len(late_tris) == len(tris)
+        late.spin_until(lambda: len(late.markers) >= len(listener.markers) and late.points is not None, 20)
+        out["late_markers"] = dict(late.markers)
         late.close()
+        out["save"] = listener.trigger("/mapper/save_map")
+        out["reset"] = listener.trigger("/mapper/reset")
+        out["cleared"] = listener.spin_until(lambda: listener.diagnostics.get("blocks_allocated") == "0", 10)
+        out["log"] = node.stop()
+    return out
 
-        res = listener.trigger("/mapper/save_map")
-        assert res.success, res.message
-        res = listener.trigger("/mapper/reset")
-        assert res.success
-        assert listener.spin_until(lambda: listener.diagnostics.get("blocks_allocated") == "0", 10)
 
-    # the saved map scores as the offline replay of the same bag
+def test_the_node_integrates_every_frame_of_the_bag(played):
+    d = played["diagnostics"]
+    assert played["alive"] and d["frames_integrated"] == "12" and d["frames_dropped"] == "0", d
+    assert float(d["processing_fps"]) > 0 and "Traceback" not in played["log"]
+
+
+def test_the_mesh_markers_lie_on_the_scene_surface(room, played):
+    from jointfusion_ros.evaluation.io import read_labelled_ply
+    from jointfusion_ros.ros.encode import mesh_from_markers
+
+    tris = mesh_from_markers(played["markers"])
+    assert len(tris) > 1000
+    verts = tris.reshape(-1, 3)
+    gt = read_labelled_ply(room["gt"])
+    scores = mesh_scores(verts, np.arange(len(verts)).reshape(-1, 3), gt.vertices, gt.faces, n_samples=40000)
+    assert scores.precision[1] > 95 and scores.fscore[1] > 40, scores  # 2 cm
+
+
+def test_the_point_cloud_carries_the_true_labels(played):
+    from jointfusion_ros.ros.encode import points_from_pointcloud2
+
+    cloud = points_from_pointcloud2(played["points"])
+    xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
+    assert len(cloud) > 1000
+    assert np.mean(demo_room().label_at(xyz) == cloud["label"]) > 0.95
+
+
+def test_the_occupancy_grid_has_free_and_occupied_cells(played):
+    occ = np.array(played["occupancy"].data, dtype=np.int8)
+    assert (occ == 100).sum() > 50 and (occ == 0).sum() > 50
+
+
+def test_a_late_subscriber_receives_the_whole_mesh(played):
+    from jointfusion_ros.ros.encode import mesh_from_markers
+
+    assert len(mesh_from_markers(played["late_markers"])) == len(mesh_from_markers(played["markers"])) > 1000
+
+
+def test_save_and_reset_services(played):
+    assert played["save"].success, played["save"].message
+    assert played["reset"].success and played["cleared"]  # reset empties the map
+    assert (played["saved"] / "mesh.ply").is_file() and (played["saved"] / "map.npz").is_file()
+
+
+def test_the_saved_map_scores_as_the_offline_replay(room, played, tmp_path):
     out = tmp_path / "offline"
     cmd = [sys.executable, "-m", "jointfusion_ros.cli"]
     r = subprocess.run(cmd + ["replay", str(room["bag"]), "--out", str(out), "--voxel-size", "0.02", "--min-weight",
@@ -102,11 +129,11 @@ def test_bag_replay_drives_the_node(room, tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     evals = []
-    for mesh in (tmp_path / "saved" / "mesh.ply", out / "mesh.ply"):
+    for mesh in (played["saved"] / "mesh.ply", out / "mesh.ply"):
         r = subprocess.run(cmd + ["eval", "--gt", str(room["gt"]), str(mesh), "--samples", "40000", "--out",
-                                  str(mesh.with_suffix(".json"))], capture_output=True, text=True, timeout=300)
+                                  str(tmp_path / f"{len(evals)}.json")], capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
-        evals.append(json.loads(mesh.with_suffix(".json").read_text()))
+        evals.append(json.loads((tmp_path / f"{len(evals)}.json").read_text()))
     assert evals[0]["geometry"]["fscore"] == pytest.approx(evals[1]["geometry"]["fscore"], abs=0.5)
     assert evals[0]["semantics"]["miou"] == pytest.approx(evals[1]["semantics"]["miou"], abs=0.5)
 

@@ -7,9 +7,8 @@ import math
 import signal
 import time
 
-import numpy as np
 import pytest
-from ros_helpers import Listener, NodeProcess, Publisher, random_domain, room_frames
+from ros_helpers import Listener, NodeProcess, Publisher, play, random_domain, rewrite_bag, room_frames
 
 BASE = {"voxel_size_m": 0.05, "fusion": "tsdf", "semantics": "none", "min_weight": 0.5, "diagnostics_rate_hz": 4.0,
         "mesh_rate_hz": 0.5, "points_rate_hz": 0.0, "occupancy_rate_hz": 0.0}
@@ -164,3 +163,70 @@ def test_a_pose_in_another_frame_than_world_frame_is_warned_about(live):
     log = node.stop()
     assert "pose messages are in frame 'odom', but world_frame is 'map'" in log
 
+
+
+def test_the_node_and_replay_count_the_same_drops_for_the_same_bag(live, tmp_path):
+    """One dispatch path (ros/dispatch.py): a bag with a pose jump, an empty depth image and a
+    depth image in a colour encoding gives the same integrated frames and the same drops by
+    reason in the node's /diagnostics as in replay's metrics.json."""
+    import json
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from jointfusion_ros.data.bags import IMAGE, TYPESTORE, image, write_bag
+
+    frames = room_frames(n=24, size=48, with_semantics=False)[:12]  # 0.29 m between frames
+    frames[4].T_W_C[:3, 3] += [30.0, 0.0, 0.0]  # a pose glitch
+    frames[6].depth_m[:] = np.nan  # nothing valid
+    good = write_bag(tmp_path / "good", frames)
+    rgb = TYPESTORE.serialize_cdr(image(np.zeros((48, 48, 3), np.uint8), "rgb8", frames[8].stamp_ns,
+                                        "camera_optical"), IMAGE)
+    bag = rewrite_bag(good, tmp_path / "bad", lambda i, m: rgb if m.topic.endswith("depth/image_raw") and i == 8
+                      else m.raw)
+    expected = {"bad_depth": 1, "empty_depth": 1, "pose_jump": 1}
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "replay", str(bag), "--out", str(tmp_path / "r"),
+                        "--fusion", "tsdf", "--semantics", "none", "--voxel-size", "0.05", "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["dropped"] == expected and metrics["frames_processed"] == 9
+
+    listener, _, start = live
+    node = start({"queue_policy": "all", "input_qos": "reliable", "color_topic": "/camera/color/image_raw",
+                  "sync_timeout_s": 5.0})
+    assert play(bag, listener.domain, rate=2.0).returncode == 0
+    assert listener.spin_until(lambda: sum(_counts(listener)) >= 12, 60), listener.diagnostics
+    listener.spin_until(lambda: False, 1.0)
+    d = listener.diagnostics
+    assert {k[len("dropped_"):]: int(v) for k, v in d.items() if k.startswith("dropped_")} == expected, d
+    assert d["frames_integrated"] == "9" and node.alive()
+
+
+def test_poses_1000_km_out_map_exactly_with_a_map_origin(live):
+    """UTM-sized poses: 0 points were published at 500 km. With map_origin_m near the robot the
+    points (float64 x, y, z) and the mesh markers (posed at the origin) are exact world
+    coordinates on the scene's surface."""
+    import numpy as np
+
+    from jointfusion_ros.data.analytic import demo_room
+    from jointfusion_ros.ros.encode import mesh_from_markers, points_from_pointcloud2
+
+    shift = np.array([1_000_000.0, -250_000.0, 0.0])
+    listener, pub, start = live
+    start({"queue_policy": "all", "input_qos": "reliable", "map_origin_m": "[1000000.0, -250000.0, 0.0]",
+           "points_rate_hz": 2.0, "mesh_rate_hz": 2.0, "voxel_size_m": 0.04})
+    for f in room_frames(n=8, size=48, with_semantics=False):
+        f.T_W_C[:3, 3] += shift
+        pub.frame(f)
+    assert listener.spin_until(lambda: _counts(listener)[0] >= 8 and listener.points is not None
+                               and listener.points.width > 100 and listener.markers, 60), listener.diagnostics
+    cloud = points_from_pointcloud2(listener.points)
+    xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1)
+    assert xyz.dtype == np.float64 and np.abs(xyz - shift).max() < 5.0  # world coordinates, 1000 km out
+    scene = demo_room()
+    assert np.percentile(np.abs(scene.sdf(xyz - shift)), 90) < 0.04
+    tris = mesh_from_markers(listener.markers).reshape(-1, 3)
+    assert len(tris) > 100 and np.percentile(np.abs(scene.sdf(tris - shift)), 90) < 0.04
+    assert _counts(listener)[1] == 0

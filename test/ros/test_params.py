@@ -1,0 +1,37 @@
+"""The node's parameter table as a typed, validated dataclass (no ROS needed)."""
+
+import dataclasses
+
+import pytest
+
+from jointfusion_ros.ros.params import PARAMS, NodeParams, coerce, help_text, unknown_names, validate
+
+
+def test_the_table_is_one_typed_dataclass_with_its_defaults():
+    params = validate({})
+    assert isinstance(params, NodeParams) and params == NodeParams()
+    assert [p.name for p in PARAMS] == [f.name for f in dataclasses.fields(NodeParams)]
+    assert params.voxel_size_m == 0.01 and params.map_origin_m == (0.0, 0.0, 0.0)
+    assert params.mapper_config().map.origin_m == (0.0, 0.0, 0.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        params.voxel_size_m = 0.02  # type: ignore[misc]
+    assert "map_origin_m" in help_text()
+
+
+def test_values_are_coerced_and_checked():
+    import array
+
+    params = validate(coerce({"voxel_size_m": 1, "truncation_m": 4, "map_origin_m": array.array("q", [500_000, -20, 3]),
+                              "queue_policy": "all"}))
+    assert params.voxel_size_m == 1.0 and isinstance(params.voxel_size_m, float)
+    assert params.map_origin_m == (500_000.0, -20.0, 3.0)
+    assert params.mapper_config().map.origin_m == (500_000.0, -20.0, 3.0)
+    for bad, message in (({"map_origin_m": (1.0, 2.0)}, "list of 3 numbers"),
+                         ({"map_origin_m": "here"}, "list of 3 numbers"),
+                         ({"map_origin_m": (1.0, float("nan"), 0.0)}, "finite"),
+                         ({"queue_size": 0}, "positive"), ({"input_qos": "fast"}, "one of"),
+                         ({"voxel_size_m": "abc"}, "must be a float"), ({"device": "tpu"}, "cpu, cuda"),
+                         ({"truncation_m": 0.001}, "truncation_m")):
+        with pytest.raises(ValueError, match=message):
+            validate(coerce(bad))
+    assert unknown_names(["voxel_sise_m", "map_origin_m"]) == ["voxel_sise_m (did you mean voxel_size_m?)"]
