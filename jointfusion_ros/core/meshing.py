@@ -175,29 +175,45 @@ class ChunkMesher:
         return {key: self._mesh_volume(volume) for key, volume in volumes}
 
     # ------------------------------------------------------------------ internals
+    def _volume_index(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """For each voxel of a chunk's (C+1)**3 volume (x-major), the index of its block among the
+        chunk's (cb+1)**3 neighbourhood and its block-local index (x-major, as the storage)."""
+        b, cb = self.map.config.block_size, self.config.chunk_blocks
+        key = (b, cb)
+        if getattr(self, "_index_key", None) != key:
+            n, c = cb + 1, cb * b + 1
+            x = torch.arange(c, dtype=torch.int64)
+            gx, gy, gz = torch.meshgrid(x, x, x, indexing="ij")
+            rel = ((gx // b) * n + gy // b) * n + gz // b
+            local = ((gx % b) * b + gy % b) * b + gz % b
+            self._index = (rel.reshape(-1), local.reshape(-1))
+            self._index_key = key
+        return self._index
+
     def _volumes(self, chunks: list[ChunkKey]) -> list[_ChunkVolume]:
         b = self.map.config.block_size
         cb = self.config.chunk_blocks
         n = cb + 1
+        c = cb * b + 1
         dev = self.map.compute_device
         chunk_t = torch.tensor(chunks, dtype=torch.int64, device=dev)
         rel = torch.tensor([[x, y, z] for x in range(n) for y in range(n) for z in range(n)],
                            dtype=torch.int64, device=dev)
         coords = (chunk_t[:, None, :] * cb + rel[None]).reshape(-1, 3)
-        slots = self.map.lookup(coords)
-        found = slots >= 0
-        idx = slots.clamp_min(0).to(self.map.storage_device)
+        slots = self.map.lookup(coords).reshape(len(chunks), n**3).to(self.map.storage_device)
+        # only the voxels a chunk's volume holds: its own blocks and one layer of its neighbours
+        # (a third of the 27 blocks' voxels), gathered straight into volume order
+        rel_of, local_of = (t.to(self.map.storage_device) for t in self._volume_index())
+        vox_slot = slots[:, rel_of]  # (k, c**3)
+        missing = (vox_slot < 0).cpu().numpy()
+        flat = (vox_slot.clamp_min(0) * self.map.config.voxels_per_block + local_of).reshape(-1)
         k = len(chunks)
 
         def take(t: torch.Tensor, fill: float) -> np.ndarray:
-            data = t.index_select(0, idx).to(torch.float32).cpu().numpy()
-            data[~found.cpu().numpy()] = fill
-            shape = (k, n, n, n, b, b, b) + data.shape[2:]
-            data = data.reshape(shape)
-            order = (0, 1, 4, 2, 5, 3, 6) + tuple(range(7, data.ndim))
-            data = data.transpose(order).reshape((k, n * b, n * b, n * b) + data.shape[7:])
-            c = cb * b + 1
-            return data[:, :c, :c, :c]
+            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, flat).to(torch.float32).cpu().numpy()
+            data = data.reshape((k, c**3) + data.shape[1:])
+            data[missing] = fill
+            return data.reshape((k, c, c, c) + data.shape[2:])
 
         trunc = self.map.config.truncation_m
         values = take(self.map.values, trunc)
@@ -260,11 +276,15 @@ class ChunkMesher:
         lab = vol.labels[ix, iy, iz]
         score = vol.scores[ix, iy, iz]
         voter = valid & (lab > 0)
-        same = (lab[:, :, None] == lab[:, None, :]) & voter[:, None, :]
-        counts = same.sum(axis=2).astype(np.float64)
+        # how many voting corners share each corner's label: per-vertex class counts (a bincount
+        # over vertex x class), read back at each corner's label
+        rows = np.arange(verts.shape[0])
+        n_cls = int(lab.max()) + 1 if lab.size else 1
+        cell = rows[:, None] * n_cls + lab
+        per_class = np.bincount(cell[voter], minlength=verts.shape[0] * n_cls)
+        counts = per_class[cell].astype(np.float64)
         key = np.where(voter, counts + 0.5 * np.clip(score, 0.0, 1.0), -1.0)
         best = key.argmax(axis=1)
-        rows = np.arange(verts.shape[0])
         labels = np.where(voter.any(axis=1), lab[rows, best], 0).astype(np.int64)
         winners = voter & (lab == labels[:, None])
         confidence = np.where(

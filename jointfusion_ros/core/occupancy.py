@@ -47,26 +47,31 @@ def occupancy_grid(block_map: BlockMap, resolution_m: float, z_min_m: float, z_m
         return empty
     slots, coords = slots[in_band], coords[in_band]
     dev = block_map.compute_device
-    g = torch.arange(b, device=dev)
-    local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
-    vox = (coords[:, None, :] * b + local[None]).reshape(-1, 3)
+    n = slots.shape[0]
     idx = slots.to(block_map.storage_device)
-    values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(-1)
-    weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(-1)
-    z = vox[:, 2].to(torch.float64) * vs
-    keep = (weights > 0) & (weights >= min_weight) & (z >= z_min_m) & (z <= z_max_m)
-    if not bool(keep.any()):
+    # per block, reduce each voxel column over the height band first (storage is x-major:
+    # local = (lx * b + ly) * b + lz), then place the b x b columns: no per-voxel coordinates
+    values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    z = (coords[:, 2:3] * b + torch.arange(b, device=dev)[None]).to(torch.float64) * vs  # (n, b) voxel centres
+    z_ok = ((z >= z_min_m) & (z <= z_max_m))[:, None, None, :]
+    keep = (weights > 0) & (weights >= min_weight) & z_ok
+    seen_col = keep.any(dim=3).reshape(-1)  # (n * b * b,) columns
+    hit_col = (keep & (values <= 0.5 * vs)).any(dim=3).reshape(-1)
+    if not bool(seen_col.any()):
         return empty
-    xy = vox[keep][:, :2].to(torch.float64) * vs
-    occ = values[keep] <= 0.5 * vs
-    cell = torch.floor(xy / resolution_m).to(torch.int64)
+    g = torch.arange(b, device=dev)
+    col = torch.stack(torch.meshgrid(g, g, indexing="ij"), dim=-1).reshape(-1, 2)  # (b*b, 2) (lx, ly)
+    xy_vox = (coords[:, None, :2] * b + col[None]).reshape(-1, 2)[seen_col]
+    hit_col = hit_col[seen_col]
+    cell = torch.floor(xy_vox.to(torch.float64) * vs / resolution_m).to(torch.int64)
     lo = cell.amin(dim=0)
     dims = (cell.amax(dim=0) - lo + 1).tolist()
     lin = (cell[:, 1] - lo[1]) * dims[0] + (cell[:, 0] - lo[0])
     seen = torch.zeros(dims[0] * dims[1], dtype=torch.bool, device=dev)
     seen[lin] = True
     hit = torch.zeros_like(seen)
-    hit[lin[occ]] = True
+    hit[lin[hit_col]] = True
     cells = torch.full((dims[1] * dims[0],), UNKNOWN, dtype=torch.int8, device=dev)
     cells[seen] = FREE
     cells[hit] = OCCUPIED

@@ -107,9 +107,16 @@ def realtime(args: argparse.Namespace) -> int:
         t_play = time.monotonic() - t0
         listener.spin_until(lambda: False, 8.0)  # the last frames finish, a last mesh goes out
         diag = dict(listener.diagnostics)
-        node.stop()
+        log = node.stop()
     listener.close()
-    integrated = int(diag.get("frames_integrated", 0))
+    # the node's own count at shutdown: the listener's last /diagnostics can be stale (it does not
+    # spin while the player runs)
+    import re
+
+    final = re.search(r"\[mapper\] (\d+) frames integrated, (\d+) dropped \(([^)]*)\)", log)
+    integrated = int(final.group(1)) if final else int(diag.get("frames_integrated", 0))
+    if final:
+        diag["frames_dropped"] = f"{final.group(2)} ({final.group(3)})"
     print(f"bag {args.bag}: {args.frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults"
           + (f" but {', '.join(args.set)}" if args.set else ""))
     print(f"node: {integrated} integrated ({100.0 * integrated / max(args.frames, 1):.0f} %), "

@@ -82,3 +82,40 @@ def test_a_loaded_map_is_meshed_whole(tmp_path):
     assert np.array_equal(again.extract_mesh().vertices, m.extract_mesh().vertices)
     assert sum(c.n_vertices for c in again.chunk_meshes().values()) == sum(c.n_vertices
                                                                             for c in m.chunk_meshes().values())
+
+
+def test_chunk_volumes_hold_exactly_the_map_voxels_they_cover():
+    """The mesher gathers a chunk's (C+1)^3 volume straight from the blocks it covers (its own and
+    one voxel layer of its neighbours); it must equal reading those voxels one by one."""
+    import torch
+
+    m = _mapper("warp")
+    for f in _frames(n=2):
+        m.integrate(f)
+    mesher = m.mesher
+    chunks = mesher.chunks_of_blocks(m.map.block_coords[m.map.active_slots()])[:40]
+    c = mesher.chunk_voxels + 1
+    x = torch.arange(c)
+    grid = torch.stack(torch.meshgrid(x, x, x, indexing="ij"), -1).reshape(-1, 3)
+    for key, vol in mesher.volumes(chunks):
+        coords = grid + torch.tensor(key) * mesher.chunk_voxels
+        ref = m.map.read_voxels(coords)
+        values = ref.values.numpy().reshape(c, c, c).copy()
+        values[values == 0.0] = 1e-6 * m.config.map.truncation_m  # (the mesher's exact-zero rule)
+        assert np.array_equal(vol.values, values), key
+        assert np.array_equal(vol.labels, ref.labels.numpy().reshape(c, c, c)), key
+        weights = ref.weights.numpy().reshape(c, c, c)
+        assert np.array_equal(vol.valid, (weights > 0) & (weights >= m.config.mesh.min_weight)), key
+
+
+@pytest.mark.parametrize("band", [(0.05, 0.1, 1.8, 0.5), (0.03, 0.4, 0.9, 1.5), (0.1, -1.0, 5.0, 0.0)])
+def test_the_occupancy_grid_equals_the_voxel_by_voxel_reference(band):
+    from jointfusion_ros.core.occupancy import occupancy_grid
+    from jointfusion_ros.core.reference import occupancy_grid_reference
+
+    m = _mapper("warp")
+    for f in _frames(n=3):
+        m.integrate(f)
+    fast, slow = occupancy_grid(m.map, *band), occupancy_grid_reference(m.map, *band)
+    assert np.array_equal(fast.cells, slow.cells) and fast.origin_xy_m == slow.origin_xy_m
+    assert (fast.cells == 100).sum() > 10 and (fast.cells == 0).sum() > 10
