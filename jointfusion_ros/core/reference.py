@@ -127,49 +127,24 @@ class ReferenceMap:
 
 
 def occupancy_grid_reference(block_map: BlockMap, resolution_m: float, z_min_m: float, z_max_m: float,
-                   min_weight: float) -> occupancy.OccupancyGrid2D:
-    """`core.occupancy.occupancy_grid` voxel by voxel (every band voxel's coordinates materialised;
-    slow, for tests). Project observed voxels with centres in [z_min_m, z_max_m] onto the xy plane.
-
-    A voxel is occupied when its TSDF value is at most half a voxel (at or inside a surface) and
-    free when larger; a cell is occupied if any of its voxels is, free if it has only free
-    voxels, unknown otherwise. Only voxels with weight >= `min_weight` count.
-    """
-    if not resolution_m > 0 or not z_max_m > z_min_m:
-        raise ValueError("need resolution_m > 0 and z_max_m > z_min_m")
-    cfg = block_map.config
-    vs, b = cfg.voxel_size_m, cfg.block_size
-    slots = block_map.active_slots()
-    coords = block_map.block_coords[slots]
-    z_lo = coords[:, 2].to(torch.float64) * b * vs
-    in_band = (z_lo <= z_max_m) & (z_lo + (b - 1) * vs >= z_min_m)
-    empty = occupancy.OccupancyGrid2D(np.zeros((0, 0), np.int8), (0.0, 0.0), resolution_m, z_min_m, z_max_m)
-    if not bool(in_band.any()):
-        return empty
-    slots, coords = slots[in_band], coords[in_band]
-    dev = block_map.compute_device
-    g = torch.arange(b, device=dev)
-    local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
-    vox = (coords[:, None, :] * b + local[None]).reshape(-1, 3)
-    idx = slots.to(block_map.storage_device)
-    values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(-1)
-    weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(-1)
-    z = vox[:, 2].to(torch.float64) * vs
-    keep = (weights > 0) & (weights >= min_weight) & (z >= z_min_m) & (z <= z_max_m)
-    if not bool(keep.any()):
-        return empty
-    xy = vox[keep][:, :2].to(torch.float64) * vs
-    occ = values[keep] <= 0.5 * vs
-    cell = torch.floor(xy / resolution_m).to(torch.int64)
-    lo = cell.amin(dim=0)
-    dims = (cell.amax(dim=0) - lo + 1).tolist()
-    lin = (cell[:, 1] - lo[1]) * dims[0] + (cell[:, 0] - lo[0])
-    seen = torch.zeros(dims[0] * dims[1], dtype=torch.bool, device=dev)
-    seen[lin] = True
-    hit = torch.zeros_like(seen)
-    hit[lin[occ]] = True
-    cells = torch.full((dims[1] * dims[0],), occupancy.UNKNOWN, dtype=torch.int8, device=dev)
-    cells[seen] = occupancy.FREE
-    cells[hit] = occupancy.OCCUPIED
-    origin = (float(lo[0]) * resolution_m, float(lo[1]) * resolution_m)
-    return occupancy.OccupancyGrid2D(cells.reshape(dims[1], dims[0]).cpu().numpy(), origin, resolution_m, z_min_m, z_max_m)
+                             min_weight: float) -> occupancy.OccupancyGrid2D:
+    """`core.occupancy.occupancy_grid` voxel by voxel, in a plain loop over `BlockMap.all_voxels()`
+    (slow, for tests): a cell is occupied if one of its band voxels is at or inside a surface,
+    free if it has only voxels in front of one, unknown without observed band voxels."""
+    vs = block_map.config.voxel_size_m
+    vox = block_map.all_voxels()
+    xyz = vox.coords.to(torch.float64).cpu().numpy() * vs
+    w = vox.weights.cpu().numpy()
+    keep = (w > 0) & (w >= min_weight) & (xyz[:, 2] >= z_min_m) & (xyz[:, 2] <= z_max_m)
+    if not keep.any():
+        return occupancy.OccupancyGrid2D(np.zeros((0, 0), np.int8), (0.0, 0.0), resolution_m, z_min_m, z_max_m)
+    state: dict[tuple[int, int], bool] = {}
+    for (x, y), value in zip(xyz[keep, :2].tolist(), vox.values.cpu().numpy()[keep].tolist()):
+        key = (math.floor(x / resolution_m), math.floor(y / resolution_m))
+        state[key] = state.get(key, False) or value <= 0.5 * vs
+    lo_x, lo_y = min(k[0] for k in state), min(k[1] for k in state)
+    width, height = max(k[0] for k in state) - lo_x + 1, max(k[1] for k in state) - lo_y + 1
+    cells = np.full((height, width), occupancy.UNKNOWN, np.int8)
+    for (cx, cy), hit in state.items():
+        cells[cy - lo_y, cx - lo_x] = occupancy.OCCUPIED if hit else occupancy.FREE
+    return occupancy.OccupancyGrid2D(cells, (lo_x * resolution_m, lo_y * resolution_m), resolution_m, z_min_m, z_max_m)
