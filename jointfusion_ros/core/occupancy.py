@@ -26,6 +26,37 @@ class OccupancyGrid2D:
     z_max_m: float
 
 
+@dataclass(frozen=True)
+class OccupancySnapshot:
+    """Copies of the blocks a height band touches (what `occupancy_grid_from` needs), taken under
+    the caller's lock so that the grid itself can be computed without it."""
+
+    coords: torch.Tensor  # (n, 3) int64 block coordinates
+    values: torch.Tensor  # (n, b, b, b) float32, x-major like the storage
+    weights: torch.Tensor  # (n, b, b, b) float32
+    voxel_size_m: float
+    z_min_m: float
+    z_max_m: float
+
+
+def occupancy_snapshot(block_map: BlockMap, z_min_m: float, z_max_m: float) -> OccupancySnapshot:
+    """Copy the blocks that reach into [z_min_m, z_max_m] (fast; the part that reads the map)."""
+    if not z_max_m > z_min_m:
+        raise ValueError(f"need z_max_m > z_min_m, got {z_min_m}..{z_max_m}")
+    cfg = block_map.config
+    vs, b = cfg.voxel_size_m, cfg.block_size
+    slots = block_map.active_slots()
+    coords = block_map.block_coords[slots]
+    z_lo = coords[:, 2].to(torch.float64) * b * vs
+    in_band = (z_lo <= z_max_m) & (z_lo + (b - 1) * vs >= z_min_m)
+    slots, coords = slots[in_band], coords[in_band].clone()
+    dev, n = block_map.compute_device, int(slots.shape[0])
+    idx = slots.to(block_map.storage_device)
+    values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    return OccupancySnapshot(coords, values, weights, vs, z_min_m, z_max_m)
+
+
 def occupancy_grid(block_map: BlockMap, resolution_m: float, z_min_m: float, z_max_m: float,
                    min_weight: float) -> OccupancyGrid2D:
     """Project observed voxels with centres in [z_min_m, z_max_m] onto the xy plane.
@@ -34,25 +65,23 @@ def occupancy_grid(block_map: BlockMap, resolution_m: float, z_min_m: float, z_m
     free when larger; a cell is occupied if any of its voxels is, free if it has only free
     voxels, unknown otherwise. Only voxels with weight >= `min_weight` count.
     """
-    if not resolution_m > 0 or not z_max_m > z_min_m:
-        raise ValueError("need resolution_m > 0 and z_max_m > z_min_m")
-    cfg = block_map.config
-    vs, b = cfg.voxel_size_m, cfg.block_size
-    slots = block_map.active_slots()
-    coords = block_map.block_coords[slots]
-    z_lo = coords[:, 2].to(torch.float64) * b * vs
-    in_band = (z_lo <= z_max_m) & (z_lo + (b - 1) * vs >= z_min_m)
+    if not resolution_m > 0:
+        raise ValueError(f"need resolution_m > 0, got {resolution_m}")
+    return occupancy_grid_from(occupancy_snapshot(block_map, z_min_m, z_max_m), resolution_m, min_weight)
+
+
+def occupancy_grid_from(snap: OccupancySnapshot, resolution_m: float, min_weight: float) -> OccupancyGrid2D:
+    """The grid of `occupancy_grid` from a snapshot (no access to the map)."""
+    if not resolution_m > 0:
+        raise ValueError(f"need resolution_m > 0, got {resolution_m}")
+    vs, z_min_m, z_max_m = snap.voxel_size_m, snap.z_min_m, snap.z_max_m
     empty = OccupancyGrid2D(np.zeros((0, 0), np.int8), (0.0, 0.0), resolution_m, z_min_m, z_max_m)
-    if not bool(in_band.any()):
+    if snap.coords.shape[0] == 0:
         return empty
-    slots, coords = slots[in_band], coords[in_band]
-    dev = block_map.compute_device
-    n = slots.shape[0]
-    idx = slots.to(block_map.storage_device)
-    # per block, reduce each voxel column over the height band first (storage is x-major:
-    # local = (lx * b + ly) * b + lz), then place the b x b columns: no per-voxel coordinates
-    values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
-    weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    coords, values, weights = snap.coords, snap.values, snap.weights
+    b, dev = values.shape[1], values.device
+    # reduce each voxel column over the height band first (storage is x-major: local =
+    # (lx * b + ly) * b + lz), then place the b x b columns: no per-voxel coordinates
     z = (coords[:, 2:3] * b + torch.arange(b, device=dev)[None]).to(torch.float64) * vs  # (n, b) voxel centres
     z_ok = ((z >= z_min_m) & (z <= z_max_m))[:, None, None, :]
     keep = (weights > 0) & (weights >= min_weight) & z_ok

@@ -31,7 +31,7 @@ from visualization_msgs.msg import MarkerArray
 
 from jointfusion_ros.core.frame import FrameArrays
 from jointfusion_ros.core.mapper import points_of, weld_chunks
-from jointfusion_ros.core.occupancy import occupancy_grid
+from jointfusion_ros.core.occupancy import occupancy_grid_from, occupancy_snapshot
 from jointfusion_ros.outputs import check_output_dir, write_outputs
 from jointfusion_ros.pipeline import PipelineError, build_pipeline
 from jointfusion_ros.ros import encode
@@ -287,12 +287,13 @@ class MapperNode(Node):
                                                        self.mapper.origin_m))
 
     def _publish_occupancy(self) -> None:
-        with self.lock:
+        oz = float(self.mapper.origin_m[2])  # the band is in world heights, the map relative to its origin
+        with self.lock:  # a copy of the band's blocks; the grid is computed outside the lock
             if self.mapper.n_frames == 0:
                 return
-            oz = float(self.mapper.origin_m[2])  # the band is in world heights, the map relative to its origin
-            grid = occupancy_grid(self.mapper.map, self.p.occupancy_resolution_m, self.p.occupancy_z_min_m - oz,
-                                  self.p.occupancy_z_max_m - oz, self.mapper.config.mesh.min_weight)
+            snap = occupancy_snapshot(self.mapper.map, self.p.occupancy_z_min_m - oz, self.p.occupancy_z_max_m - oz)
+            min_weight = self.mapper.config.mesh.min_weight
+        grid = occupancy_grid_from(snap, self.p.occupancy_resolution_m, min_weight)
         if grid.cells.size:
             self.occupancy_pub.publish(encode.occupancy_msg(grid, self._stamp(), self.p.world_frame,
                                                             self.mapper.origin_m))

@@ -162,10 +162,10 @@ def test_synchroniser_optional_streams():
     s.add("pose", 100, np.eye(4))
     s.add("pose", 110, np.eye(4))
     s.add_depth(100, depth)
-    s.add("color", 101, np.zeros((3, 4, 3), np.uint8))
-    s.add("color", 120, np.zeros((3, 4, 3), np.uint8))
+    s.add("color", 101, np.full((3, 4, 3), 7, np.uint8))
+    s.add("color", 120, np.full((3, 4, 3), 9, np.uint8))
     out = s.poll()
-    assert len(out) == 1 and out[0].rgb is not None
+    assert len(out) == 1 and np.array_equal(out[0].rgb, np.full((3, 4, 3), 7, np.uint8))  # the nearest image
     # a colour image of the wrong size drops the frame
     s.add("pose", 200, np.eye(4))
     s.add("pose", 205, np.eye(4))
