@@ -25,6 +25,7 @@ import numpy as np
 from jointfusion_ros.core.frame import FrameArrays
 
 STREAMS = ("pose", "color", "labels", "confidence")
+LAGGING_POSE_WAIT = 5  # live: a depth image waits this many timeouts for a pose stream that lags behind it
 
 
 class _Buffer:
@@ -207,9 +208,11 @@ class FrameSynchronizer:
             stamp, depth, arrival = self.pending[0]
             if now is not None:
                 expired = flush or now - arrival > self.timeout_ns
+                overdue = flush or now - arrival > LAGGING_POSE_WAIT * self.timeout_ns
             else:
                 expired = flush or self.now_ns - stamp > self.timeout_ns
-            state, frame = self._match(stamp, depth, expired)
+                overdue = expired
+            state, frame = self._match(stamp, depth, expired, overdue)
             if state == "wait":
                 break
             self.pending.pop(0)
@@ -233,7 +236,8 @@ class FrameSynchronizer:
             if n > 0:
                 del buf.stamps[:n], buf.items[:n]
 
-    def _match(self, stamp: int, depth: np.ndarray, expired: bool) -> tuple[str, FrameArrays | None]:
+    def _match(self, stamp: int, depth: np.ndarray, expired: bool,
+               overdue: bool = False) -> tuple[str, FrameArrays | None]:
         if self.info is None:
             if expired:
                 self.drops["no_camera_info"] += 1
@@ -259,7 +263,11 @@ class FrameSynchronizer:
             else:
                 alive = self.now_ns - buf.last_seen_ns <= 2 * self.timeout_ns
             if name == "pose":
-                if hopeless or expired:
+                # live, a pose stream that is alive but has not reached this stamp yet is lagging
+                # (its callback waited for a thread): wait for it up to LAGGING_POSE_WAIT timeouts
+                lagging = (self.clock is not None and alive and buf.last_seen_ns is not None
+                           and buf.last_seen_ns < stamp and not overdue)
+                if hopeless or (expired and not lagging):
                     self.drops["no_pose"] += 1
                     return "drop", None
                 return "wait", None

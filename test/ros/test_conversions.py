@@ -327,3 +327,23 @@ def test_frames_still_waiting_when_the_depth_stream_changes_timeline_are_counted
         s.add_depth(10**13 - 3600 * 10**9 + i * 10**8, depth)
     assert s.timeline_changes["depth"] == 1
     assert s.drops["stamp_jump"] == 2 + 1 and len(s.pending) == 1  # two rejected, one left waiting, counted
+
+
+def test_live_a_depth_image_waits_for_a_lagging_pose_stream():
+    """Live, a pose callback that waits for an executor thread arrives after its depth image: the
+    image waits past sync_timeout while the pose stream is alive and behind it (up to 5 timeouts),
+    so the lossless recipe loses no frame to a busy executor; a stream that stopped still times out."""
+    now = [0]
+    s = FrameSynchronizer(tolerance_ns=10, timeout_ns=1000, queue_size=100, clock=lambda: now[0])
+    s.add_info(np.eye(3), 4, 3)
+    depth = np.ones((3, 4), np.float32)
+    s.add("pose", 50, np.eye(4))
+    s.add_depth(100, depth)  # its pose (stamp 100) is late
+    now[0] = 1500  # past the timeout; the pose stream is alive (last arrival within 2 timeouts)
+    assert s.poll() == [] and not s.drops
+    s.add("pose", 100, np.eye(4) * 2)
+    out = s.poll()
+    assert len(out) == 1 and out[0].T_W_C[0, 0] == 2 and not s.drops
+    s.add_depth(200, depth)  # its pose never comes, and the stream goes quiet
+    now[0] = 1500 + 2100  # expired, and the pose stream's last arrival is more than 2 timeouts ago
+    assert s.poll() == [] and s.drops == {"no_pose": 1}
