@@ -145,6 +145,7 @@ class ChunkMesher:
         self.config = config
         self.label_map = label_map
         self._palette = label_map.palette()
+        self._index = self._volume_index()
 
     @property
     def chunk_voxels(self) -> int:
@@ -179,16 +180,12 @@ class ChunkMesher:
         """For each voxel of a chunk's (C+1)**3 volume (x-major), the index of its block among the
         chunk's (cb+1)**3 neighbourhood and its block-local index (x-major, as the storage)."""
         b, cb = self.map.config.block_size, self.config.chunk_blocks
-        key = (b, cb)
-        if getattr(self, "_index_key", None) != key:
-            n, c = cb + 1, cb * b + 1
-            x = torch.arange(c, dtype=torch.int64)
-            gx, gy, gz = torch.meshgrid(x, x, x, indexing="ij")
-            rel = ((gx // b) * n + gy // b) * n + gz // b
-            local = ((gx % b) * b + gy % b) * b + gz % b
-            self._index = (rel.reshape(-1), local.reshape(-1))
-            self._index_key = key
-        return self._index
+        n, c = cb + 1, cb * b + 1
+        x = torch.arange(c, dtype=torch.int64, device=self.map.storage_device)
+        gx, gy, gz = torch.meshgrid(x, x, x, indexing="ij")
+        rel = ((gx // b) * n + gy // b) * n + gz // b
+        local = ((gx % b) * b + gy % b) * b + gz % b
+        return rel.reshape(-1), local.reshape(-1)
 
     def _volumes(self, chunks: list[ChunkKey]) -> list[_ChunkVolume]:
         b = self.map.config.block_size
@@ -203,7 +200,7 @@ class ChunkMesher:
         slots = self.map.lookup(coords).reshape(len(chunks), n**3).to(self.map.storage_device)
         # only the voxels a chunk's volume holds: its own blocks and one layer of its neighbours
         # (a third of the 27 blocks' voxels), gathered straight into volume order
-        rel_of, local_of = (t.to(self.map.storage_device) for t in self._volume_index())
+        rel_of, local_of = self._index
         vox_slot = slots[:, rel_of]  # (k, c**3)
         missing = (vox_slot < 0).cpu().numpy()
         flat = (vox_slot.clamp_min(0) * self.map.config.voxels_per_block + local_of).reshape(-1)

@@ -65,8 +65,6 @@ def occupancy_grid(block_map: BlockMap, resolution_m: float, z_min_m: float, z_m
     free when larger; a cell is occupied if any of its voxels is, free if it has only free
     voxels, unknown otherwise. Only voxels with weight >= `min_weight` count.
     """
-    if not resolution_m > 0:
-        raise ValueError(f"need resolution_m > 0, got {resolution_m}")
     return occupancy_grid_from(occupancy_snapshot(block_map, z_min_m, z_max_m), resolution_m, min_weight)
 
 

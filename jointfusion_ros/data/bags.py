@@ -275,6 +275,15 @@ def _read_mcap_skipping(files: list[Path], topics: set[str] | None, damage: BagD
                 yield heapq.heappop(heap)[2]
 
 
+def bag_message_count(path: str | Path, topic: str) -> int:
+    """Messages on `topic` by the bag's own index (no message is read)."""
+    try:
+        with Reader(Path(path)) as reader:
+            return sum(c.msgcount for c in reader.connections if c.topic == topic)
+    except Exception as exc:  # rosbags raises several types for unreadable bags
+        raise BagError(f"cannot open bag {path}: {exc}") from None
+
+
 def read_bag(path: str | Path, topics: Iterable[str] | None = None,
              damage: BagDamage | None = None) -> Iterator[BagMessage]:
     """Messages in log-time order (raw CDR; `BagMessage.decode` deserialises).

@@ -81,7 +81,6 @@ class MapperNode(Node):
             raise StartupError(str(exc)) from None
         self.mapper = self.pipeline.mapper
 
-        self.groups: list[MutuallyExclusiveCallbackGroup] = []
         self.lock = threading.Lock()  # guards the mapper
         self.sync_lock = threading.Lock()
         want = ("color",) if self.p.color_topic else ()
@@ -106,7 +105,7 @@ class MapperNode(Node):
 
         # one group per input and per output: a burst of depth images never starves the pose
         # stream (each callback runs in order with itself), a slow mesh update never the others
-        services = self._group()
+        services = MutuallyExclusiveCallbackGroup()
         if self.p.input_qos == "sensor":
             qos = qos_profile_sensor_data
         elif self.p.queue_policy == "all":  # the lossless recipe: DDS keeps every message until it is taken
@@ -114,22 +113,22 @@ class MapperNode(Node):
         else:
             qos = QoSProfile(depth=max(10, self.p.queue_size), reliability=ReliabilityPolicy.RELIABLE,
                              history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Image, self.p.depth_topic, self._on_depth, qos, callback_group=self._group())
-        self.create_subscription(CameraInfo, self.p.info_topic, self._on_info, qos, callback_group=self._group())
+        self.create_subscription(Image, self.p.depth_topic, self._on_depth, qos, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(CameraInfo, self.p.info_topic, self._on_info, qos, callback_group=MutuallyExclusiveCallbackGroup())
         if self.p.pose_type == "odometry":
-            self.create_subscription(Odometry, self.p.pose_topic, self._on_odometry, qos, callback_group=self._group())
+            self.create_subscription(Odometry, self.p.pose_topic, self._on_odometry, qos, callback_group=MutuallyExclusiveCallbackGroup())
         else:
-            self.create_subscription(PoseStamped, self.p.pose_topic, self._on_pose, qos, callback_group=self._group())
+            self.create_subscription(PoseStamped, self.p.pose_topic, self._on_pose, qos, callback_group=MutuallyExclusiveCallbackGroup())
         if "color" in want:
             self.create_subscription(Image, self.p.color_topic, self._image_cb("color"), qos,
-                                     callback_group=self._group())
+                                     callback_group=MutuallyExclusiveCallbackGroup())
         if "labels" in want:
             self.create_subscription(Image, self.p.label_topic, self._image_cb("labels"),
-                                     qos, callback_group=self._group())
+                                     qos, callback_group=MutuallyExclusiveCallbackGroup())
         if "confidence" in want:
             self.create_subscription(Image, self.p.confidence_topic,
                                      self._image_cb("confidence"), qos,
-                                     callback_group=self._group())
+                                     callback_group=MutuallyExclusiveCallbackGroup())
 
         self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", MESH_QOS)
         self.mesh_stream = MeshPublisher(self.mesh_pub, self.p.world_frame)
@@ -138,7 +137,7 @@ class MapperNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # the map outputs (meshing, welding, the grid) take turns on one thread: on a small CPU they
         # then leave more to integration, and never all the executor's threads to themselves
-        outputs, housekeeping = self._group(), self._group()
+        outputs, housekeeping = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         for rate, fn, group in ((self.p.mesh_rate_hz, self._publish_mesh, outputs),
                                 (self.p.points_rate_hz, self._publish_points, outputs),
                                 (self.p.occupancy_rate_hz, self._publish_occupancy, outputs),
@@ -160,12 +159,6 @@ class MapperNode(Node):
             f"on {config.map.device} ({self.p.queue_policy} policy)")
 
     # ------------------------------------------------------------------ inputs
-    def _group(self) -> MutuallyExclusiveCallbackGroup:
-        """A new callback group (the executor gets one thread per group)."""
-        group = MutuallyExclusiveCallbackGroup()
-        self.groups.append(group)
-        return group
-
     @property
     def integrated(self) -> int:
         return self.dispatch.integrated
@@ -412,8 +405,8 @@ def main(args: list[str] | None = None) -> int:
     code = 0
     try:
         node = MapperNode()
-        # a thread per callback group: the slow outputs must never leave the input callbacks without a
-        # thread (with 6 threads, a pose waiting over a second for one timed its depth image out)
+        # the slow map outputs share one callback group (see __init__), so they hold at most one of
+        # these threads and the input callbacks always find one free
         executor = MultiThreadedExecutor(num_threads=6)
         executor.add_node(node)
         executor.spin()

@@ -17,7 +17,7 @@ import numpy as np
 from jointfusion_ros.core.frame import FrameArrays
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.bags import (CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagDamage, BagError,
-                                       bag_topics, read_bag)
+                                       bag_message_count, bag_topics, read_bag)
 from jointfusion_ros.data.tf_buffer import TfBuffer, TfError, TfTimeError
 from jointfusion_ros.outputs import RunStats
 from jointfusion_ros.pipeline import MappingPipeline
@@ -176,8 +176,8 @@ def _dispatch_bag(bag: str, topics: ReplayTopics, dispatch: FrameDispatcher, pro
             roles[getattr(topics, name)] = name
     tf_poses = _TfPoses(bag, topics, dispatch.sync.tolerance_ns) if topics.pose_type == "tf" else None
     damage = BagDamage() if skip_corrupt else None
-    n_depth = sum(1 for _ in read_bag(bag, [topics.depth], BagDamage() if skip_corrupt else None))
-    bar = tqdm(total=n_depth, desc="replay", unit="frame", disable=not progress)
+    bar = tqdm(total=bag_message_count(bag, topics.depth) if progress else None, desc="replay", unit="frame",
+               disable=not progress)
     for m in read_bag(bag, list(roles), damage):
         role = roles[m.topic]
         if role == "depth":
