@@ -212,7 +212,7 @@ class FrameSynchronizer:
             else:
                 expired = flush or self.now_ns - stamp > self.timeout_ns
                 overdue = expired
-            state, frame = self._match(stamp, depth, expired, overdue)
+            state, frame = self._match(stamp, depth, expired, overdue, arrival)
             if state == "wait":
                 break
             self.pending.pop(0)
@@ -237,7 +237,7 @@ class FrameSynchronizer:
                 del buf.stamps[:n], buf.items[:n]
 
     def _match(self, stamp: int, depth: np.ndarray, expired: bool,
-               overdue: bool = False) -> tuple[str, FrameArrays | None]:
+               overdue: bool = False, arrival: int | None = None) -> tuple[str, FrameArrays | None]:
         if self.info is None:
             if expired:
                 self.drops["no_camera_info"] += 1
@@ -259,7 +259,10 @@ class FrameSynchronizer:
             if buf.last_seen_ns is None:  # not heard from yet: wait for it only when it is known to exist
                 alive = self.streams_known
             elif self.clock is not None and buf.last_arrival_ns is not None:
-                alive = self.clock() - buf.last_arrival_ns <= 2 * self.timeout_ns
+                # alive when the depth image came in: a stall of the whole process (a save, the
+                # GIL, a busy machine) must not turn the messages still queued into drops
+                since = self.clock() if arrival is None else arrival
+                alive = since - buf.last_arrival_ns <= 2 * self.timeout_ns
             else:
                 alive = self.now_ns - buf.last_seen_ns <= 2 * self.timeout_ns
             if name == "pose":

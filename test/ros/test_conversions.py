@@ -344,6 +344,17 @@ def test_live_a_depth_image_waits_for_a_lagging_pose_stream():
     s.add("pose", 100, np.eye(4) * 2)
     out = s.poll()
     assert len(out) == 1 and out[0].T_W_C[0, 0] == 2 and not s.drops
+    # the whole process stalls for 3 timeouts right after a depth image came in: the stream was
+    # alive then, so the image still waits for the pose queued behind the stall
+    s.add_depth(150, depth)
+    now[0] = 1500 + 3000
+    assert s.poll() == [] and not s.drops
+    s.add("pose", 150, np.eye(4) * 3)
+    out = s.poll()
+    assert len(out) == 1 and out[0].T_W_C[0, 0] == 3 and not s.drops
     s.add_depth(200, depth)  # its pose never comes, and the stream goes quiet
-    now[0] = 1500 + 2100  # expired, and the pose stream's last arrival is more than 2 timeouts ago
+    now[0] = 4500 + 5100  # overdue (more than 5 timeouts)
     assert s.poll() == [] and s.drops == {"no_pose": 1}
+    s.add_depth(300, depth)  # a depth image that comes in after the pose stream went quiet
+    now[0] = 9600 + 1100  # expired; the pose stream was already silent for 2 timeouts at its arrival
+    assert s.poll() == [] and s.drops == {"no_pose": 2}

@@ -39,7 +39,7 @@ def test_the_node_survives_a_soak_of_good_and_bad_input(tmp_path):
     frames = room_frames(n=48, size=32, period_ns=20_000_000, with_semantics=False)
     rng = random.Random(0)
     ser = TYPESTORE.serialize_cdr
-    sent = {"depth": 0, "good": 0, "bad": 0}
+    sent = {"depth": 0, "good": 0, "bad": 0, "nan_pose": 0}
     blocks_seen, rss = [], []
     with NodeProcess(domain, params, tmp_path / "node.log") as node:
         assert listener.spin_until(lambda: bool(listener.diagnostics), 40), node.stop()
@@ -63,6 +63,7 @@ def test_the_node_survives_a_soak_of_good_and_bad_input(tmp_path):
                 T[0, 3] = np.nan
                 pub.frame(type(f)(stamp, f.depth_m, f.K, T))
                 sent["bad"] += 1
+                sent["nan_pose"] += 1  # (its depth image drops as no_pose)
             elif roll < 0.11:  # all-NaN depth
                 pub.pose.publish(ser(pose_stamped(f.T_W_C, stamp, "map"), "geometry_msgs/msg/PoseStamped").tobytes())
                 pub.depth.publish(ser(image(np.full((32, 32), np.nan, np.float32), "32FC1", stamp, "cam"),
@@ -101,7 +102,10 @@ def test_the_node_survives_a_soak_of_good_and_bad_input(tmp_path):
         integrated, dropped = int(d["frames_integrated"]), int(d["frames_dropped"])
         assert integrated + dropped == sent["depth"], (sent, d)
         reasons = {k: v for k, v in d.items() if k.startswith(("dropped_", "errors_"))}
-        assert integrated == sent["good"] and dropped == sent["bad"], (sent, integrated, reasons)
+        if integrated != sent["good"] or dropped != sent["bad"]:  # say which reason took a good frame
+            warnings = [line for line in node.log_path.read_text().splitlines() if "WARN" in line]
+            raise AssertionError(f"sent {sent}, integrated {integrated}, drops {reasons}; "
+                                 f"node warnings: {warnings[-20:]}")
         assert node.alive()
         assert max(blocks_seen) <= MAX_BLOCKS
         # after the warm-up (kernels, meshing buffers) RSS stays within 300 MB: this catches a gross leak
