@@ -20,6 +20,7 @@ mapper:
     classic_front_m: 0.1  # classic fusion window in front of the surface [m] [ro]
     classic_back_m: 0.04  # classic fusion window behind the surface [m] [ro]
     fusion_resolution: 0  # learned fusion runs on the image downsampled to at most this width [px]; 0 = full image [ro]
+    network_precision: "auto"  # learned fusion's network: float32 | bfloat16 (1.7x faster where native) | auto (bfloat16 where the device computes it natively) [ro]
     kernels: "warp"  # map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow) [ro]
     kernel_threads: 2  # CPU threads of the map kernels; 0 = one per core [ro]
     min_depth_m: 0.05  # depths below are invalid [m] [ro]
@@ -36,6 +37,7 @@ mapper:
     label_vote_radius: 0  # label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off
     world_frame: "map"  # frame id of the published map
     mesh_rate_hz: 1.0  # mesh marker publishing rate [Hz]; 0 = off [ro]
+    mesh_budget_ms: 250.0  # CPU time one mesh refresh may spend on marching cubes [ms]; the chunks left wait for the next (changed longest ago first); 0 = unbounded [ro]
     points_rate_hz: 0.5  # point cloud publishing rate [Hz]; 0 = off [ro]
     occupancy_rate_hz: 0.5  # occupancy grid publishing rate [Hz]; 0 = off [ro]
     diagnostics_rate_hz: 1.0  # diagnostics publishing rate [Hz]; 0 = off [ro]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import shutil
@@ -11,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jointfusion_ros.core.config import LABEL_UPDATES, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.config import (LABEL_UPDATES, NETWORK_PRECISIONS, IntegratorConfig, MapConfig, MapperConfig,
+                                         MeshConfig)
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import MapFileError
@@ -191,13 +193,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
                           origin_m=tuple(args.map_origin)),
             integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update,
                                         classic_mode=args.classic_mode, kernels=args.kernels,
-                                        fusion_resolution=args.fusion_resolution),
+                                        fusion_resolution=args.fusion_resolution,
+                                        network_precision=args.network_precision),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
         pipeline = build_pipeline(config, args.label_map, args.checkpoint, args.semantics, args.seg_checkpoint,
                                   args.seg_flip)
-        with reproducible():  # bit-identical maps from run to run
+        # float32: bit-identical maps from run to run (native kernels); bfloat16 needs oneDNN
+        exact = reproducible() if args.network_precision == "float32" else contextlib.nullcontext()
+        with exact:
             stats = replay(args.bag, pipeline, topics, tolerance_s=args.sync_tolerance, progress=not args.quiet,
                            skip_corrupt=args.skip_corrupt)
     except (BagError, PipelineError) as exc:
@@ -298,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--fusion-resolution", type=int, default=0,
                      help="learned fusion runs on the image downsampled to at most this width in pixels "
                           "(default: 0 = full image)")
+    rep.add_argument("--network-precision", default="float32", choices=list(NETWORK_PRECISIONS),
+                     help="learned fusion's network: float32 (default; the same map bit for bit on every run), "
+                          "bfloat16 (1.7x faster on CPUs with AMX or AVX512-BF16, not bit-reproducible) or auto "
+                          "(bfloat16 where native)")
     rep.add_argument("--kernels", default="warp", choices=["warp", "eager"],
                      help="map kernels: warp (compiled; default) or eager (the slow PyTorch reference)")
     rep.add_argument("--checkpoint", default=None,

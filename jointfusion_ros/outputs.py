@@ -46,6 +46,7 @@ class RunStats:
             "bytes_per_voxel": mapper.map.bytes_per_voxel,
             "map_storage_bytes": mapper.map.storage_bytes,
             "fusion": mapper.config.integrator.fusion,
+            "network_dtype": str(getattr(mapper.fusion, "precision", "")).replace("torch.", "") or None,
         }
 
 

@@ -4,6 +4,7 @@ the node, `jointfusion replay` / `demo` and the benchmarks, so that they cannot 
 from __future__ import annotations
 
 import logging
+import time
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
@@ -30,6 +31,8 @@ class MappingPipeline:
 
     mapper: Mapper
     segmenter: object | None = None  # jointfusion_ros.models.segmenter.Segmenter
+    last_label_ms: float = 0.0  # the last `process` call: segmenting, and waiting for the lock
+    last_lock_wait_ms: float = 0.0
 
     def label(self, frame: Frame) -> Frame:
         """The frame with the segmenter's labels (unchanged without a segmenter)."""
@@ -41,9 +44,14 @@ class MappingPipeline:
         Raises:
             MapRangeError: the camera is outside the map's coordinate range.
         """
+        t0 = time.perf_counter()
         frame = self.label(frame)
+        t1 = time.perf_counter()
         with lock if lock is not None else nullcontext():
-            return self.mapper.integrate(frame)
+            t2 = time.perf_counter()
+            result = self.mapper.integrate(frame)
+        self.last_label_ms, self.last_lock_wait_ms = (t1 - t0) * 1000.0, (t2 - t1) * 1000.0
+        return result
 
 
 def build_segmenter(seg_checkpoint: str | None = None, device: str = "cpu", flip: bool = True) -> object:

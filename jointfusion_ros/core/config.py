@@ -16,6 +16,7 @@ FUSION_MODES = ("tsdf", "v1", "v2", "v3")
 COLOR_MODES = ("label", "rgb")
 CLASSIC_MODES = ("projective", "ray_splat")
 KERNEL_BACKENDS = ("warp", "eager")
+NETWORK_PRECISIONS = ("float32", "bfloat16", "auto")
 
 
 @dataclass(frozen=True)
@@ -107,8 +108,12 @@ class IntegratorConfig:
             pixels (nearest-valid depth; colour and labels of the same pixels; K scaled), the
             paper's speed trade (128 vs 256 px); 0 = the full image. Classic fusion always uses
             the full image.
+        network_precision: learned fusion only: "float32", "bfloat16" (the network's convolutions
+            in bfloat16: 1.7x faster on CPUs with AMX or AVX512-BF16 and on recent GPUs, slower
+            where it is emulated) or "auto" (bfloat16 where the device computes it natively).
         kernel_threads: CPU threads of the kernels whose work items are independent (block
-            marking, extraction, the apply pass, projective fusion; the splat runs on one);
+            marking, extraction, the apply pass, projective fusion; the splat is split by
+            block ownership, with the same bits as one thread);
             0 = one per core. Ignored on CUDA.
         min_depth_m: depths below this are invalid.
         max_depth_m: depths above this are invalid (also bounds the per-frame work).
@@ -133,6 +138,7 @@ class IntegratorConfig:
     kernels: str = "warp"
     kernel_threads: int = 2
     fusion_resolution: int = 0
+    network_precision: str = "float32"
     min_depth_m: float = 0.05
     max_depth_m: float = 5.0
     ray_chunk: int = 32768
@@ -150,6 +156,8 @@ class IntegratorConfig:
             raise ValueError(f"classic_min_support must be in [0, 8], got {self.classic_min_support}")
         if self.kernels not in KERNEL_BACKENDS:
             raise ValueError(f"kernels must be one of {KERNEL_BACKENDS}, got {self.kernels!r}")
+        if self.network_precision not in NETWORK_PRECISIONS:
+            raise ValueError(f"network_precision must be one of {NETWORK_PRECISIONS}, got {self.network_precision!r}")
         if self.fusion_resolution < 0:
             raise ValueError(f"fusion_resolution must be >= 0 (0 = full image), got {self.fusion_resolution}")
         if self.kernel_threads < 0:

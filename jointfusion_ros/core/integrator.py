@@ -263,9 +263,11 @@ class Integrator:
         nv = self.map.config.voxels_per_block
         acc = self._acc.get(blocks.n_rows * nv, has_color, has_labels)
         per = kr.items_per_thread(dev, n_int)
-        kr.launch(k.splat_samples, n * n_int, per,  # one thread: corners of different rays collide
-                  [points_wp, t, n_int, *self._table_args(blocks),
-                   obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, *acc], dev)
+        # corners of different rays collide: the threads split the blocks, not the rays
+        kr.launch_partitioned(k.splat_samples, n * n_int, per,
+                              [points_wp, t, n_int, *self._table_args(blocks),
+                               obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, *acc], dev,
+                              self._threads)
         per = kr.items_per_thread(dev, nv)
         cfg = self.config
         kr.launch(k.apply_accumulators, blocks.n_rows * nv, per,

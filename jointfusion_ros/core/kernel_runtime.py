@@ -121,7 +121,8 @@ def launch(kernel, n_items: int, per_thread: int, inputs: list, device: torch.de
     On CUDA: one launch on the torch device's current stream. On the CPU, `threads > 1` splits the
     items into that many contiguous runs (whole `per_thread` groups) launched side by side: Warp's
     CPU backend is single-threaded but releases the GIL, so the runs share the cores. Only kernels
-    whose work items write disjoint memory may be split (not the splat, whose corners collide).
+    whose work items write disjoint memory may be split (the splat, whose corners collide, uses
+    `launch_partitioned`).
     """
     if n_items == 0:
         return
@@ -148,4 +149,34 @@ def launch(kernel, n_items: int, per_thread: int, inputs: list, device: torch.de
             launched.add(kernel.key)
         return
     for future in [_pool().submit(run, i) for i in range(threads)]:
+        future.result()
+
+
+def launch_partitioned(kernel, n_items: int, per_thread: int, inputs: list, device: torch.device,  # noqa: ANN001
+                       threads: int = 1) -> None:
+    """Launch `kernel(first_item, n_items, per_thread, part, n_parts, *inputs)` whose writes are
+    partitioned by ownership (`part` of `n_parts`): on the CPU, `threads` launches over all items
+    run side by side, each writing only its part (for kernels whose items collide, as the splat);
+    on CUDA one launch writes everything (`n_parts` = 1, atomics resolve the collisions)."""
+    if n_items == 0:
+        return
+    parts = 1 if device.type == "cuda" else max(1, threads)
+    if parts == 1:
+        launch(kernel, n_items, per_thread, [0, 1, *inputs], device)
+        return
+    wp = warp_module()
+    args = [wp.from_torch(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+    n_groups = (n_items + per_thread - 1) // per_thread
+
+    def run(part: int) -> None:
+        wp.launch(kernel, dim=n_groups, inputs=[0, n_items, per_thread, part, parts, *args], device="cpu")
+
+    launched = _STATE.setdefault("launched", set())
+    if kernel.key not in launched:  # (see launch: a first launch runs alone)
+        with _LOCK:
+            for part in range(parts):
+                run(part)
+            launched.add(kernel.key)
+        return
+    for future in [_pool().submit(run, part) for part in range(parts)]:
         future.result()

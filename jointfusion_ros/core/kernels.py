@@ -181,15 +181,19 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, points: wp.a
 
 
 @wp.kernel
-def splat_samples(first_item: int, n_items: int, per_thread: int, points: wp.array(dtype=wp.vec3), n_window: int,
-                  n_int: int,
+def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_parts: int,
+                  points: wp.array(dtype=wp.vec3), n_window: int, n_int: int,
                   block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
                   obs: wp.array(dtype=wp.float32), band: wp.array(dtype=wp.int32),
                   has_color: int, rgb: wp.array(dtype=wp.float32), has_labels: int,
                   label_key: wp.array(dtype=wp.int64),
                   acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64)):
     """Splat the first `n_int` samples of every ray (of `n_window`) to their 8 corners: weight,
-    weight x observation, and in the label band colour and the best label key."""
+    weight x observation, and in the label band colour and the best label key.
+
+    Only corners in blocks whose table row is `part` modulo `n_parts` are written: `n_parts`
+    launches over all samples then share the work without colliding, and every voxel still sums
+    its samples in ray order (the same bits as one launch with `n_parts` = 1)."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
     first = first_item + tid * per_thread
@@ -218,7 +222,7 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, points: wp.arr
                 ri = wp.vec2i(row0, corner_local(l0, block_size, c))
                 if not inner:  # some corners lie in a neighbour block
                     ri = corner_index(table, lo, dims, block_size, b0, l0, c)
-                if ri[0] >= 0:
+                if ri[0] >= 0 and ri[0] % n_parts == part:
                     a = ri[0] * nv + ri[1]
                     cw = corner_weight(c, fx, fy, fz)
                     wp.atomic_add(acc_w, a, wp.vec2(cw, cw * o))

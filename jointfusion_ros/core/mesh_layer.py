@@ -14,6 +14,7 @@ configuration) removes every chunk; a job copied before it is discarded when it 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import torch
@@ -62,6 +63,8 @@ class MeshLayer:
     _generation: int = 0
     _job_seq: int = 0
     _chunk_seq: dict[ChunkKey, int] = field(default_factory=dict)  # the job whose result of a chunk is installed
+    _backlog: dict[ChunkKey, int] = field(default_factory=dict)  # changed chunks not yet copied, oldest first
+    _dirty_seq: int = 0
 
     @property
     def version(self) -> int:
@@ -71,10 +74,29 @@ class MeshLayer:
         """The installed mesh of every non-empty chunk (a shallow copy)."""
         return dict(self._meshes)
 
-    def copy_dirty(self, block_map: BlockMap) -> MeshJob:
-        """Take the map's changed and evicted blocks and copy the voxel data of their chunks."""
+    @property
+    def backlog(self) -> int:
+        """Chunks changed but left for a later refresh by a `max_chunks` limit."""
+        return len(self._backlog)
+
+    def copy_dirty(self, block_map: BlockMap, max_chunks: int | None = None) -> MeshJob:
+        """Take the map's changed and evicted blocks and copy the voxel data of their chunks.
+
+        Args:
+            max_chunks: copy at most this many chunks, those changed longest ago first; the rest
+                wait in the backlog for the next refreshes (a bound on each refresh's marching
+                cubes, so that meshing cannot take the cores from integration). None: all.
+        """
         dirty, evicted = block_map.take_changed_blocks()
-        chunks = self.mesher.chunks_of_blocks(torch.cat([dirty, *evicted]))
+        self._dirty_seq += 1
+        for key in self.mesher.chunks_of_blocks(torch.cat([dirty, *evicted])):
+            self._backlog.setdefault(key, self._dirty_seq)  # (insertion order: oldest first)
+        if max_chunks is None or max_chunks >= len(self._backlog):
+            chunks, self._backlog = list(self._backlog), {}
+        else:
+            chunks = list(itertools.islice(self._backlog, max(1, max_chunks)))
+            for key in chunks:
+                del self._backlog[key]
         removed, self._pending_removed = self._pending_removed, []
         self._job_seq += 1
         return MeshJob(self._generation, self.mesher.volumes(chunks), removed, self._job_seq)
@@ -120,6 +142,7 @@ class MeshLayer:
         if mesher is not None:
             self.mesher = mesher
         self._generation += 1
+        self._backlog = {}  # (a cleared map marks every block it keeps as changed)
         self._pending_removed.extend(self._meshes)
         self._meshes = {}
         self._chunk_version = {}  # (a stale entry here made changes_since raise KeyError)

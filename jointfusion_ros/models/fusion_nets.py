@@ -157,16 +157,24 @@ class FusionNet(nn.Module):
             s = self.embedding(ids).permute(0, 3, 1, 2)
         return d, m, s * valid
 
+    def _layout(self, x: torch.Tensor) -> torch.Tensor:
+        """The input in the memory layout of the weights (channels last after
+        `.to(memory_format=torch.channels_last)`, oneDNN's fast layout on the CPU)."""
+        w = self.encoder.blocks[0].body[0][0].weight
+        if not w.is_contiguous() and w.is_contiguous(memory_format=torch.channels_last):
+            return x.contiguous(memory_format=torch.channels_last)
+        return x
+
     def forward_channels(self, depth: torch.Tensor, maps: torch.Tensor, sem: torch.Tensor | None) -> torch.Tensor:
         """Normalised channels (from `encode`) -> (B, T, H, W) observations in metres."""
         v = self.config.variant
         if v == "v3":
             s_in = maps if sem is None else torch.cat([sem, maps], dim=1)
-            fd = self.vortex_depth(self.encoder(torch.cat([depth, maps], dim=1)))
-            fs = self.vortex_sem(self.sem_encoder(s_in))
+            fd = self.vortex_depth(self.encoder(self._layout(torch.cat([depth, maps], dim=1))))
+            fs = self.vortex_sem(self.sem_encoder(self._layout(s_in)))
             logits = self.decoder(self.vortex_joint(torch.cat([fd, fs], dim=1)))
         else:
-            x = torch.cat([depth, maps] + ([] if sem is None else [sem]), dim=1)
+            x = self._layout(torch.cat([depth, maps] + ([] if sem is None else [sem]), dim=1))
             feats = self.encoder(x)
             if v == "v2":
                 feats = self.vortex(feats)

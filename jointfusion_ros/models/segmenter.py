@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
+from jointfusion_ros.core.threads import intra_op_threads
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
 from jointfusion_ros.models.segmentation import SegNet
 
@@ -31,10 +32,16 @@ class Segmenter:
             (images are used as they are when neither gives one).
         flip: also segment the mirrored image and average the two probability maps (the
             training saw mirrored images; one batch of two, about twice the time on CPU).
+        threads: CPU threads of the network (torch intra-op threads, set for the calling thread
+            during `segment` and restored after). At the working sizes (tens of pixels a side) its
+            ~100 small operations are faster on one thread than waking a second for each: measured
+            at 320x240 on 2 cores, 30 ms on one thread against 66-77 ms on two from a worker thread
+            (the node's; OpenMP sleeps between regions there) and 22 ms on two from the main thread.
+            0 = leave the setting alone.
     """
 
     def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu",
-                 focal_px: float | None = None, flip: bool = True) -> None:
+                 focal_px: float | None = None, flip: bool = True, threads: int = 1) -> None:
         self.net = net if net is not None else load_seg_net(source, device)
         self.net.eval()
         self.device = device
@@ -44,6 +51,9 @@ class Segmenter:
             raise ValueError(f"focal_px must be positive, got {focal_px}")
         self.focal_px = focal_px
         self.flip = flip
+        if threads < 0:
+            raise ValueError(f"threads must be >= 0, got {threads}")
+        self.threads = threads
 
     def working_size(self, height: int, width: int, fx_px: float | None) -> tuple[int, int]:
         """The (height, width) an image of this size and focal length is segmented at."""
@@ -66,6 +76,11 @@ class Segmenter:
         """
         if rgb.ndim != 3 or rgb.shape[2] != 3 or depth_m.shape != rgb.shape[:2]:
             raise ValueError(f"rgb must be (H, W, 3) and depth (H, W); got {tuple(rgb.shape)}, {tuple(depth_m.shape)}")
+        with intra_op_threads(self.threads if self.device == "cpu" else 0):
+            return self._segment(rgb, depth_m, fx_px)
+
+    def _segment(self, rgb: torch.Tensor, depth_m: torch.Tensor, fx_px: float | None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
         h, w = rgb.shape[:2]
         x = rgb.to(self.device).permute(2, 0, 1)[None].float() / 255.0
         d = depth_m.to(self.device)[None, None].float()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from typing import Any
 
 from jointfusion_ros.core.mapper import Mapper
@@ -17,11 +18,16 @@ class MeshPublisher:
     Args:
         publisher: an rclpy publisher of visualization_msgs/MarkerArray.
         frame_id: the markers' frame.
+        budget_ms: CPU time one refresh may spend on marching cubes (0: unbounded). The chunks
+            it can afford, from the measured cost per chunk, go first (changed longest ago
+            first); the rest stay in the mesh layer's backlog for the next refreshes.
     """
 
-    def __init__(self, publisher: Any, frame_id: str) -> None:
+    def __init__(self, publisher: Any, frame_id: str, budget_ms: float = 0.0) -> None:
         self.publisher = publisher
         self.frame_id = frame_id
+        self.budget_ms = float(budget_ms)
+        self.ms_per_chunk = 0.0  # measured CPU time per chunk (moving average; 0: not yet known)
         self.marker_ids = encode.MarkerIds()
         self.subscribers = 0
         self.version = 0  # the mesh version this stream has published
@@ -30,11 +36,22 @@ class MeshPublisher:
     def request_resend(self) -> None:
         self.full_resend = True
 
+    def chunk_limit(self) -> int | None:
+        """How many chunks the next refresh may mesh within the budget (None: all)."""
+        if self.budget_ms <= 0 or self.ms_per_chunk <= 0:
+            return None
+        return max(1, int(self.budget_ms / self.ms_per_chunk))
+
     def refresh(self, mapper: Mapper, lock: threading.Lock) -> None:
-        """Re-mesh touched chunks, holding the mapper lock only to copy and to install."""
+        """Re-mesh touched chunks (within the budget), holding the mapper lock only to copy and to
+        install."""
         with lock:
-            job = mapper.mesh.copy_dirty(mapper.map)
+            job = mapper.mesh.copy_dirty(mapper.map, self.chunk_limit())
+        t0 = time.thread_time()  # CPU time: what the refresh takes from integration
         meshes = mapper.mesh.build(job)
+        if len(job.volumes) >= 8:
+            per = (time.thread_time() - t0) * 1000.0 / len(job.volumes)
+            self.ms_per_chunk = per if self.ms_per_chunk <= 0 else 0.7 * self.ms_per_chunk + 0.3 * per
         with lock:
             mapper.mesh.install(job, meshes)
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Odometry
@@ -48,6 +49,9 @@ MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durabili
                       history=HistoryPolicy.KEEP_LAST)
 
 
+# a frame's stages in the diagnostics (`stage_ms_<name>`, medians): segmenting, waiting for the
+# mapper lock, then `StageTimings`
+STAGES = ("label", "lock_wait", "prepare", "allocate", "extract", "fuse", "integrate")
 LOSSLESS_QUEUE = 1000  # synchroniser buffers with queue_policy all [messages per input]
 
 
@@ -102,6 +106,7 @@ class MapperNode(Node):
         self.receipt_wall: dict[int, float] = {}
         self.frame_times: collections.deque[float] = collections.deque(maxlen=50)
         self.latencies_ms: collections.deque[float] = collections.deque(maxlen=50)
+        self.stage_ms: collections.deque[tuple[float, ...]] = collections.deque(maxlen=50)  # see STAGES
 
         # one group per input and per output: a burst of depth images never starves the pose
         # stream (each callback runs in order with itself), a slow mesh update never the others
@@ -131,7 +136,7 @@ class MapperNode(Node):
                                      callback_group=MutuallyExclusiveCallbackGroup())
 
         self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", MESH_QOS)
-        self.mesh_stream = MeshPublisher(self.mesh_pub, self.p.world_frame)
+        self.mesh_stream = MeshPublisher(self.mesh_pub, self.p.world_frame, self.p.mesh_budget_ms)
         self.points_pub = self.create_publisher(PointCloud2, "~/points", LATCHED)
         self.occupancy_pub = self.create_publisher(OccupancyGrid, "~/occupancy", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -230,10 +235,14 @@ class MapperNode(Node):
                     return
                 s, received = self.work.popleft()
             t0 = time.monotonic()
-            if self.dispatch.integrate(s, self.lock) is None:  # dropped and counted
+            result = self.dispatch.integrate(s, self.lock)
+            if result is None:  # dropped and counted
                 self._flush_log()
                 continue
             done = time.monotonic()
+            t = result.timings
+            self.stage_ms.append((self.pipeline.last_label_ms, self.pipeline.last_lock_wait_ms, t.prepare_ms,
+                                  t.allocate_ms, t.extract_ms, t.fuse_ms, t.integrate_ms))
             self.frame_times.append(done - t0)
             self.latencies_ms.append((done - received) * 1000.0)
 
@@ -254,6 +263,9 @@ class MapperNode(Node):
 
         def run() -> None:
             try:
+                # the outputs' torch operations (meshing, welding) on this executor thread alone:
+                # no OpenMP team of its own to slow down the integration thread's (see core/threads.py)
+                torch.set_num_threads(1)
                 fn()
             except Exception as exc:
                 if self.context.ok():
@@ -307,7 +319,11 @@ class MapperNode(Node):
             "blocks_allocated": self.mapper.map.n_blocks,
             "map_bytes": self.mapper.map.storage_bytes,
             "queue_length": len(self.work),
+            "mesh_backlog_chunks": self.mapper.mesh.backlog,
         }
+        if self.stage_ms:  # medians over the last 50 frames: where a frame's time goes
+            columns = list(zip(*self.stage_ms))
+            values.update({f"stage_ms_{name}": f"{statistics.median(c):.1f}" for name, c in zip(STAGES, columns)})
         values.update({f"dropped_{k}": v for k, v in sorted(drops.items())})
         with self.sync_lock:
             values.update({f"errors_{k}": v for k, v in sorted(self.dispatch.all_errors().items())})

@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.config import NETWORK_PRECISIONS, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,8 @@ class NodeParams:
     classic_back_m: float = _param(0.04, "classic fusion window behind the surface [m]", True)
     fusion_resolution: int = _param(0, "learned fusion runs on the image downsampled to at most this width [px]; "
           "0 = full image", True)
+    network_precision: str = _param("auto", "learned fusion's network: float32 | bfloat16 (1.7x faster where native) | "
+          "auto (bfloat16 where the device computes it natively)", True)
     kernels: str = _param("warp", "map kernels: warp (compiled, CPU and CUDA) | eager (PyTorch reference, slow)", True)
     kernel_threads: int = _param(2, "CPU threads of the map kernels; 0 = one per core", True)
     min_depth_m: float = _param(0.05, "depths below are invalid [m]", True)
@@ -74,6 +76,8 @@ class NodeParams:
     label_vote_radius: int = _param(0, "label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off")
     world_frame: str = _param("map", "frame id of the published map")
     mesh_rate_hz: float = _param(1.0, "mesh marker publishing rate [Hz]; 0 = off", True)
+    mesh_budget_ms: float = _param(250.0, "CPU time one mesh refresh may spend on marching cubes [ms]; the chunks "
+          "left wait for the next (changed longest ago first); 0 = unbounded", True)
     points_rate_hz: float = _param(0.5, "point cloud publishing rate [Hz]; 0 = off", True)
     occupancy_rate_hz: float = _param(0.5, "occupancy grid publishing rate [Hz]; 0 = off", True)
     diagnostics_rate_hz: float = _param(1.0, "diagnostics publishing rate [Hz]; 0 = off", True)
@@ -139,6 +143,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             classic_distance=str(v["classic_distance"]),
             kernels=str(v["kernels"]),
             fusion_resolution=int(v["fusion_resolution"]),
+            network_precision=str(v["network_precision"]),
             kernel_threads=int(v["kernel_threads"]),
             classic_front_m=float(v["classic_front_m"]),
             classic_back_m=float(v["classic_back_m"]),
@@ -157,10 +162,11 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
 
 
 CHOICES = {"input_qos": ("sensor", "reliable"), "pose_type": ("pose", "odometry"), "queue_policy": ("latest", "all"),
-           "semantics": ("none", "topic", "net"), "color_mode": ("label", "rgb")}
+           "semantics": ("none", "topic", "net"), "color_mode": ("label", "rgb"),
+           "network_precision": NETWORK_PRECISIONS}
 POSITIVE = ("sync_timeout_s", "occupancy_resolution_m", "queue_size")
-NON_NEGATIVE = ("sync_tolerance_s", "max_pose_jump_m", "max_stamp_jump_s", "mesh_rate_hz", "points_rate_hz",
-                "occupancy_rate_hz", "diagnostics_rate_hz")
+NON_NEGATIVE = ("sync_tolerance_s", "max_pose_jump_m", "max_stamp_jump_s", "mesh_rate_hz", "mesh_budget_ms",
+                "points_rate_hz", "occupancy_rate_hz", "diagnostics_rate_hz")
 NON_EMPTY = ("world_frame", "depth_topic", "info_topic", "pose_topic", "output_dir")
 
 

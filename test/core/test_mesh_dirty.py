@@ -119,3 +119,104 @@ def test_the_occupancy_grid_equals_the_voxel_by_voxel_reference(band):
     fast, slow = occupancy_grid(m.map, *band), occupancy_grid_reference(m.map, *band)
     assert np.array_equal(fast.cells, slow.cells) and fast.origin_xy_m == slow.origin_xy_m
     assert (fast.cells == 100).sum() > 10 and (fast.cells == 0).sum() > 10
+
+
+def test_a_chunk_limit_meshes_the_oldest_changes_first_and_catches_up():
+    """`copy_dirty(max_chunks)` bounds a refresh; the chunks left wait in the backlog, changed
+    longest ago first, and later refreshes reach the mesh a full refresh makes."""
+    m, twin = (_with_min_weight(_mapper("warp"), 0.5) for _ in range(2))
+    frames = _frames(n=4)
+    m.integrate(frames[0])
+    twin.integrate(frames[0])
+    order = [key for key, _ in twin.mesh.copy_dirty(twin.map).volumes]  # everything, unlimited
+    first = m.mesh.copy_dirty(m.map, max_chunks=3)  # the first frame's chunks: 3 now, the rest wait
+    m.mesh.install(first, m.mesh.build(first))
+    waiting = m.mesh.backlog
+    assert [key for key, _ in first.volumes] == order[:3] and waiting == len(order) - 3 > 0
+    m.integrate(frames[1])
+    second = m.mesh.copy_dirty(m.map, max_chunks=waiting)  # exactly the first frame's leftovers
+    assert [key for key, _ in second.volumes] == order[3:]
+    assert m.mesh.backlog > 0  # the second frame's new chunks wait behind them
+    m.mesh.install(second, m.mesh.build(second))
+    for f in frames[2:]:
+        m.integrate(f)
+    while True:  # small refreshes until the backlog is empty
+        job = m.mesh.copy_dirty(m.map, max_chunks=5)
+        m.mesh.install(job, m.mesh.build(job))
+        if m.mesh.backlog == 0:
+            break
+    limited = m.mesh.chunks()
+    m.mesh.clear()
+    m.map.mark_all_changed()
+    m.refresh_mesh()
+    full = m.mesh.chunks()
+    assert set(limited) == set(full)
+    for key, mesh in full.items():
+        assert np.array_equal(limited[key].vertices, mesh.vertices), key
+    m.integrate(frames[0])
+    m.mesh.copy_dirty(m.map, max_chunks=1)
+    m.reset()  # a reset forgets the backlog with the map
+    assert m.mesh.backlog == 0
+
+
+def test_the_marker_stream_keeps_each_refresh_within_its_budget():
+    """The node's mesh stream measures the CPU time per chunk and then meshes only the chunks its
+    budget affords; everything still reaches the subscribers over the next refreshes."""
+    import threading
+
+    from jointfusion_ros.ros.mesh_publisher import MeshPublisher
+
+    class Pub:
+        sent: list = []
+
+        def get_subscription_count(self) -> int:
+            return 1
+
+        def publish(self, raw) -> None:  # noqa: ANN001
+            self.sent.append(raw)
+
+    m = _with_min_weight(_mapper("warp"), 0.5)
+    lock = threading.Lock()
+    unbounded = MeshPublisher(Pub(), "map")
+    stream = MeshPublisher(Pub(), "map", budget_ms=1e-9)
+    frames = _frames(n=3)
+    m.integrate(frames[0])
+    assert stream.chunk_limit() is None  # no measurement yet: the first refresh takes all
+    stream.publish(m, lock, 1)
+    assert stream.ms_per_chunk > 0 and stream.chunk_limit() == 1 and unbounded.chunk_limit() is None
+    sizes, build = [], m.mesh.build
+    m.mesh.build = lambda job: (sizes.append(len(job.volumes)), build(job))[1]
+    m.integrate(frames[1])
+    stream.publish(m, lock, 2)
+    assert sizes == [1] and m.mesh.backlog > 0  # one chunk meshed, the rest wait
+    n = 0
+    while m.mesh.backlog and n < 10_000:
+        stream.publish(m, lock, 3 + n)
+        n += 1
+    assert m.mesh.backlog == 0
+
+
+@pytest.mark.parametrize("extent_m, quantum", [(4.0, 4e-6), (1e9, 1e-3)])  # an int64 key; rows, where keys overflow
+def test_welding_merges_the_vertices_chunk_borders_duplicate(extent_m, quantum):
+    from jointfusion_ros.core.meshing import Mesh
+
+    rng = np.random.default_rng(0)
+    v = (rng.random((300, 3)) * extent_m).astype(np.float64)
+    dup = rng.integers(0, 300, 200)
+    vertices = np.concatenate([v, v[dup]])  # (neighbouring chunks compute a border vertex alike)
+    faces = rng.integers(0, 500, (400, 3)).astype(np.int32)
+    n = len(vertices)
+    mesh = Mesh(vertices, faces, rng.integers(0, 255, (n, 3)).astype(np.uint8), rng.integers(0, 20, n).astype(np.int16),
+                rng.random(n).astype(np.float32))
+    welded = mesh.welded(quantum)
+    # reference: a vertex is the first of its rounded position (rows compared as tuples)
+    q = [tuple(r) for r in np.round(vertices / quantum).astype(np.int64)]
+    firsts = {}
+    for i, r in enumerate(q):
+        firsts.setdefault(r, i)
+    order = sorted(firsts.values(), key=lambda i: q[i])
+    assert len(welded.vertices) == 300 and np.array_equal(welded.vertices, vertices[order])
+    index = {q[i]: j for j, i in enumerate(order)}
+    ref = np.array([[index[q[i]] for i in f] for f in faces])
+    ref = ref[(ref[:, 0] != ref[:, 1]) & (ref[:, 1] != ref[:, 2]) & (ref[:, 0] != ref[:, 2])]
+    assert np.array_equal(welded.faces, ref) and np.array_equal(welded.labels, mesh.labels[order])

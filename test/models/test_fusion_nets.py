@@ -161,3 +161,43 @@ def test_the_sample_window_travels_with_the_weights(tmp_path):
     assert len(maps[0].vertices) > 1000
     assert len(maps[0].vertices) == len(maps[1].vertices)
     assert np.allclose(maps[0].vertices, maps[1].vertices, atol=1e-4)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_the_fast_layout_and_bfloat16_give_the_float32_observations(variant):
+    """NetworkFusion runs the channels-last copy of the weights (oneDNN's fast layout) and, in
+    bfloat16, autocast convolutions; with oneDNN off (`reproducible()`) it runs the plain net."""
+    from jointfusion_ros.core.fusion import NetworkFusion
+    from jointfusion_ros.core.reproducible import reproducible
+
+    net = load_fusion_net(variant, variant=variant, truncation_m=0.1)
+    cfg = net.config
+    x = _inputs(24, 32, labels=cfg.semantics != "none")
+    n = int(x.valid.sum())
+    exact = NetworkFusion(net, cfg.n_samples, cfg.n_tail, torch.float32)
+    with reproducible(), torch.no_grad():
+        ref = net(x)[x.valid][:, : cfg.n_tail]
+        assert torch.equal(exact.observations(n, x, None), ref)  # the same bits
+    assert torch.allclose(exact.observations(n, x, None), ref, atol=1e-5)  # another summation order
+    half = NetworkFusion(net, cfg.n_samples, cfg.n_tail, torch.bfloat16).observations(n, x, None)
+    err = (half - ref).abs()
+    assert half.dtype == torch.float32 and not torch.equal(half, ref)  # really ran in bfloat16
+    assert float(err.max()) < 0.03 * 0.1 and float(err.mean()) < 0.003 * 0.1  # of the truncation
+    with pytest.raises(ValueError, match="precision"):
+        NetworkFusion(net, cfg.n_samples, cfg.n_tail, torch.float16)
+
+
+def test_network_precision_setting():
+    from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig
+    from jointfusion_ros.models.factory import make_fusion, native_bfloat16, network_dtype
+
+    cpu = torch.device("cpu")
+    assert network_dtype("float32", cpu) == torch.float32
+    assert network_dtype("bfloat16", cpu) == torch.bfloat16
+    assert network_dtype("auto", cpu) == (torch.bfloat16 if native_bfloat16(cpu) else torch.float32)
+    with pytest.raises(ValueError, match="network_precision"):
+        IntegratorConfig(fusion="v1", network_precision="float16")
+    for setting, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        cfg = MapperConfig(map=MapConfig(voxel_size_m=0.01, truncation_m=0.1),
+                           integrator=IntegratorConfig(fusion="v1", network_precision=setting))
+        assert make_fusion(cfg).precision == dtype

@@ -73,3 +73,41 @@ def test_label_frame_uses_the_frame_intrinsics_and_the_weights_focal(net, tmp_pa
     assert seg_focal_px(tmp_path / "old.safetensors") is None and Segmenter(source=str(tmp_path / "old.safetensors")).focal_px is None
     bare = Frame(frame.depth_m, K, np.eye(4), 0)
     assert seg.label_frame(bare) is bare  # no colour: unchanged
+
+
+def test_the_segmenter_runs_on_its_own_thread_count_and_restores_the_callers(net):
+    """`threads` is set for the calling thread during `segment` only (a worker thread's setting;
+    the main thread's is untouched), and the labels are those of the caller's setting."""
+    import threading
+
+    from jointfusion_ros.core.threads import intra_op_threads
+
+    rng = np.random.default_rng(1)
+    rgb = torch.from_numpy(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    depth = torch.from_numpy(rng.uniform(0.5, 3.0, (48, 64)).astype(np.float32))
+    main_threads = torch.get_num_threads()
+    seen = {}
+
+    class Spy(SegNet):
+        def forward(self, x, d):  # noqa: ANN001, ANN201
+            seen.setdefault("inside", []).append(torch.get_num_threads())
+            return super().forward(x, d)
+
+    spy = Spy(SegNetConfig(size="light")).eval()
+    spy.load_state_dict(net.state_dict())
+
+    def worker():
+        with intra_op_threads(2):
+            seen["before"] = torch.get_num_threads()
+            seen["one"] = Segmenter(spy, threads=1).segment(rgb, depth)
+            seen["after"] = torch.get_num_threads()
+            seen["unchanged"] = Segmenter(spy, threads=0).segment(rgb, depth)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen["before"] == 2 and seen["after"] == 2 and seen["inside"] == [1, 2]
+    assert torch.get_num_threads() == main_threads
+    assert (seen["one"][0] == seen["unchanged"][0]).float().mean() > 0.999
+    with pytest.raises(ValueError, match="threads"):
+        Segmenter(net, threads=-1)
