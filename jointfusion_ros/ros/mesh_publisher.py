@@ -18,9 +18,10 @@ class MeshPublisher:
     Args:
         publisher: an rclpy publisher of visualization_msgs/MarkerArray.
         frame_id: the markers' frame.
-        budget_ms: CPU time one refresh may spend on marching cubes (0: unbounded). The chunks
-            it can afford, from the measured cost per chunk, go first (changed longest ago
-            first); the rest stay in the mesh layer's backlog for the next refreshes.
+        budget_ms: CPU time one refresh may spend copying chunks and on their marching cubes (0:
+            unbounded). The chunks it can afford, from the measured cost per chunk, go first
+            (changed longest ago first); the rest stay in the mesh layer's backlog for the next
+            refreshes.
     """
 
     def __init__(self, publisher: Any, frame_id: str, budget_ms: float = 0.0) -> None:
@@ -45,9 +46,9 @@ class MeshPublisher:
     def refresh(self, mapper: Mapper, lock: threading.Lock) -> None:
         """Re-mesh touched chunks (within the budget), holding the mapper lock only to copy and to
         install."""
+        t0 = time.thread_time()  # CPU time (copy and marching cubes): what the refresh takes from integration
         with lock:
             job = mapper.mesh.copy_dirty(mapper.map, self.chunk_limit())
-        t0 = time.thread_time()  # CPU time: what the refresh takes from integration
         meshes = mapper.mesh.build(job)
         if len(job.volumes) >= 8:
             per = (time.thread_time() - t0) * 1000.0 / len(job.volumes)

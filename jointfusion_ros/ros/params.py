@@ -76,8 +76,8 @@ class NodeParams:
     label_vote_radius: int = _param(0, "label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off")
     world_frame: str = _param("map", "frame id of the published map")
     mesh_rate_hz: float = _param(1.0, "mesh marker publishing rate [Hz]; 0 = off", True)
-    mesh_budget_ms: float = _param(250.0, "CPU time one mesh refresh may spend on marching cubes [ms]; the chunks "
-          "left wait for the next (changed longest ago first); 0 = unbounded", True)
+    mesh_budget_ms: float = _param(250.0, "CPU time one mesh refresh may spend copying and meshing chunks [ms]; "
+          "the chunks left wait for the next (changed longest ago first); 0 = unbounded", True)
     points_rate_hz: float = _param(0.5, "point cloud publishing rate [Hz]; 0 = off", True)
     occupancy_rate_hz: float = _param(0.5, "occupancy grid publishing rate [Hz]; 0 = off", True)
     diagnostics_rate_hz: float = _param(1.0, "diagnostics publishing rate [Hz]; 0 = off", True)
