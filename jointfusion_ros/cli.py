@@ -426,8 +426,9 @@ def build_parser() -> argparse.ArgumentParser:
     acc = bench_sub.add_parser("accuracy", help="fusion methods on generated test scenes: F-score, thin recall, fps")
     acc.add_argument("--out", default="out/bench_accuracy", help="output directory (default: out/bench_accuracy)")
     acc.add_argument("--methods", nargs="+", default=["tsdf", "tsdf+gt", "v1", "v1+gt", "v2", "v3+gt"],
-                     help="NAME[+gt|+net][@WEIGHTS] with NAME tsdf|v1|v2|v3; +gt: ground-truth labels as input, "
-                          "+net: the segmentation network's labels")
+                     help="NAME[+gt|+net][@WEIGHTS] with NAME tsdf (projective classic)|splat (ray-splat classic)|"
+                          "open3d (Open3D's VoxelBlockGrid: needs open3d-cpu==0.19.0, geometry only)|v1|v2|v3; +gt: "
+                          "ground-truth labels as input, +net: the segmentation network's labels")
     acc.add_argument("--seg-weights", default="light",
                      help="segmentation weights for +net methods: light (shipped) or a .safetensors path")
     acc.add_argument("--no-seg-flip", dest="seg_flip", action="store_false",

@@ -6,7 +6,9 @@ method maps the same noisy frames; the mesh is scored against the exact scene me
 outlier thresholds for the threshold sweep. Recall, thin recall and mIoU are measured on the
 ground-truth surface that the trajectory saw (`visibility.seen_mask`); the recall over the whole
 room is kept beside it (`recall_room`). Methods are written `NAME[+gt|+net][@WEIGHTS]`: `tsdf`
-(classic), `v1`/`v2`/`v3` (shipped weights, or WEIGHTS); `+gt` = frames carry the ground-truth
+(classic, voxel-projective), `splat` (the paper's ray-splat classic baseline), `open3d` (Open3D's
+`VoxelBlockGrid` on the same frames, the benchmark-only extra), `v1`/`v2`/`v3` (shipped weights,
+or WEIGHTS); `+gt` = frames carry the ground-truth
 label image, `+net` = the segmentation network's labels and confidences (semantic input of the
 network and label fusion); `/vote` = the map's labels by the confidence-weighted vote instead of
 the published most-confident rule (`IntegratorConfig.label_update`).
@@ -31,11 +33,17 @@ from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.noise import noise_preset
 from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
 from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface, semantic_scores
+from jointfusion_ros.evaluation.open3d_peer import Open3dFusion
 from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.models.factory import make_fusion
 from jointfusion_ros.models.fusion_nets import count_parameters
 from jointfusion_ros.pipeline import build_pipeline, build_segmenter
 from jointfusion_ros.resources import load_label_map
+
+
+# tsdf: our classic fusion (voxel-projective, the default); splat: the paper's ray-splat classic
+# baseline (`classic_mode: ray_splat`); open3d: Open3D's VoxelBlockGrid (a benchmark-only extra)
+METHOD_NAMES = ("tsdf", "splat", "open3d", "v1", "v2", "v3")
 
 
 @dataclass(frozen=True)
@@ -53,14 +61,19 @@ class Method:
         name, _, ckpt = text.partition("@")
         name, _, rule = name.partition("/")
         fusion, _, sem = name.partition("+")
-        if fusion not in ("tsdf", "v1", "v2", "v3") or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES):
-            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][@WEIGHTS], NAME one of tsdf, v1, "
-                             "v2, v3")
+        if fusion not in METHOD_NAMES or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES):
+            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][@WEIGHTS], NAME one of "
+                             f"{', '.join(METHOD_NAMES)}")
+        if fusion == "open3d" and (sem or rule or ckpt):
+            raise ValueError(f"bad method {text!r}: open3d (the peer) fuses geometry only: no semantics, rule or weights")
+        if fusion in ("tsdf", "splat") and ckpt:
+            raise ValueError(f"bad method {text!r}: classic fusion has no weights")
         return Method(fusion, sem or "none", ckpt or None, rule or "max")
 
     @property
     def label(self) -> str:
-        s = self.fusion + {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
+        s = {"splat": "tsdf ray_splat", "open3d": "open3d VoxelBlockGrid"}.get(self.fusion, self.fusion)
+        s += {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
         s += f" ({self.label_update} rule)" if self.label_update != "max" else ""
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
@@ -123,10 +136,20 @@ def render_frames(seed: int, n_frames: int, size: int, noise: str) -> TestScene:
 
 
 def _config(method: Method, settings: BenchSettings, min_weight: float) -> MapperConfig:
+    if method.fusion == "open3d":
+        raise ValueError("open3d is not one of our mappers")
+    classic = "ray_splat" if method.fusion == "splat" else IntegratorConfig.classic_mode
     return MapperConfig(map=MapConfig(voxel_size_m=settings.voxel_size_m, device=settings.device),
-                        integrator=IntegratorConfig(fusion=method.fusion, max_depth_m=settings.max_depth_m,
+                        integrator=IntegratorConfig(fusion="tsdf" if method.fusion == "splat" else method.fusion,
+                                                    classic_mode=classic, max_depth_m=settings.max_depth_m,
                                                     label_update=method.label_update),
                         mesh=MeshConfig(min_weight=min_weight))
+
+
+def _open3d(settings: BenchSettings) -> Open3dFusion:
+    """The peer, with our map's truncation for the voxel size."""
+    truncation = MapConfig(voxel_size_m=settings.voxel_size_m).truncation_m
+    return Open3dFusion(settings.voxel_size_m, truncation, settings.max_depth_m)
 
 
 def _mapper(method: Method, settings: BenchSettings, min_weight: float, label_map) -> Mapper:  # noqa: ANN001
@@ -157,6 +180,8 @@ class _FrameSets:
 
 def method_parameters(method: Method, device: str = "cpu") -> int:
     """Trainable parameters of the method's network (0 for classic fusion)."""
+    if method.fusion == "open3d":
+        return 0
     fusion = make_fusion(_config(method, BenchSettings(device=device), 2.0), method.checkpoint)
     net = getattr(fusion, "net", None)
     return count_parameters(net) if net is not None else 0
@@ -164,6 +189,8 @@ def method_parameters(method: Method, device: str = "cpu") -> int:
 
 def time_method(method: Method, frames: list[Frame], settings: BenchSettings, warmup: int = 2) -> float:
     """Median milliseconds per frame (fusion and integration) over `frames` after `warmup`."""
+    if method.fusion == "open3d":
+        return statistics.median(_open3d(settings).integrate_all(frames)[warmup:])
     mapper = _mapper(method, settings, settings.min_weight, load_label_map())
     frames = _FrameSets(frames, settings).get(method.semantics)
     times = []
@@ -190,6 +217,9 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
     frame_sets = _FrameSets(test.frames, st)
     results = []
     for method in methods:
+        if method.fusion == "open3d":
+            results.append(_run_open3d(seed, method, test, gt, gt_pts, seen, thin, st))
+            continue
         mapper = _mapper(method, st, st.min_weight, label_map)
         times = []
         for f in frame_sets.get(method.semantics):
@@ -222,6 +252,32 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
                                    miou, statistics.median(times[2:] or times), sweep_rows, list(room.recall),
                                    100.0 * float(seen.mean()), per_class))
     return results
+
+
+def _run_open3d(seed: int, method: Method, test: TestScene, gt, gt_pts: np.ndarray, seen: np.ndarray,  # noqa: ANN001
+                thin: np.ndarray, st: BenchSettings) -> SceneResult:
+    """The peer on a scene's frames, scored as our methods are (geometry only)."""
+    peer = _open3d(st)
+    times = peer.integrate_all(test.frames)
+
+    def scores(w: float, taus: tuple[float, ...] = (0.01, 0.02, 0.05)):  # noqa: ANN202
+        vertices, faces = peer.mesh(w)
+        if len(faces) == 0:
+            return None, None
+        d = mesh_distances(vertices, faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
+        return geometry_scores(d.d_pred, d.d_gt[seen], taus), d
+
+    geo, d = scores(st.min_weight)
+    zero = [0.0, 0.0, 0.0]
+    room = geometry_scores(d.d_pred, d.d_gt) if d is not None else None
+    thin_r = 100.0 * float(np.mean(d.d_gt[thin] < 0.01)) if d is not None and thin.any() else float("nan")
+    sweep_rows = {}
+    for w in st.sweep:
+        s = geo if w == st.min_weight else scores(w, (0.01,))[0]
+        sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]] if s is not None else zero
+    return SceneResult(seed, method.label, list(geo.precision) if geo else zero, list(geo.recall) if geo else zero,
+                       list(geo.fscore) if geo else zero, thin_r, None, statistics.median(times[2:] or times),
+                       sweep_rows, list(room.recall) if room else zero, 100.0 * float(seen.mean()), None)
 
 
 def _run_scene_job(job: tuple[int, list[Method], BenchSettings]) -> list[SceneResult]:

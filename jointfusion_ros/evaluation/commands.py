@@ -96,6 +96,13 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
             same = [t for t, m in zip(args.methods, methods) if m.label == label]
             raise CliError(f"methods {' and '.join(same)} would share the row {label!r}; give their weights files "
                            "different names")
+    if any(m.fusion == "open3d" for m in methods):
+        from jointfusion_ros.evaluation.open3d_peer import require_open3d
+
+        try:
+            require_open3d()
+        except RuntimeError as exc:
+            raise CliError(str(exc)) from None
     try:
         params = {m.label: ab.method_parameters(m, args.device) for m in methods}
     except CheckpointError as exc:

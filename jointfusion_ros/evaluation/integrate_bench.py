@@ -14,7 +14,6 @@ ground truth on the seen surface (DESIGN.md §4.4).
 from __future__ import annotations
 
 import statistics
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +25,7 @@ from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.noise import noise_preset
 from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
 from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface
+from jointfusion_ros.evaluation.open3d_peer import Open3dFusion
 from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.resources import load_label_map
 
@@ -150,36 +150,14 @@ def _run_ours(mode: str, kernels: str, scene: _Scene, s: IntegrateBenchSettings,
 
 
 def _run_open3d(scene: _Scene, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
-    try:
-        import open3d as o3d
-        import open3d.core as o3c
-    except ImportError as exc:
-        raise RuntimeError(f"--peer open3d needs open3d-cpu==0.19.0 (a benchmark-only extra: "
-                           f"pip install open3d-cpu==0.19.0): {exc}") from None
-    dev = o3c.Device("CPU:0")
-    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
-                                        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-                                        attr_channels=((1), (1), (3)), voxel_size=s.voxel_size_m,
-                                        block_resolution=8, block_count=100_000, device=dev)
-    mult = s.truncation_m / s.voxel_size_m
-    times = []
-    for f in scene.frames:
-        t0 = time.perf_counter()
-        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.depth_m.numpy(), dtype=np.float32)))
-        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.rgb.numpy().astype(np.float32) / 255.0)))
-        K = o3c.Tensor(f.K.numpy(), o3c.float64)
-        extrinsic = o3c.Tensor(np.linalg.inv(f.T_W_C.numpy()), o3c.float64)
-        coords = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, s.max_depth_m, mult)
-        vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, s.max_depth_m, mult)
-        times.append(1000.0 * (time.perf_counter() - t0))
+    peer = Open3dFusion(s.voxel_size_m, s.truncation_m, s.max_depth_m)
+    times = peer.integrate_all(scene.frames)
     timed = times[s.warmup:] or times
     med = {k: 0.0 for k in STAGES}
     med["total_ms"] = statistics.median(timed)
     row = BenchRow(size, "open3d VoxelBlockGrid", med)
     if scorer is not None:
-        mesh = vbg.extract_triangle_mesh(weight_threshold=s.min_weight).to_legacy()
-        row.fscore, row.precision, row.recall = scorer.score(np.asarray(mesh.vertices, dtype=np.float32),
-                                                             np.asarray(mesh.triangles, dtype=np.int32))
+        row.fscore, row.precision, row.recall = scorer.score(*peer.mesh(s.min_weight))
     return row
 
 

@@ -19,7 +19,9 @@ def test_method_strings():
     assert Method.parse("tsdf+net/vote") == Method("tsdf", "net", None, "vote")
     assert Method.parse("tsdf+net/vote").label == "tsdf + predicted semantics (vote rule)"
     assert Method.parse("v1+gt/max@/w.safetensors") == Method("v1", "gt", "/w.safetensors")
-    for bad in ("v4", "tsdf+net/median", "tsdf+pred"):
+    assert Method.parse("splat").label == "tsdf ray_splat" and Method.parse("splat+gt") == Method("splat", "gt")
+    assert Method.parse("open3d").label == "open3d VoxelBlockGrid"
+    for bad in ("v4", "tsdf+net/median", "tsdf+pred", "open3d+gt", "open3d/vote", "splat@w.safetensors"):
         with pytest.raises(ValueError, match="bad method"):
             Method.parse(bad)
 
@@ -93,3 +95,29 @@ def test_upper_bound_of_a_predicted_row_is_its_own_geometry_with_ground_truth_la
     assert rows["v1 + predicted semantics"]["upper_bound"] == "tsdf + GT semantics"  # no v1+gt row: classic's
     assert rows["v1"]["upper_bound"] is None
     assert summarise([], [Method.parse("v1+net")], {}, {})[0]["upper_bound"] is None
+
+
+def test_bench_accuracy_compares_the_classic_baselines(tmp_path):
+    """Rows for the ray-splat baseline and, where the benchmark-only extra is installed, Open3D on
+    the same frames; without it, a one-line error naming the package."""
+    try:
+        import open3d  # noqa: F401
+        peer = ["open3d"]
+    except ImportError:
+        peer = []
+    out = tmp_path / "bench"
+    cmd = [sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--out", str(out), "--seeds", "100",
+           "--frames", "6", "--size", "64", "--voxel-size", "0.02", "--min-weight", "1", "--samples", "5000",
+           "--fps-sizes", "32", "--fps-frames", "1", "--sweep", "0.5", "1", "--methods", "tsdf", "splat", *peer]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    rows = {row["method"]: row for row in json.loads((out / "accuracy.json").read_text())["summary"]}
+    assert set(rows) == {"tsdf", "tsdf ray_splat"} | ({"open3d VoxelBlockGrid"} if peer else set())
+    for row in rows.values():
+        assert 0 < row["fscore_1cm"] <= 100 and row["fps"]["32"] > 0 and set(row["sweep"]) == {"0.5", "1"}
+    assert rows["tsdf ray_splat"]["fscore_1cm"] != rows["tsdf"]["fscore_1cm"]  # another fusion, other geometry
+    if peer:
+        assert rows["open3d VoxelBlockGrid"]["miou"] is None and rows["open3d VoxelBlockGrid"]["parameters"] == 0
+    else:
+        r = subprocess.run(cmd[:-2] + ["open3d"], capture_output=True, text=True, timeout=300)
+        assert r.returncode != 0 and "open3d-cpu==0.19.0" in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
