@@ -12,6 +12,7 @@ import os
 import sys
 import tempfile
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -140,15 +141,20 @@ def launch(kernel, n_items: int, per_thread: int, inputs: list, device: torch.de
         wp.launch(kernel, dim=bounds[i + 1] - bounds[i], inputs=[bounds[i] * per_thread, n_items, per_thread, *args],
                   device="cpu")
 
+    _side_by_side(kernel, run, threads)
+
+
+def _side_by_side(kernel, run: Callable[[int], None], n: int) -> None:  # noqa: ANN001
+    """`run(0)` ... `run(n - 1)` on the kernel pool's threads, waiting for all; a kernel's first
+    launch runs alone (Warp finishes building a kernel lazily, not thread-safely)."""
     launched = _STATE.setdefault("launched", set())
-    if threads == 1 or kernel.key not in launched:
-        # a kernel's first launch runs alone: Warp finishes building it lazily, not thread-safely
+    if n == 1 or kernel.key not in launched:
         with _LOCK:
-            for i in range(threads):
+            for i in range(n):
                 run(i)
             launched.add(kernel.key)
         return
-    for future in [_pool().submit(run, i) for i in range(threads)]:
+    for future in [_pool().submit(run, i) for i in range(n)]:
         future.result()
 
 
@@ -171,12 +177,4 @@ def launch_partitioned(kernel, n_items: int, per_thread: int, inputs: list, devi
     def run(part: int) -> None:
         wp.launch(kernel, dim=n_groups, inputs=[0, n_items, per_thread, part, parts, *args], device="cpu")
 
-    launched = _STATE.setdefault("launched", set())
-    if kernel.key not in launched:  # (see launch: a first launch runs alone)
-        with _LOCK:
-            for part in range(parts):
-                run(part)
-            launched.add(kernel.key)
-        return
-    for future in [_pool().submit(run, part) for part in range(parts)]:
-        future.result()
+    _side_by_side(kernel, run, parts)
