@@ -207,29 +207,32 @@ class ChunkMesher:
         coords = (chunk_t[:, None, :] * cb + rel[None]).reshape(-1, 3)
         slots = self.map.lookup(coords).reshape(len(chunks), n**3).to(self.map.storage_device)
         # only the voxels a chunk's volume holds: its own blocks and one layer of its neighbours
-        # (a third of the 27 blocks' voxels), gathered straight into volume order
+        # (a third of the 27 blocks' voxels), gathered straight into volume order; every field
+        # in its stored dtype (a float32 copy of labels and colours cost more than the gather),
+        # voxels of missing blocks filled in place
         rel_of, local_of = self._index
-        vox_slot = slots[:, rel_of]  # (k, c**3)
-        missing = (vox_slot < 0).cpu().numpy()
-        flat = (vox_slot.clamp_min(0) * self.map.config.voxels_per_block + local_of).reshape(-1)
+        missing = (slots < 0)[:, rel_of].reshape(-1)  # (k * c**3,)
+        base = slots.clamp_min(0) * self.map.config.voxels_per_block  # (k, n**3): per block, then per voxel
+        flat = (base[:, rel_of] + local_of).reshape(-1)
         k = len(chunks)
 
-        def take(t: torch.Tensor, fill: float) -> np.ndarray:
-            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, flat).to(torch.float32).cpu().numpy()
-            data = data.reshape((k, c**3) + data.shape[1:])
-            data[missing] = fill
-            return data.reshape((k, c, c, c) + data.shape[2:])
+        def take(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> np.ndarray:
+            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, flat)
+            if dtype is not None:
+                data = data.to(dtype)
+            data.masked_fill_(missing.reshape((-1,) + (1,) * (data.ndim - 1)), fill)
+            return data.cpu().numpy().reshape((k, c, c, c) + tuple(data.shape[1:]))
 
         trunc = self.map.config.truncation_m
-        values = take(self.map.values, trunc)
+        values = take(self.map.values, trunc, torch.float32)
         # a voxel exactly on the surface (projective fusion of axis-aligned planes gives exact
         # zeros) counts as outside: otherwise a zero layer on a chunk face is a crossing for
         # neither chunk and the surface there is lost
         values[values == 0.0] = 1e-6 * trunc
         weights = take(self.map.weights, 0.0)
-        labels = take(self.map.labels, 0.0).astype(np.int64)
+        labels = take(self.map.labels, 0)
         scores = take(self.map.scores, 0.0)
-        colors = take(self.map.colors, 0.0)
+        colors = take(self.map.colors, 0)
         valid = (weights > 0) & (weights >= self.config.min_weight)
         return [
             _ChunkVolume(np.asarray(chunks[i], np.int64) * cb * b, values[i], valid[i], labels[i], scores[i], colors[i])
@@ -259,6 +262,9 @@ class ChunkMesher:
             return Mesh.empty()
         if faces.shape[0] == 0:
             return Mesh.empty()
+        # (the copies hold the stored dtypes: labels int16, scores float16, colours uint8)
+        vol = _ChunkVolume(vol.origin_vox, vol.values, vol.valid, vol.labels.astype(np.int64),
+                           vol.scores.astype(np.float32), vol.colors)
         if self.config.label_vote_radius > 0:
             vol = _ChunkVolume(vol.origin_vox, vol.values, vol.valid,
                                majority_vote(vol.labels, vol.valid, self.config.label_vote_radius), vol.scores,
