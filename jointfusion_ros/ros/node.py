@@ -159,9 +159,11 @@ class MapperNode(Node):
 
         self.worker = threading.Thread(target=self._work_loop, name="jointfusion-integrate", daemon=True)
         self.worker.start()
+        precision = getattr(self.mapper.fusion, "precision", None)
+        network = "" if precision is None else f", {self.p.fusion} network in {str(precision).replace('torch.', '')}"
         self.get_logger().info(
             f"mapping {self.p.depth_topic} + {self.p.pose_topic} at {config.map.voxel_size_m * 100:.1f} cm voxels "
-            f"on {config.map.device} ({self.p.queue_policy} policy)")
+            f"on {config.map.device} ({self.p.queue_policy} policy{network})")
 
     # ------------------------------------------------------------------ inputs
     @property
