@@ -148,8 +148,8 @@ class NetworkFusion:
             raise ValueError(f"precision must be torch.float32 or torch.bfloat16, got {precision}")
         half = n_samples // 2
         self.net = net
-        # the same weights in channels-last layout, oneDNN's fast one (2-3x on the CPU)
-        self._fast_net = copy.deepcopy(net).to(memory_format=torch.channels_last)
+        self._fast_net: torch.nn.Module | None = None  # see `_fast`
+        self._fast_versions: tuple[int, ...] = ()
         self.precision = precision
         self._offsets = torch.arange(-half, half + 1, dtype=torch.float32)
         self._n_tail = n_tail
@@ -174,12 +174,22 @@ class NetworkFusion:
     def projective(self) -> bool:
         return False
 
+    def _fast(self) -> torch.nn.Module:
+        """The net's weights in channels-last layout, oneDNN's fast one (2-3x on the CPU): a copy,
+        made again whenever the net's tensors changed in place (an optimizer step bumps their
+        version counters), so it never runs stale weights."""
+        versions = tuple(t._version for t in (*self.net.parameters(), *self.net.buffers()))
+        if self._fast_net is None or versions != self._fast_versions:
+            self._fast_net = copy.deepcopy(self.net).to(memory_format=torch.channels_last)
+            self._fast_versions = versions
+        return self._fast_net
+
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         if inputs is None:
             raise ValueError("network fusion needs extracted inputs")
         cuda = inputs.depth_m.is_cuda
         # oneDNN off (`reproducible()`): the native kernels, which are fastest in the plain layout
-        net = self._fast_net if cuda or torch.backends.mkldnn.enabled else self.net
+        net = self._fast() if cuda or torch.backends.mkldnn.enabled else self.net
         autocast = (torch.autocast("cuda" if cuda else "cpu", dtype=torch.bfloat16)
                     if self.precision == torch.bfloat16 else contextlib.nullcontext())
         with torch.no_grad(), autocast:

@@ -185,6 +185,14 @@ def test_the_fast_layout_and_bfloat16_give_the_float32_observations(variant):
     assert float(err.max()) < 0.03 * 0.1 and float(err.mean()) < 0.003 * 0.1  # of the truncation
     with pytest.raises(ValueError, match="precision"):
         NetworkFusion(net, cfg.n_samples, cfg.n_tail, torch.float16)
+    # weights changed in place (a training step) reach the fast copy too
+    with torch.no_grad():
+        for p in net.decoder.parameters():
+            p.mul_(1.5).add_(0.01)
+        with reproducible():
+            changed = net(x)[x.valid][:, : cfg.n_tail]
+    assert not torch.allclose(changed, ref, atol=1e-4)
+    assert torch.allclose(exact.observations(n, x, None), changed, atol=1e-5)
 
 
 def test_network_precision_setting():
