@@ -63,8 +63,7 @@ class MeshLayer:
     _generation: int = 0
     _job_seq: int = 0
     _chunk_seq: dict[ChunkKey, int] = field(default_factory=dict)  # the job whose result of a chunk is installed
-    _backlog: dict[ChunkKey, int] = field(default_factory=dict)  # changed chunks not yet copied, oldest first
-    _dirty_seq: int = 0
+    _backlog: dict[ChunkKey, None] = field(default_factory=dict)  # changed chunks not yet copied, oldest first
 
     @property
     def version(self) -> int:
@@ -88,9 +87,8 @@ class MeshLayer:
                 cubes, so that meshing cannot take the cores from integration). None: all.
         """
         dirty, evicted = block_map.take_changed_blocks()
-        self._dirty_seq += 1
         for key in self.mesher.chunks_of_blocks(torch.cat([dirty, *evicted])):
-            self._backlog.setdefault(key, self._dirty_seq)  # (insertion order: oldest first)
+            self._backlog.setdefault(key)  # (an ordered set: a chunk waiting keeps its place)
         if max_chunks is None or max_chunks >= len(self._backlog):
             chunks, self._backlog = list(self._backlog), {}
         else:

@@ -236,8 +236,8 @@ class FrameSynchronizer:
             if n > 0:
                 del buf.stamps[:n], buf.items[:n]
 
-    def _match(self, stamp: int, depth: np.ndarray, expired: bool,
-               overdue: bool = False, arrival: int | None = None) -> tuple[str, FrameArrays | None]:
+    def _match(self, stamp: int, depth: np.ndarray, expired: bool, overdue: bool,
+               arrival: int) -> tuple[str, FrameArrays | None]:
         if self.info is None:
             if expired:
                 self.drops["no_camera_info"] += 1
@@ -261,8 +261,7 @@ class FrameSynchronizer:
             elif self.clock is not None and buf.last_arrival_ns is not None:
                 # alive when the depth image came in: a stall of the whole process (a save, the
                 # GIL, a busy machine) must not turn the messages still queued into drops
-                since = self.clock() if arrival is None else arrival
-                alive = since - buf.last_arrival_ns <= 2 * self.timeout_ns
+                alive = arrival - buf.last_arrival_ns <= 2 * self.timeout_ns
             else:
                 alive = self.now_ns - buf.last_seen_ns <= 2 * self.timeout_ns
             if name == "pose":
