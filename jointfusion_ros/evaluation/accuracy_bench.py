@@ -215,69 +215,61 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
                      st.max_depth_m)
     thin = (gt.confidence[gt.faces[gt_face]] >= 0.5).all(axis=1) & seen
     frame_sets = _FrameSets(test.frames, st)
-    results = []
-    for method in methods:
-        if method.fusion == "open3d":
-            results.append(_run_open3d(seed, method, test, gt, gt_pts, seen, thin, st))
-            continue
-        mapper = _mapper(method, st, st.min_weight, label_map)
-        times = []
-        for f in frame_sets.get(method.semantics):
-            t0 = time.perf_counter()
-            mapper.integrate(f)
-            times.append(1000 * (time.perf_counter() - t0))
-            if progress is not None:
-                progress.update(1)
-        mesh = mapper.extract_mesh()
-        d = mesh_distances(mesh.vertices, mesh.faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
-        geo = geometry_scores(d.d_pred, d.d_gt[seen])
-        room = geometry_scores(d.d_pred, d.d_gt)
+
+    def score(vertices: np.ndarray, faces: np.ndarray):  # noqa: ANN202
+        """Scores on the seen surface, over the whole room, and thin-part recall."""
+        d = mesh_distances(vertices, faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
         thin_r = 100.0 * float(np.mean(d.d_gt[thin] < 0.01)) if thin.any() else float("nan")
-        miou, per_class = None, None
-        if method.semantics != "none" or method.fusion == "tsdf":
-            sem = semantic_scores(gt_pts[seen], gt_lab[seen], mesh.vertices.astype(np.float64), mesh.labels,
-                                  label_map.ids)
-            miou, per_class = sem.miou, list(sem.iou)
-        sweep_rows = {}
+        return geometry_scores(d.d_pred, d.d_gt[seen]), geometry_scores(d.d_pred, d.d_gt), thin_r
+
+    def sweep(mesh_at, geo) -> dict[str, list[float]]:  # noqa: ANN001
+        """[P, R, F] at 1 cm of the mesh at each outlier threshold (`mesh_at(w)`: its vertices, faces)."""
+        rows = {}
         for w in st.sweep:
             if w == st.min_weight:
-                sweep_rows[f"{w:g}"] = [geo.precision[0], geo.recall[0], geo.fscore[0]]
+                rows[f"{w:g}"] = [geo.precision[0], geo.recall[0], geo.fscore[0]]
                 continue
-            mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
-            m = mapper.extract_mesh()
-            dw = mesh_distances(m.vertices, m.faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
-            s = geometry_scores(dw.d_pred, dw.d_gt[seen], (0.01,))
-            sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]]
+            dw = mesh_distances(*mesh_at(w), gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
+            sw = geometry_scores(dw.d_pred, dw.d_gt[seen], (0.01,))
+            rows[f"{w:g}"] = [sw.precision[0], sw.recall[0], sw.fscore[0]]
+        return rows
+
+    results = []
+    for method in methods:
+        miou, per_class = None, None
+        if method.fusion == "open3d":  # the peer: geometry only, on the frames as rendered
+            peer = _open3d(st)
+            times = peer.integrate_all(test.frames)
+            if progress is not None:
+                progress.update(len(test.frames))
+            geo, room, thin_r = score(*peer.mesh(st.min_weight))
+            sweep_rows = sweep(peer.mesh, geo)
+        else:
+            mapper = _mapper(method, st, st.min_weight, label_map)
+            times = []
+            for f in frame_sets.get(method.semantics):
+                t0 = time.perf_counter()
+                mapper.integrate(f)
+                times.append(1000 * (time.perf_counter() - t0))
+                if progress is not None:
+                    progress.update(1)
+            mesh = mapper.extract_mesh()
+            geo, room, thin_r = score(mesh.vertices, mesh.faces)
+            if method.semantics != "none" or method.fusion == "tsdf":
+                sem = semantic_scores(gt_pts[seen], gt_lab[seen], mesh.vertices.astype(np.float64), mesh.labels,
+                                      label_map.ids)
+                miou, per_class = sem.miou, list(sem.iou)
+
+            def remeshed(w: float, mapper: Mapper = mapper) -> tuple[np.ndarray, np.ndarray]:
+                mapper.set_mesh_config(dataclasses.replace(mapper.config.mesh, min_weight=w))
+                m = mapper.extract_mesh()
+                return m.vertices, m.faces
+
+            sweep_rows = sweep(remeshed, geo)
         results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin_r,
                                    miou, statistics.median(times[2:] or times), sweep_rows, list(room.recall),
                                    100.0 * float(seen.mean()), per_class))
     return results
-
-
-def _run_open3d(seed: int, method: Method, test: TestScene, gt, gt_pts: np.ndarray, seen: np.ndarray,  # noqa: ANN001
-                thin: np.ndarray, st: BenchSettings) -> SceneResult:
-    """The peer on a scene's frames, scored as our methods are (geometry only)."""
-    peer = _open3d(st)
-    times = peer.integrate_all(test.frames)
-
-    def scores(w: float, taus: tuple[float, ...] = (0.01, 0.02, 0.05)):  # noqa: ANN202
-        vertices, faces = peer.mesh(w)
-        if len(faces) == 0:
-            return None, None
-        d = mesh_distances(vertices, faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
-        return geometry_scores(d.d_pred, d.d_gt[seen], taus), d
-
-    geo, d = scores(st.min_weight)
-    zero = [0.0, 0.0, 0.0]
-    room = geometry_scores(d.d_pred, d.d_gt) if d is not None else None
-    thin_r = 100.0 * float(np.mean(d.d_gt[thin] < 0.01)) if d is not None and thin.any() else float("nan")
-    sweep_rows = {}
-    for w in st.sweep:
-        s = geo if w == st.min_weight else scores(w, (0.01,))[0]
-        sweep_rows[f"{w:g}"] = [s.precision[0], s.recall[0], s.fscore[0]] if s is not None else zero
-    return SceneResult(seed, method.label, list(geo.precision) if geo else zero, list(geo.recall) if geo else zero,
-                       list(geo.fscore) if geo else zero, thin_r, None, statistics.median(times[2:] or times),
-                       sweep_rows, list(room.recall) if room else zero, 100.0 * float(seen.mean()), None)
 
 
 def _run_scene_job(job: tuple[int, list[Method], BenchSettings]) -> list[SceneResult]:
