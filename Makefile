@@ -64,8 +64,10 @@ weights: $(STAMP)
 # The recipe of the shipped light segmentation weights: two unimodal stages (96x96 renders of
 # scenes 0-99, SGD with Nesterov momentum as published), then the fused model (128x128 renders,
 # AdamW, which from scratch converges faster than SGD; see the README), then two fine-tuning
-# stages of the whole fused model at lower learning rates on fresh samples (--seed). About
-# 2 h 26 min on 1 core.
+# stages of the whole fused model at lower learning rates on fresh samples (--seed), then the
+# gravity-aware stages: the depth encoder widened to the HHA-style input, scenes of both families,
+# appearance randomisation and class-balanced losses, then a second stage at a lower rate. About
+# 4 h on 1 core (the two new stages took 59 and 23 min here, beside other runs).
 SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --quiet
 seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100 --image-size 96
@@ -77,7 +79,13 @@ seg-weights: $(STAMP)
 		--optimizer adamw --lr 1e-3 --weight-decay 1e-2 --seed 1 --init runs/seg_light/state.pt
 	$(SEG) --out runs/seg_light_ft2 --modality rgbd --steps 3000 --val-every 500 --image-size 128 \
 		--optimizer adamw --lr 7e-4 --weight-decay 1e-2 --seed 2 --init runs/seg_light_ft/state.pt
-	cp runs/seg_light_ft2/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
+	$(SEG) --out runs/seg_light_hha --modality rgbd --depth-input hha --families a b --appearance --class-balance \
+		--init runs/seg_light_ft2/seg_light_rgbd.safetensors --optimizer adamw --lr 7e-4 --weight-decay 1e-2 \
+		--seed 3 --steps 2000 --val-every 250 --image-size 128
+	$(SEG) --out runs/seg_light_hha2 --modality rgbd --depth-input hha --families a b --appearance --class-balance \
+		--init runs/seg_light_hha/seg_light_rgbd.safetensors --optimizer adamw --lr 5e-4 --weight-decay 1e-2 \
+		--seed 4 --steps 1000 --val-every 250 --image-size 128
+	cp runs/seg_light_hha2/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
 
 # The fusion ablation under the material noise (README, "Semantics and fusion"): v1 trained on
 # that preset without semantics and with the scalar, one-hot and embedding semantic inputs (the

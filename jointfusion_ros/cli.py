@@ -19,6 +19,7 @@ from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import MapFileError
 from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.data import analytic
+from jointfusion_ros.data.families import FAMILIES
 from jointfusion_ros.outputs import check_output_dir, stage_table, write_outputs
 from jointfusion_ros.resources import load_label_map
 
@@ -121,13 +122,14 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     from jointfusion_ros.data import dataset
     from jointfusion_ros.data.bags import write_bag
     from jointfusion_ros.data.noise import noise_preset
-    from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+    from jointfusion_ros.data.families import generate_family_scene
+    from jointfusion_ros.data.scene_truth import scene_gt_mesh
 
     out = Path(args.out)
     if (out / "bag").exists():
         raise CliError(f"{out / 'bag'} exists; choose another --out or remove it")
     model = noise_preset(args.noise)
-    scene = generate_scene(args.seed, n_frames=args.frames)
+    scene = generate_family_scene(args.family, args.seed, n_frames=args.frames)
     width, height = args.size, args.height or args.size
     K = pinhole(width, height, args.hfov)
     rng = np.random.default_rng(args.seed + 1_000_003)
@@ -160,14 +162,14 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
                              "intrinsics": "intrinsics.txt", "gt_sdf": "gt_sdf.npz",
                              "sdf_voxel_size_m": args.sdf_voxel_size, "truncation_m": args.truncation,
                              "sdf_shape": list(sdf.shape)}}
-    manifest = {"seed": args.seed, "frames": args.frames, "size": args.size, "width": width, "height": height,
-                "hfov_deg": args.hfov,
+    manifest = {"family": args.family, "seed": args.seed, "frames": args.frames, "size": args.size, "width": width,
+                "height": height, "hfov_deg": args.hfov,
                 "noise": args.noise, "fps": args.fps, "depth_encoding": args.depth_encoding,
                 "room": [list(map(list, b)) for b in scene.room.boxes], "parts": len(scene.geometry.primitives),
                 "gt_mesh": "gt_mesh.ply (vertex label = class, confidence = 1 on parts thinner than 5 cm)",
                 "gt_step_m": args.gt_step, "K": K.tolist(), **extra}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    print(f"scene {args.seed}: {args.frames} frames in {out / 'bag'}, ground truth {out / 'gt_mesh.ply'} "
+    print(f"scene {args.seed} (family {args.family}): {args.frames} frames in {out / 'bag'}, ground truth {out / 'gt_mesh.ply'} "
           f"({mesh.n_faces} faces)")
     return 0
 
@@ -352,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("out", help="output directory (bag/, gt_mesh.ply, manifest.json; with --dataset also frames/, "
                                 "intrinsics.txt, gt_sdf.npz)")
     ms.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
+    ms.add_argument("--family", default="a", choices=FAMILIES,
+                    help="scene generator: a (the first), b (the second, written independently; default: a)")
     ms.add_argument("--frames", type=int, default=100, help="frames (default: 100)")
     ms.add_argument("--size", type=int, default=256, help="image width (and height, see --height; default: 256)")
     ms.add_argument("--height", type=int, default=None,
@@ -434,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     acc.add_argument("--no-seg-flip", dest="seg_flip", action="store_false",
                      help="+net methods segment each image once (default: also mirrored, averaged)")
     acc.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104], help="test scene seeds")
+    acc.add_argument("--family", default="a", choices=FAMILIES,
+                     help="scene generator: a (the first), b (the second, written independently; default: a)")
     acc.add_argument("--frames", type=int, default=60, help="frames per scene (default: 60)")
     acc.add_argument("--size", type=int, default=256, help="image size (default: 256)")
     acc.add_argument("--noise", default="harsh", help="noise preset (default: harsh)")
@@ -455,6 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--image-sizes", type=int, nargs="+", default=[128, 256],
                      help="sizes of the held-out images, 90 degree field of view (default: 128 256)")
     seg.add_argument("--per-scene", type=int, default=6, help="held-out images per test scene (default: 6)")
+    seg.add_argument("--families", nargs="+", default=["a", "b"], choices=FAMILIES,
+                     help="scene families whose test scenes are scored, each on its own (default: a b)")
     seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5)")
     seg.add_argument("--flip", default="on", choices=["on", "off", "both"],
                      help="mirrored-image averaging: on (the default of the node and replay), off, or both rows")

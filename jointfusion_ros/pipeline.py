@@ -38,6 +38,11 @@ class MappingPipeline:
         """The frame with the segmenter's labels (unchanged without a segmenter)."""
         return frame if self.segmenter is None else self.segmenter.label_frame(frame)
 
+    def reset_segmenter(self) -> None:
+        """Forget what the segmenter tracks across frames (the floor's height), for a new map."""
+        if self.segmenter is not None:
+            self.segmenter.reset()
+
     def process(self, frame: Frame, lock: AbstractContextManager | None = None) -> IntegrationResult:
         """Label the frame (outside `lock`), then integrate it (inside `lock`, which guards the mapper).
 

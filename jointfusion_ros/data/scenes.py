@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jointfusion_ros.data.analytic import AnalyticScene, Box, Sphere, look_at
+from jointfusion_ros.data.appearance import EXTRA_KINDS, Lighting, extra_texture, shading
 
 # ScanNet-20 ids (config/labels/scannet20.yaml); kept as data next to the part recipes below.
 WALL, FLOOR, CABINET, BED, CHAIR, SOFA, TABLE, DOOR, WINDOW, BOOKSHELF = 1, 2, 3, 4, 5, 6, 7, 8, 9, 10
@@ -210,19 +211,22 @@ class Room:
 
 @dataclass(frozen=True)
 class Material:
-    kind: str  # wood | fabric | paint | tiles | metal
+    kind: str  # wood | fabric | paint | tiles | metal, or one of appearance.EXTRA_KINDS
     color: tuple[float, float, float]
     scale_m: float
 
 
 @dataclass(frozen=True)
 class IndoorScene:
-    """A generated scene: the geometry, per-part materials and the trajectory poses."""
+    """A generated scene: the geometry, per-part materials, the trajectory poses and (optionally)
+    a light; without one, surfaces are shaded by their angle to the view (family A's look)."""
 
     seed: int
     geometry: AnalyticScene
     materials: tuple[Material, ...]
     poses: tuple[np.ndarray, ...]
+    lighting: Lighting | None = None
+    family: str = "a"
 
     @property
     def room(self) -> Room:
@@ -234,6 +238,26 @@ class IndoorScene:
         thick = np.array([getattr(p, "thickness", math.inf) for p in self.geometry.primitives])
         return thick[np.argmin(d, axis=0)] < THIN_M
 
+    def nearest_part(self, points: np.ndarray, within_m: float) -> np.ndarray:
+        """(N, 3) points -> (N,) index of the part whose surface is nearest (`np.argmin` of the
+        parts' |SDF|, ties to the first part), for points within `within_m` of the surface (mesh
+        vertices): parts are evaluated only near their bounding spheres."""
+        prims = self.geometry.primitives
+        best = np.abs(prims[0].sdf(points))
+        index = np.zeros(points.shape[0], np.int64)
+        for i, p in enumerate(prims[1:], start=1):
+            c, r = bounding_sphere(p)
+            if c is None:
+                near = np.arange(points.shape[0])
+            else:
+                near = np.nonzero(np.einsum("ij,ij->i", points - c, points - c) <= (r + within_m) ** 2)[0]
+            if near.size:
+                d = np.abs(p.sdf(points[near]))
+                closer = d < best[near]
+                best[near[closer]] = d[closer]
+                index[near[closer]] = i
+        return index
+
     def sdf_clipped(self, points: np.ndarray, margin_m: float) -> np.ndarray:
         """(N, 3) points -> (N,) signed distance clipped to [-margin_m, margin_m] (a TSDF).
 
@@ -242,7 +266,7 @@ class IndoorScene:
         """
         sdf = np.clip(self.room.sdf(points), -margin_m, margin_m)
         for p in self.geometry.primitives[1:]:
-            c, r = _bounding_sphere(p)
+            c, r = bounding_sphere(p)
             if c is None:
                 sdf = np.minimum(sdf, p.sdf(points))
                 continue
@@ -251,8 +275,13 @@ class IndoorScene:
                 sdf[near] = np.minimum(sdf[near], p.sdf(points[near]))
         return np.clip(sdf, -margin_m, margin_m)
 
-    def render(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Depth (H, W) float32 m, RGB (H, W, 3) uint8, labels (H, W) int64."""
+    def render(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int, lighting: Lighting | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Depth (H, W) float32 m, RGB (H, W, 3) uint8, labels (H, W) int64.
+
+        `lighting` replaces the scene's own light for this render (appearance randomisation).
+        """
+        light = lighting if lighting is not None else self.lighting
         depth, index = self.geometry.hit(K, T_W_C, height, width)
         prims = self.geometry.primitives
         labels = np.array([p.label for p in prims] + [0])[index]
@@ -268,12 +297,15 @@ class IndoorScene:
             sel = idx == i
             p = pts[sel]
             n = _surface_normals(prims[i], p)
-            shade = 0.3 + 0.7 * np.abs(np.einsum("ij,ij->i", n, view[sel]))
+            if light is None:
+                shade = 0.3 + 0.7 * np.abs(np.einsum("ij,ij->i", n, view[sel]))
+            else:
+                shade = shading(light, self.geometry, p, n, view[sel])
             rgb[sel] = _texture(self.materials[prims[i].material], p, n) * shade[:, None]
         return depth, np.clip(rgb * 255, 0, 255).astype(np.uint8).reshape(height, width, 3), labels.astype(np.int64)
 
 
-def _bounding_sphere(p) -> tuple[np.ndarray | None, float]:  # noqa: ANN001
+def bounding_sphere(p) -> tuple[np.ndarray | None, float]:  # noqa: ANN001
     """Centre and radius of a sphere holding a finite part (None for unbounded parts)."""
     if isinstance(p, OrientedBox):
         return np.asarray(p.centre), float(np.linalg.norm(p.half_extents))
@@ -309,37 +341,25 @@ def _texture(m: Material, p: np.ndarray, n: np.ndarray) -> np.ndarray:
         f = np.where((frac < 0.04).any(axis=1), 0.55, 1.0)
     elif m.kind == "metal":
         f = 0.9 + 0.1 * np.cos(2 * np.pi * s[:, 1] * 8)
+    elif m.kind in EXTRA_KINDS:
+        return extra_texture(m.kind, base, s, int(1e6 * m.color[0] + 1e3 * m.color[1]))
     else:  # paint
         f = 0.96 + 0.04 * np.sin(s[:, 0] * 13.1 + s[:, 1] * 7.7)
     return base[None, :] * f[:, None]
-
-
-def scene_gt_mesh(scene: IndoorScene, step_m: float, palette: np.ndarray):  # noqa: ANN201
-    """The labelled ground-truth mesh of the room's inside (marching cubes of the exact SDF at
-    `step_m`), with a per-vertex thin-part flag (parts thinner than 5 cm) as `confidence`
-    (1 = thin, 0 = not). Parts are evaluated only near their bounding spheres."""
-    from skimage.measure import marching_cubes
-
-    from jointfusion_ros.core.meshing import Mesh
-
-    lo, hi = scene.room.bounds
-    lo, hi = lo - 2 * step_m, hi + 2 * step_m
-    axes = [np.arange(lo[i], hi[i] + step_m / 2, step_m) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    sdf = scene.sdf_clipped(grid, 3 * step_m)
-    vol = sdf.reshape(len(axes[0]), len(axes[1]), len(axes[2])).astype(np.float32)
-    verts, faces, _, _ = marching_cubes(vol, 0.0, spacing=(step_m,) * 3)
-    verts = verts + lo
-    labels = scene.geometry.label_at(verts)
-    thin = scene.thin_part(verts).astype(np.float32)
-    return Mesh(verts.astype(np.float32), faces.astype(np.int32), palette[np.clip(labels, 0, len(palette) - 1)],
-                labels.astype(np.int64), thin)
 
 
 # ---------------------------------------------------------------------- generation
 def _materials(rng: np.random.Generator, n: int) -> tuple[Material, ...]:
     kinds = ("wood", "fabric", "paint", "tiles", "metal")
     return tuple(Material(str(rng.choice(kinds)), tuple(rng.uniform(0.2, 0.95, 3)), float(rng.uniform(0.2, 0.6)))
+                 for _ in range(n))
+
+
+def random_materials(rng: np.random.Generator, n: int) -> tuple[Material, ...]:
+    """n materials drawn across every texture kind and the whole colour range (appearance
+    randomisation; family B's own draw)."""
+    kinds = ("wood", "fabric", "paint", "tiles", "metal") + EXTRA_KINDS
+    return tuple(Material(str(rng.choice(kinds)), tuple(rng.uniform(0.03, 1.0, 3)), float(rng.uniform(0.1, 0.9)))
                  for _ in range(n))
 
 

@@ -31,7 +31,8 @@ from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.noise import noise_preset
-from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+from jointfusion_ros.data.families import generate_family_scene
+from jointfusion_ros.data.scene_truth import scene_gt_mesh
 from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface, semantic_scores
 from jointfusion_ros.evaluation.open3d_peer import Open3dFusion
 from jointfusion_ros.evaluation.visibility import seen_mask
@@ -109,6 +110,7 @@ class BenchSettings:
     max_depth_m: float = 5.0
     seg_weights: str = "light"
     seg_flip: bool = True
+    family: str = "a"  # the scene generator (`data.families`)
 
 
 @dataclass(frozen=True)
@@ -120,9 +122,9 @@ class TestScene:
     clean_depths: list[np.ndarray]
 
 
-def render_frames(seed: int, n_frames: int, size: int, noise: str) -> TestScene:
+def render_frames(seed: int, n_frames: int, size: int, noise: str, family: str = "a") -> TestScene:
     """A test scene, its noisy frames (the same noise draw as `make-scene`) and clean depths."""
-    scene = generate_scene(seed, n_frames=n_frames)
+    scene = generate_family_scene(family, seed, n_frames=n_frames)
     K = pinhole(size, size, 90.0)
     model = noise_preset(noise)
     rng = np.random.default_rng(seed + 1_000_003)  # as make-scene
@@ -153,7 +155,9 @@ def _open3d(settings: BenchSettings) -> Open3dFusion:
 
 
 def _mapper(method: Method, settings: BenchSettings, min_weight: float, label_map) -> Mapper:  # noqa: ANN001
-    return build_pipeline(_config(method, settings, min_weight), label_map, method.checkpoint).mapper
+    # frames with labels (ground truth, or segmented beforehand) are what `semantics: topic` feeds
+    semantics = "none" if method.semantics == "none" else "topic"
+    return build_pipeline(_config(method, settings, min_weight), label_map, method.checkpoint, semantics).mapper
 
 
 def _strip_labels(f: Frame) -> Frame:
@@ -207,7 +211,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
     """Every method on one scene."""
     st = settings
     label_map = load_label_map()
-    test = render_frames(seed, st.n_frames, st.size, st.noise)
+    test = render_frames(seed, st.n_frames, st.size, st.noise, st.family)
     gt = scene_gt_mesh(test.scene, 0.02, label_map.palette())
     gt_pts, gt_face = sample_surface(gt.vertices, gt.faces, st.samples, seed=0)
     gt_lab = gt.labels[gt.faces[gt_face, 0]]
@@ -281,14 +285,15 @@ def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings,
                scene_dir: Path | None = None) -> list[SceneResult]:  # noqa: ANN001
     """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1.
 
-    With `scene_dir`, each scene's results are written to `scene_<seed>.json` as soon as it is
-    done, and scenes already there are read instead of mapped again (an interrupted benchmark
-    continues where it stopped).
+    With `scene_dir`, each scene's results are written to `scene_<seed>.json` (family B:
+    `scene_b<seed>.json`) as soon as it is done, and scenes already there are read instead of
+    mapped again (an interrupted benchmark continues where it stopped).
     """
     done: list[SceneResult] = []
     todo = []
+    prefix = "scene_" if settings.family == "a" else f"scene_{settings.family}"
     for seed in seeds:
-        path = None if scene_dir is None else scene_dir / f"scene_{seed}.json"
+        path = None if scene_dir is None else scene_dir / f"{prefix}{seed}.json"
         if path is not None and path.is_file():
             done += [SceneResult(**r) for r in json.loads(path.read_text())]
         else:
@@ -298,7 +303,7 @@ def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings,
         done.extend(rs)
         if scene_dir is not None and rs:
             scene_dir.mkdir(parents=True, exist_ok=True)
-            (scene_dir / f"scene_{rs[0].seed}.json").write_text(json.dumps([dataclasses.asdict(r) for r in rs]))
+            (scene_dir / f"{prefix}{rs[0].seed}.json").write_text(json.dumps([dataclasses.asdict(r) for r in rs]))
 
     if jobs <= 1:
         for seed in todo:

@@ -112,7 +112,7 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     settings = ab.BenchSettings(n_frames=args.frames, size=args.size, noise=args.noise, voxel_size_m=args.voxel_size,
                                 min_weight=args.min_weight, sweep=tuple(args.sweep), samples=args.samples,
                                 device=args.device, max_depth_m=args.max_depth, seg_weights=args.seg_weights,
-                                seg_flip=args.seg_flip)
+                                seg_flip=args.seg_flip, family=args.family)
     out = Path(args.out)
     fps_path = out / "fps.json"
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
@@ -134,7 +134,7 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     bar.close()
     rows = ab.summarise(results, methods, params, fps)
     table = ab.write_report(out, rows, results, {k: v for k, v in vars(args).items() if k != "func"})
-    print(f"seeds {args.seeds}, {args.frames} frames {args.size}x{args.size}, {args.noise} noise, "
+    print(f"family {args.family} seeds {args.seeds}, {args.frames} frames {args.size}x{args.size}, {args.noise} noise, "
           f"{args.voxel_size * 100:g} cm voxels, outlier threshold {args.min_weight}, device {args.device}")
     print(table)
     print(f"written to {args.out}/ (accuracy.json, accuracy.md, outlier_sweep.png)")
@@ -143,31 +143,44 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
 
 
 
-def _segmenter_miou(segmenter, images: list, fx_px: float, n_classes: int) -> tuple[list[float | None], float]:  # noqa: ANN001
-    """2D per-class IoU and mIoU of a `Segmenter` on (rgb, depth, labels) images."""
+def _segmenter_miou(segmenter, views: list, n_classes: int) -> tuple[list[float | None], float]:  # noqa: ANN001
+    """2D per-class IoU and mIoU of a `Segmenter` on `validation_views` (its floor tracker starts
+    afresh with each scene, as with a new map)."""
     import torch
 
     from jointfusion_ros.training.seg_trainer import confusion, iou_from_confusion
 
     conf = torch.zeros((n_classes, n_classes), dtype=torch.int64)
-    for rgb, depth, labels in images:
-        pred, _ = segmenter.segment(torch.from_numpy(rgb), torch.from_numpy(depth), fx_px)
-        conf += confusion(pred, torch.from_numpy(labels), n_classes)
+    last_seed = None
+    for view in views:
+        if view.seed != last_seed:
+            segmenter.reset()
+            last_seed = view.seed
+        pred, _ = segmenter.segment(torch.from_numpy(view.rgb), torch.from_numpy(view.depth_m), float(view.K[0, 0]),
+                                    torch.from_numpy(view.K), torch.from_numpy(view.T_W_C))
+        conf += confusion(pred, torch.from_numpy(view.labels), n_classes)
     return iou_from_confusion(conf)
 
 
 def _segment_fps(segmenter, width: int, height: int, fx_px: float | None, frames: int, device: str) -> float:  # noqa: ANN001
+    """Frames per second of `Segmenter.segment` on random images (fx_px None: at full resolution);
+    gravity-aware nets also get intrinsics and a level pose 1.4 m above the world origin."""
     import time
 
     import torch
 
     rgb = torch.randint(0, 255, (height, width, 3), dtype=torch.uint8)
     depth = torch.rand(height, width) * 3
-    segmenter.segment(rgb, depth, fx_px)
+    f = fx_px if fx_px is not None else width / 2.0
+    K = torch.tensor([[f, 0.0, width / 2 - 0.5], [0.0, f, height / 2 - 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)
+    T[2, 3] = 1.4
+
+    segmenter.segment(rgb, depth, fx_px, K, T)
     times = []
     for _ in range(frames):
         t0 = time.perf_counter()
-        segmenter.segment(rgb, depth, fx_px)
+        segmenter.segment(rgb, depth, fx_px, K, T)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
@@ -180,17 +193,17 @@ TIMED_CAMERAS = ((256, 256, 128.0), (640, 480, 525.0))
 
 
 def cmd_bench_seg(args: argparse.Namespace) -> int:
-    """2D mIoU on held-out rendered images of the test scenes, and frames per second per size."""
+    """2D mIoU on held-out rendered images of each family's test scenes, and frames per second."""
     import torch
 
     from jointfusion_ros.models.checkpoint import CheckpointError
     from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
     from jointfusion_ros.models.segmenter import Segmenter
-    from jointfusion_ros.training.seg_trainer import SegTrainConfig, validation_images
+    from jointfusion_ros.training.seg_trainer import validation_views
 
     rows = []
     flips = {"on": (True,), "off": (False,), "both": (True, False)}[args.flip]
-    images: dict[int, list] = {}  # held-out renders per size, shared by every net
+    views: dict[tuple[str, int], list] = {}  # held-out renders per family and size, shared by every net
     for source in args.nets:
         untrained = source.startswith("untrained:")
         try:
@@ -202,28 +215,29 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
         for flip in flips:
             seg.flip = flip
             row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size,
-                   "parameters": sum(p.numel() for p in net.parameters()), "focal_px": seg.focal_px, "miou": {},
-                   "per_class_iou": {}}
+                   "depth_input": net.config.depth_input, "parameters": sum(p.numel() for p in net.parameters()),
+                   "focal_px": seg.focal_px, "miou": {}, "per_class_iou": {}}
             if not untrained:
-                for size in args.image_sizes:
-                    if size not in images:
-                        images[size] = validation_images(SegTrainConfig(size=size), per_scene=args.per_scene)
-                    ious, miou = _segmenter_miou(seg, images[size], size / 2.0, net.config.n_classes)  # 90 deg renders
-                    row["miou"][str(size)] = miou
-                    row["per_class_iou"][str(size)] = ious
+                for family in args.families:
+                    for size in args.image_sizes:
+                        if (family, size) not in views:
+                            views[(family, size)] = validation_views(size, args.per_scene, family)
+                        ious, miou = _segmenter_miou(seg, views[(family, size)], net.config.n_classes)
+                        row["miou"][f"{family}/{size}"] = miou
+                        row["per_class_iou"][f"{family}/{size}"] = ious
             for w, h, fx in TIMED_CAMERAS:
                 row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device)
                 row[f"fps_{w}x{h}_full_res"] = _segment_fps(seg, w, h, None, args.frames, args.device)
             rows.append(row)
-    sizes = [str(s) for s in args.image_sizes]
+    keys = [f"{f}/{s}" for f in args.families for s in args.image_sizes]
     print(f"device {args.device}, torch threads {torch.get_num_threads()}; fps at the working focal length "
-          "(full resolution in brackets)")
-    print("| net | size | parameters | " + " | ".join(f"2D mIoU {s}²" for s in sizes) +
+          "(full resolution in brackets); 2D mIoU per scene family / image size")
+    print("| net | size | depth input | parameters | " + " | ".join(f"2D mIoU {k}" for k in keys) +
           " | fps 256x256 | fps 640x480 |")
-    print("|---|---|---|" + "---|" * len(sizes) + "---|---|")
+    print("|---|---|---|---|" + "---|" * len(keys) + "---|---|")
     for r in rows:
-        mious = " | ".join(f"{r['miou'][s]:.1f}" if s in r["miou"] else "-" for s in sizes)
-        print(f"| {r['net']} | {r['size']} | {r['parameters'] / 1e6:.2f} M | {mious} | "
+        mious = " | ".join(f"{r['miou'][k]:.1f}" if k in r["miou"] else "-" for k in keys)
+        print(f"| {r['net']} | {r['size']} | {r['depth_input']} | {r['parameters'] / 1e6:.2f} M | {mious} | "
               f"{r['fps_256x256']:.1f} ({r['fps_256x256_full_res']:.1f}) | "
               f"{r['fps_640x480']:.1f} ({r['fps_640x480_full_res']:.1f}) |")
     if args.out:

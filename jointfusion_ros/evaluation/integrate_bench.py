@@ -23,7 +23,8 @@ from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.noise import noise_preset
-from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+from jointfusion_ros.data.scene_truth import scene_gt_mesh
+from jointfusion_ros.data.scenes import generate_scene
 from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface
 from jointfusion_ros.evaluation.open3d_peer import Open3dFusion
 from jointfusion_ros.evaluation.visibility import seen_mask

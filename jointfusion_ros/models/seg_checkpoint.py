@@ -22,7 +22,7 @@ def shipped_seg_weights(size: str) -> Path:
 def save_seg_net(path: str | Path, net: SegNet, info: dict | None = None) -> None:
     cfg = net.config
     write_weights(path, net, FORMAT, {"size": cfg.size, "modality": cfg.modality, "n_classes": cfg.n_classes,
-                                      "depth_scale_m": cfg.depth_scale_m}, info)
+                                      "depth_scale_m": cfg.depth_scale_m, "depth_input": cfg.depth_input}, info)
 
 
 def _weights_path(source: str | Path) -> Path:

@@ -24,6 +24,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from jointfusion_ros.models.hha import DEPTH_INPUTS
+
 SIZES = ("light", "full")
 MODALITIES = ("rgbd", "rgb", "depth")
 
@@ -38,12 +40,16 @@ class SegNetConfig:
             first training stage; its encoder and eASPP initialise the fused model).
         n_classes: output classes including 0 = unlabeled (21 for ScanNet-20).
         depth_scale_m: depth input normalisation.
+        depth_input: what the depth encoder sees: "depth" (metres, one channel) or "hha" (depth,
+            height above the floor and the normal's up-cosine, three channels from
+            `jointfusion_ros.models.hha.hha_from_depth`, already normalised).
     """
 
     size: str = "light"
     modality: str = "rgbd"
     n_classes: int = 21
     depth_scale_m: float = 3.0
+    depth_input: str = "depth"
 
     def __post_init__(self) -> None:
         if self.size not in SIZES:
@@ -52,6 +58,12 @@ class SegNetConfig:
             raise ValueError(f"modality must be one of {MODALITIES}, got {self.modality!r}")
         if self.n_classes < 2:
             raise ValueError("n_classes must be at least 2")
+        if self.depth_input not in DEPTH_INPUTS:
+            raise ValueError(f"depth_input must be one of {DEPTH_INPUTS}, got {self.depth_input!r}")
+
+    @property
+    def depth_channels(self) -> int:
+        return 3 if self.depth_input == "hha" else 1
 
     @property
     def layout(self) -> tuple[tuple[int, ...], tuple[int, ...], int, int]:
@@ -159,7 +171,7 @@ class SegNet(nn.Module):
         # every module exists in every modality (unused ones stay at their initialisation), so
         # unimodal checkpoints load into the fused model by name
         self.rgb_encoder = Encoder(3, units, widths, stem)
-        self.depth_encoder = Encoder(1, units, widths, stem)
+        self.depth_encoder = Encoder(config.depth_channels, units, widths, stem)
         self.rgb_aspp, self.depth_aspp = EASPP(widths[-1], e), EASPP(widths[-1], e)
         self.skip_reduce = nn.ModuleList([_cbr(widths[1], skip, 1), _cbr(widths[1], skip, 1),
                                           _cbr(widths[0], skip, 1), _cbr(widths[0], skip, 1)])
@@ -180,20 +192,22 @@ class SegNet(nn.Module):
 
         Args:
             rgb: (B, 3, H, W) float in [0, 1].
-            depth_m: (B, 1, H, W) metres, 0 = invalid.
+            depth_m: (B, 1, H, W) metres, 0 = invalid; with `depth_input` "hha" the (B, 3, H, W)
+                encoding of `hha_from_depth`.
 
         Returns:
             main (B, C, H, W), aux1 (B, C, ~H/8, ~W/8), aux2 (B, C, ~H/4, ~W/4) logits.
         """
-        if rgb.ndim != 4 or rgb.shape[1] != 3 or depth_m.shape != (rgb.shape[0], 1, *rgb.shape[2:]):
-            raise ValueError(f"rgb must be (B, 3, H, W) and depth (B, 1, H, W); got {tuple(rgb.shape)}, "
+        c = self.config.depth_channels
+        if rgb.ndim != 4 or rgb.shape[1] != 3 or depth_m.shape != (rgb.shape[0], c, *rgb.shape[2:]):
+            raise ValueError(f"rgb must be (B, 3, H, W) and depth (B, {c}, H, W); got {tuple(rgb.shape)}, "
                              f"{tuple(depth_m.shape)}")
         h, w = rgb.shape[2:]
         mod = self.config.modality
         if mod != "depth":
             r4, r8, r = self.rgb_encoder(rgb * 2 - 1)
         if mod != "rgb":
-            d4, d8, d = self.depth_encoder(depth_m / self.config.depth_scale_m)
+            d4, d8, d = self.depth_encoder(depth_m if c == 3 else depth_m / self.config.depth_scale_m)
         if mod == "rgbd":
             x = self.fuse_top(self.rgb_aspp(r), self.depth_aspp(d))
             s8 = self.fuse_s8(self.skip_reduce[0](r8), self.skip_reduce[1](d8))
@@ -226,6 +240,32 @@ def encoder_state(net: SegNet, modality: str) -> dict[str, torch.Tensor]:
     return {k: v for k, v in net.state_dict().items() if k.startswith(prefix)}
 
 
+def transfer_weights(source: dict[str, torch.Tensor], net: SegNet) -> None:
+    """Load a state dict into `net`, widening first-layer inputs: a depth-only encoder's first
+    convolution (1 input channel) starts a gravity-aware one (3) with the extra channels at zero,
+    so the widened net computes exactly what the source did until training moves those weights.
+
+    Raises:
+        ValueError: a key is missing or a shape differs in any other way.
+    """
+    dst = net.state_dict()
+    out = {}
+    for key, value in dst.items():
+        if key not in source:
+            raise ValueError(f"the source weights have no {key}")
+        src = source[key]
+        if src.shape == value.shape:
+            out[key] = src
+        elif src.ndim == 4 and src.shape[1] < value.shape[1] and src.shape[0] == value.shape[0] \
+                and src.shape[2:] == value.shape[2:]:
+            widened = torch.zeros_like(value)
+            widened[:, :src.shape[1]] = src
+            out[key] = widened
+        else:
+            raise ValueError(f"{key}: shape {tuple(src.shape)} cannot start {tuple(value.shape)}")
+    net.load_state_dict(out)
+
+
 def _fit(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """Resize x to ref's spatial size (odd input sizes make strided sizes round differently)."""
     return x if x.shape[2:] == ref.shape[2:] else F.interpolate(x, size=ref.shape[2:], mode="bilinear",
@@ -233,16 +273,19 @@ def _fit(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
 
 
 def bootstrapped_cross_entropy(logits: torch.Tensor, target: torch.Tensor, k: int = 4096, threshold: float = 0.5,
-                               ignore_index: int = 0) -> torch.Tensor:
+                               ignore_index: int = 0, class_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Bootstrapped cross-entropy, per image: sort the pixel losses; if the k-th largest is at
     least `threshold`, average all losses above `threshold`, else average the k largest.
 
     Args:
         logits: (B, C, H, W); target: (B, H', W') int64 (resized to the logits by nearest).
+        class_weights: (C,) per-class factors of the pixel losses (rare classes up), or None.
     """
     if target.shape[1:] != logits.shape[2:]:
         target = F.interpolate(target[:, None].float(), size=logits.shape[2:], mode="nearest")[:, 0].long()
     losses = F.cross_entropy(logits, target, ignore_index=ignore_index, reduction="none")  # (B, H, W)
+    if class_weights is not None:
+        losses = losses * class_weights.to(losses)[target]
     out = []
     for b in range(losses.shape[0]):
         pix = losses[b][target[b] != ignore_index]
@@ -259,9 +302,11 @@ def bootstrapped_cross_entropy(logits: torch.Tensor, target: torch.Tensor, k: in
 
 
 def segmentation_loss(outputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor], target: torch.Tensor,
-                      k: int = 4096, threshold: float = 0.5) -> torch.Tensor:
+                      k: int = 4096, threshold: float = 0.5, class_weights: torch.Tensor | None = None
+                      ) -> torch.Tensor:
     """`L_main + 0.6 L_aux1 + 0.5 L_aux2`, each bootstrapped cross-entropy (class 0 ignored)."""
     main, aux1, aux2 = outputs
-    return (bootstrapped_cross_entropy(main, target, k, threshold)
-            + 0.6 * bootstrapped_cross_entropy(aux1, target, k, threshold)
-            + 0.5 * bootstrapped_cross_entropy(aux2, target, k, threshold))
+    w = class_weights
+    return (bootstrapped_cross_entropy(main, target, k, threshold, class_weights=w)
+            + 0.6 * bootstrapped_cross_entropy(aux1, target, k, threshold, class_weights=w)
+            + 0.5 * bootstrapped_cross_entropy(aux2, target, k, threshold, class_weights=w))

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.threads import intra_op_threads
+from jointfusion_ros.models.hha import FloorTracker, hha_from_depth
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
 from jointfusion_ros.models.segmentation import SegNet
 
@@ -38,6 +39,10 @@ class Segmenter:
             at 320x240 on 2 cores, 30 ms on one thread against 66-77 ms on two from a worker thread
             (the node's; OpenMP sleeps between regions there) and 22 ms on two from the main thread.
             0 = leave the setting alone.
+
+    A network with `depth_input` "hha" also needs each frame's intrinsics and pose (`segment`'s
+    `K` and `T_W_C`); the floor's height is tracked across frames (`FloorTracker`; `reset`
+    forgets it, as a map reset should).
     """
 
     def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu",
@@ -54,6 +59,16 @@ class Segmenter:
         if threads < 0:
             raise ValueError(f"threads must be >= 0, got {threads}")
         self.threads = threads
+        self.floor = FloorTracker()
+
+    @property
+    def uses_pose(self) -> bool:
+        """Whether the network's depth input is the gravity-aware encoding (needs K and T_W_C)."""
+        return self.net.config.depth_input == "hha"
+
+    def reset(self) -> None:
+        """Forget the tracked floor (a new map)."""
+        self.floor.reset()
 
     def working_size(self, height: int, width: int, fx_px: float | None) -> tuple[int, int]:
         """The (height, width) an image of this size and focal length is segmented at."""
@@ -65,7 +80,8 @@ class Segmenter:
         return max(MIN_SIDE_PX, round(height * s)), max(MIN_SIDE_PX, round(width * s))
 
     @torch.no_grad()
-    def segment(self, rgb: torch.Tensor, depth_m: torch.Tensor, fx_px: float | None = None
+    def segment(self, rgb: torch.Tensor, depth_m: torch.Tensor, fx_px: float | None = None,
+                K: torch.Tensor | None = None, T_W_C: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, W, 3) uint8 and (H, W) metres -> (H, W) int64 labels and (H, W) float32 confidence.
 
@@ -73,14 +89,18 @@ class Segmenter:
             rgb: (H, W, 3) uint8 colour.
             depth_m: (H, W) depth in metres, 0 = invalid.
             fx_px: the image's focal length (pixels); None = segment at the input size.
+            K: (3, 3) intrinsics; needed by gravity-aware ("hha") networks.
+            T_W_C: (4, 4) camera pose in a z-up world; needed by gravity-aware networks.
         """
         if rgb.ndim != 3 or rgb.shape[2] != 3 or depth_m.shape != rgb.shape[:2]:
             raise ValueError(f"rgb must be (H, W, 3) and depth (H, W); got {tuple(rgb.shape)}, {tuple(depth_m.shape)}")
+        if self.uses_pose and (K is None or T_W_C is None):
+            raise ValueError("this segmentation network encodes depth with gravity: give K and T_W_C")
         with intra_op_threads(self.threads if self.device == "cpu" else 0):
-            return self._segment(rgb, depth_m, fx_px)
+            return self._segment(rgb, depth_m, fx_px, K, T_W_C)
 
-    def _segment(self, rgb: torch.Tensor, depth_m: torch.Tensor, fx_px: float | None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _segment(self, rgb: torch.Tensor, depth_m: torch.Tensor, fx_px: float | None, K: torch.Tensor | None,
+                 T_W_C: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         h, w = rgb.shape[:2]
         x = rgb.to(self.device).permute(2, 0, 1)[None].float() / 255.0
         d = depth_m.to(self.device)[None, None].float()
@@ -88,6 +108,12 @@ class Segmenter:
         if size != (h, w):
             x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
             d = F.interpolate(d, size=size, mode="nearest")
+        if self.uses_pose:
+            assert K is not None and T_W_C is not None
+            Ks = scaled_intrinsics(torch.as_tensor(K, dtype=torch.float64), (h, w), size).to(self.device)
+            T = torch.as_tensor(T_W_C, dtype=torch.float64).to(self.device)
+            floor_z = self.floor.update(d[0, 0], Ks, T)
+            d = hha_from_depth(d[0, 0], Ks, T, floor_z, self.net.config.depth_scale_m)[None]
         if self.flip:
             prob = torch.softmax(self.net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
             prob = 0.5 * (prob[:1] + prob[1:].flip(-1))
@@ -102,5 +128,14 @@ class Segmenter:
         """The frame with the network's labels and confidences (unchanged when it has no colour)."""
         if frame.rgb is None:
             return frame
-        labels, conf = self.segment(frame.rgb, frame.depth_m, float(frame.K[0, 0]))
+        labels, conf = self.segment(frame.rgb, frame.depth_m, float(frame.K[0, 0]), frame.K, frame.T_W_C)
         return dataclasses.replace(frame, labels=labels, confidence=conf)
+
+
+def scaled_intrinsics(K: torch.Tensor, size: tuple[int, int], new_size: tuple[int, int]) -> torch.Tensor:
+    """(3, 3) intrinsics of an image of `size` (H, W) resized to `new_size` (pixel centres kept)."""
+    sy, sx = new_size[0] / size[0], new_size[1] / size[1]
+    out = K.clone()
+    out[0, 0], out[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return out

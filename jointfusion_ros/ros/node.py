@@ -357,6 +357,7 @@ class MapperNode(Node):
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self.lock:
             self.mapper.reset()
+        self.pipeline.reset_segmenter()
         with self.sync_lock:
             self.dispatch.reset()
         response.success, response.message = True, "map cleared"

@@ -87,6 +87,8 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
 
 
 def add_train_seg(sub: argparse._SubParsersAction) -> None:
+    from jointfusion_ros.data.families import FAMILIES
+    from jointfusion_ros.models.hha import DEPTH_INPUTS
     from jointfusion_ros.models.segmentation import MODALITIES, SIZES
     from jointfusion_ros.training.seg_trainer import SegTrainConfig
 
@@ -96,6 +98,15 @@ def add_train_seg(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", default="light", choices=SIZES, help="network size (default: light)")
     p.add_argument("--modality", default="rgbd", choices=MODALITIES,
                    help="rgb / depth: the unimodal first stage; rgbd: the fused model (default)")
+    p.add_argument("--depth-input", default="depth", choices=DEPTH_INPUTS,
+                   help="the depth encoder's input: depth, or hha (depth, height above the floor, normal vs gravity; "
+                        "default: depth)")
+    p.add_argument("--families", nargs="+", default=list(d.families), choices=FAMILIES,
+                   help="scene families to train on (default: a)")
+    p.add_argument("--appearance", action="store_true",
+                   help="appearance randomisation: random lights with shadows, materials and camera effects")
+    p.add_argument("--class-balance", action="store_true",
+                   help="loss weights from the class frequencies (written to OUT/class_frequencies.json)")
     p.add_argument("--init-rgb", default=None, help="stage-1 RGB run's state.pt to initialise the RGB encoder")
     p.add_argument("--init-depth", default=None, help="stage-1 depth run's state.pt to initialise the depth encoder")
     p.add_argument("--init", default=None,
@@ -128,7 +139,9 @@ def cmd_train_seg(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.steps < 1 or args.batch < 1:
         raise ValueError("--steps and --batch must be positive")
-    config = replace(SegTrainConfig(), net=SegNetConfig(size=args.size, modality=args.modality),
+    config = replace(SegTrainConfig(), net=SegNetConfig(size=args.size, modality=args.modality,
+                                                        depth_input=args.depth_input),
+                     families=tuple(args.families), appearance=args.appearance, class_balance=args.class_balance,
                      seeds=parse_seeds(args.seeds), size=args.image_size, batch=args.batch, steps=args.steps,
                      optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
                      val_every=args.val_every, seed=args.seed)

@@ -12,6 +12,7 @@ test scenes give the mIoU curve.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,8 +25,12 @@ from torch import nn
 
 from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.noise import noise_preset
-from jointfusion_ros.data.scenes import generate_scene
-from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state, segmentation_loss
+from jointfusion_ros.data.appearance import camera_effects, random_lighting
+from jointfusion_ros.data.families import FAMILIES, generate_family_scene
+from jointfusion_ros.data.scenes import IndoorScene, random_materials
+from jointfusion_ros.models.hha import CAMERA_HEIGHT_PRIOR_M, hha_from_depth
+from jointfusion_ros.models.segmentation import SIZES, SegNet, SegNetConfig, encoder_state, segmentation_loss, \
+    transfer_weights
 from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import TEST_SEEDS_START
 from jointfusion_ros.training.state_file import load_training_state
@@ -49,6 +54,14 @@ class SegTrainConfig:
     val_seeds: tuple[int, ...] = (100, 101, 102, 103, 104)
     val_every: int = 100
     seed: int = 0
+    families: tuple[str, ...] = ("a",)
+    appearance: bool = False
+    class_balance: bool = False
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.families if f not in FAMILIES]
+        if bad or not self.families:
+            raise ValueError(f"scene families must be among {', '.join(FAMILIES)}, got {self.families}")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -58,41 +71,82 @@ class SegTrainConfig:
         d = json.loads(text)
         d["net"] = SegNetConfig(**d["net"])
         d.setdefault("optimizer", "sgd")
-        for k in ("seeds", "noise_presets", "val_seeds"):
+        d.setdefault("families", ["a"])
+        for k in ("seeds", "noise_presets", "val_seeds", "families"):
             d[k] = tuple(d[k])
         return SegTrainConfig(**d)
 
 
 class SegBatches:
-    """Random augmented frames of generated scenes: (rgb (B,3,H,W), depth (B,1,H,W), labels (B,H,W))."""
+    """Random augmented frames of generated scenes: (rgb (B,3,H,W), depth input, labels (B,H,W)).
+
+    The depth input is (B, 1, H, W) metres, or for a gravity-aware net (`depth_input` "hha") the
+    (B, 3, H, W) encoding, computed from the render's pose before the image is flipped or zoomed
+    (those keep each pixel's height and normal). The floor is at z = 0 in every generated scene;
+    training sees it with a few centimetres of error, and one image in ten with the camera-height
+    prior of `FloorTracker`, as the mapper does before it has seen the floor.
+
+    With `appearance`, seven renders in ten get a random light with shadows, half get a fresh
+    draw of every material (textures and colours across the whole range), and every image goes
+    through random camera effects (exposure, white balance, blur, noise, JPEG).
+    """
 
     def __init__(self, seeds: tuple[int, ...], size: int, noise_presets: tuple[str, ...], rng_seed: int,
-                 augment: bool = True, frames_per_scene: int = 50) -> None:
+                 augment: bool = True, frames_per_scene: int = 50, families: tuple[str, ...] = ("a",),
+                 depth_input: str = "depth", appearance: bool = False, depth_scale_m: float = 3.0) -> None:
         self.seeds, self.size, self.augment = seeds, size, augment
+        self.families, self.depth_input, self.appearance = families, depth_input, appearance
+        self.depth_scale_m = depth_scale_m
         self.noises = [noise_preset(n) for n in noise_presets]
         self.rng = np.random.default_rng(rng_seed)
         self.K = pinhole(size, size, 90.0)
         self.frames_per_scene = frames_per_scene
-        self._scenes: dict[int, object] = {}
+        self._scenes: dict[tuple[str, int], IndoorScene] = {}
 
-    def _scene(self, seed: int):  # noqa: ANN202
-        if seed not in self._scenes:
+    def _scene(self, seed: int, family: str = "a") -> IndoorScene:
+        if (family, seed) not in self._scenes:
             if len(self._scenes) > 16:
                 self._scenes.pop(next(iter(self._scenes)))
-            self._scenes[seed] = generate_scene(seed, n_frames=self.frames_per_scene)
-        return self._scenes[seed]
+            self._scenes[(family, seed)] = generate_family_scene(family, seed, n_frames=self.frames_per_scene)
+        return self._scenes[(family, seed)]
 
-    def sample(self, seed: int | None = None, index: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One (rgb uint8, depth float32, labels int64) image, augmented when `augment`."""
+    def render(self, seed: int, index: int, family: str = "a", noise: int = 0
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One frame: (rgb uint8 (H, W, 3), noisy depth float32 (H, W), labels int64 (H, W), T_W_C)."""
         rng = self.rng
+        scene = self._scene(seed, family)
+        lighting = None
+        if self.appearance and self.augment:
+            if rng.random() < 0.5:
+                scene = dataclasses.replace(scene, materials=random_materials(rng, len(scene.materials)))
+            if rng.random() < 0.7:
+                lighting = random_lighting(rng, *scene.room.bounds)
+        T = scene.poses[index]
+        depth, rgb, labels = scene.render(self.K, T, self.size, self.size, lighting)
+        depth = self.noises[noise].apply(depth, self.K, rng, labels)
+        return rgb, depth, labels, T
+
+    def encode_depth(self, depth: np.ndarray, T_W_C: np.ndarray, floor_z_m: float) -> np.ndarray:
+        """The net's depth input for one image: (H, W) metres, or (H, W, 3) for "hha"."""
+        if self.depth_input != "hha":
+            return depth
+        hha = hha_from_depth(torch.from_numpy(depth), torch.from_numpy(self.K), torch.from_numpy(T_W_C), floor_z_m,
+                             self.depth_scale_m)
+        return np.ascontiguousarray(hha.permute(1, 2, 0).numpy())
+
+    def sample(self, seed: int | None = None, index: int | None = None, family: str | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One (rgb uint8, depth input float32, labels int64) image, augmented when `augment`."""
+        rng = self.rng
+        family = str(rng.choice(self.families)) if family is None else family
         seed = int(rng.choice(self.seeds)) if seed is None else seed
-        scene = self._scene(seed)
-        index = int(rng.integers(len(scene.poses))) if index is None else index
-        depth, rgb, labels = scene.render(self.K, scene.poses[index], self.size, self.size)
-        noise = self.noises[int(rng.integers(len(self.noises)))] if self.augment else self.noises[0]
-        depth = noise.apply(depth, self.K, rng, labels)
+        index = int(rng.integers(self.frames_per_scene)) if index is None else index
+        noise = int(rng.integers(len(self.noises))) if self.augment else 0
+        rgb, depth, labels, T = self.render(seed, index, family, noise)
         if not self.augment:
-            return rgb, depth, labels
+            return rgb, self.encode_depth(depth, T, 0.0), labels
+        floor_z = float(T[2, 3]) - CAMERA_HEIGHT_PRIOR_M if rng.random() < 0.1 else float(rng.normal(0.0, 0.03))
+        depth = self.encode_depth(depth, T, floor_z)
         if rng.random() < 0.5:
             rgb, depth, labels = rgb[:, ::-1], depth[:, ::-1], labels[:, ::-1]
         scale = float(rng.uniform(0.75, 1.25))
@@ -102,6 +156,8 @@ class SegBatches:
         hsv[..., 1] *= rng.uniform(0.7, 1.3)
         hsv[..., 2] = hsv[..., 2] * rng.uniform(0.7, 1.3) + rng.uniform(-20, 20)
         rgb = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+        if self.appearance:
+            rgb = camera_effects(rgb, rng)
         return np.ascontiguousarray(rgb), np.ascontiguousarray(depth), np.ascontiguousarray(labels)
 
     def batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -119,7 +175,7 @@ def _rescale(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, scale: floa
         y, x = int(rng.integers(s - size + 1)), int(rng.integers(s - size + 1))
         return rgb[y:y + size, x:x + size], depth[y:y + size, x:x + size], labels[y:y + size, x:x + size]
     out_rgb = np.zeros((size, size, 3), np.uint8)
-    out_d = np.zeros((size, size), np.float32)
+    out_d = np.zeros((size, size) + depth.shape[2:], np.float32)
     out_l = np.zeros((size, size), np.int64)
     y, x = int(rng.integers(size - s + 1)), int(rng.integers(size - s + 1))
     out_rgb[y:y + s, x:x + s], out_d[y:y + s, x:x + s], out_l[y:y + s, x:x + s] = rgb, depth, labels
@@ -129,7 +185,8 @@ def _rescale(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, scale: floa
 def to_tensors(items: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor,
                                                                                torch.Tensor]:
     rgb = torch.from_numpy(np.stack([i[0] for i in items])).permute(0, 3, 1, 2).float() / 255.0
-    depth = torch.from_numpy(np.stack([i[1] for i in items]))[:, None].float()
+    depth = torch.from_numpy(np.stack([i[1] for i in items])).float()
+    depth = depth[:, None] if depth.ndim == 3 else depth.permute(0, 3, 1, 2)  # (B, 1 or 3, H, W)
     labels = torch.from_numpy(np.stack([i[2] for i in items])).long()
     return rgb, depth, labels
 
@@ -167,14 +224,58 @@ def evaluate(net: SegNet, images: list[tuple[np.ndarray, np.ndarray, np.ndarray]
     return iou_from_confusion(conf)
 
 
-def validation_images(config: SegTrainConfig, per_scene: int = 6) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    src = SegBatches(config.val_seeds, config.size, ("clean",), rng_seed=12345, augment=False)
+def validation_images(config: SegTrainConfig, per_scene: int = 6, families: tuple[str, ...] | None = None
+                      ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Clean, unaugmented renders of the test scenes (`val_seeds`) of each family (default: the
+    families the run trains on), in the net's depth input."""
+    src = SegBatches(config.val_seeds, config.size, ("clean",), rng_seed=12345, augment=False,
+                     depth_input=config.net.depth_input, depth_scale_m=config.net.depth_scale_m)
     out = []
-    for seed in config.val_seeds:
-        n = len(src._scene(seed).poses)
-        for i in np.linspace(0, n - 1, per_scene).astype(int):
-            out.append(src.sample(seed, int(i)))
+    for family in families or config.families:
+        for seed in config.val_seeds:
+            for i in np.linspace(0, src.frames_per_scene - 1, per_scene).astype(int):
+                out.append(src.sample(seed, int(i), family))
     return out
+
+
+@dataclass(frozen=True)
+class ValidationView:
+    """One clean held-out render with what a `Segmenter` needs: (H, W, 3) uint8 colour, (H, W)
+    depth in metres, (H, W) labels, (3, 3) K and the (4, 4) pose."""
+
+    seed: int
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    labels: np.ndarray
+    K: np.ndarray
+    T_W_C: np.ndarray
+
+
+def validation_views(size: int, per_scene: int = 6, family: str = "a",
+                     seeds: tuple[int, ...] = SegTrainConfig.val_seeds) -> list[ValidationView]:
+    """The held-out renders of `validation_images` (same scenes and frames), raw, with poses."""
+    src = SegBatches(seeds, size, ("clean",), rng_seed=12345, augment=False)
+    out = []
+    for seed in seeds:
+        for i in np.linspace(0, src.frames_per_scene - 1, per_scene).astype(int):
+            rgb, depth, labels, T = src.render(seed, int(i), family)
+            out.append(ValidationView(seed, rgb, depth, labels, src.K.copy(), np.asarray(T, np.float64)))
+    return out
+
+
+def class_weights(data: SegBatches, n_classes: int, images: int = 64) -> tuple[list[float], torch.Tensor]:
+    """Pixel frequencies of each class over `images` training samples, and loss weights from them
+    (median-frequency balancing, square-rooted and clipped to [0.25, 4]; 0 for absent classes
+    and class 0)."""
+    counts = np.zeros(n_classes)
+    for _ in range(images):
+        counts += np.bincount(data.sample()[2].reshape(-1), minlength=n_classes)[:n_classes]
+    freq = counts / max(counts[1:].sum(), 1)
+    present = (freq > 0) & (np.arange(n_classes) > 0)
+    w = np.zeros(n_classes)
+    if present.any():
+        w[present] = np.clip(np.sqrt(np.median(freq[present]) / freq[present]), 0.25, 4.0)
+    return [float(f) for f in freq], torch.tensor(w, dtype=torch.float32)
 
 
 def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", resume: bool = False,
@@ -184,7 +285,8 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
 
     `init_rgb` / `init_depth` start the fused model's encoders from the unimodal stage-1 runs;
     `init` starts the whole network from an earlier run of the same network (a fine-tuning stage
-    with a fresh optimizer and schedule).
+    with a fresh optimizer and schedule), or from a weights file or shipped name ("light"),
+    widened where the run's net takes more depth channels (`transfer_weights`).
     """
     from tqdm import tqdm
 
@@ -204,7 +306,14 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
             st = load_training_state(path, device)
             missing = net.load_state_dict(encoder_state(_net_from_state(st), modality), strict=False)
             assert not missing.unexpected_keys
-    if init:
+    if init and (init in SIZES or str(init).endswith(".safetensors")):
+        from jointfusion_ros.models.seg_checkpoint import load_seg_net
+
+        try:
+            transfer_weights(load_seg_net(init, device).state_dict(), net)
+        except ValueError as exc:
+            raise ValueError(f"{init}: cannot start this network ({exc})") from None
+    elif init:
         net.load_state_dict(_same_net_state(init, config, device)["model"])
     params = [p for p in net.parameters() if p.requires_grad]
     opt = make_optimizer(config, params)
@@ -220,7 +329,18 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     if distributed:
         model = nn.parallel.DistributedDataParallel(net, find_unused_parameters=config.net.modality != "rgbd")
     data = SegBatches(config.seeds, config.size, config.noise_presets,
-                      int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]))
+                      int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]),
+                      families=config.families, depth_input=config.net.depth_input, appearance=config.appearance,
+                      depth_scale_m=config.net.depth_scale_m)
+    weights = None
+    if config.class_balance:
+        freq, weights = class_weights(SegBatches(config.seeds, config.size, config.noise_presets, config.seed,
+                                                 families=config.families, depth_input=config.net.depth_input),
+                                      config.net.n_classes)
+        weights = weights.to(device)
+        if rank == 0:
+            (out / "class_frequencies.json").write_text(json.dumps(
+                {"frequency": freq, "loss_weight": weights.tolist()}, indent=1))
     val = validation_images(config) if rank == 0 else []
     log_path = out / "log.csv"
     fresh = not (resume and log_path.is_file() and step > 0)
@@ -244,7 +364,7 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     try:
         while step < config.steps:
             rgb, depth, labels = (t.to(device) for t in data.batch(config.batch))
-            loss = segmentation_loss(model(rgb, depth), labels)
+            loss = segmentation_loss(model(rgb, depth), labels, class_weights=weights)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from jointfusion_ros.data.analytic import pinhole
-from jointfusion_ros.data.scenes import OrientedBox, generate_scene, scene_gt_mesh
+from jointfusion_ros.data.scene_truth import scene_gt_mesh
+from jointfusion_ros.data.scenes import OrientedBox, generate_scene
 from jointfusion_ros.resources import load_label_map
 
 K = pinhole(96, 96, 90.0)

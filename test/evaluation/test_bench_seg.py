@@ -8,23 +8,19 @@ import pytest
 import torch
 
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px, shipped_seg_weights
-from jointfusion_ros.models.segmentation import SegNet, SegNetConfig
+from jointfusion_ros.models.segmentation import SegNet
 from jointfusion_ros.training.seg_trainer import SegTrainConfig, evaluate, validation_images
 
 
-@pytest.fixture(scope="module")
-def held_out():
-    return validation_images(SegTrainConfig(size=96), per_scene=2)  # test scenes 100-104
-
-
-def test_shipped_light_weights_are_trained(held_out):
+def test_shipped_light_weights_are_trained():
     path = shipped_seg_weights("light")
     assert path.is_file() and path.stat().st_size < 4_000_000
     net = load_seg_net("light")
     assert net.config.size == "light" and net.config.modality == "rgbd" and not net.training
     assert seg_focal_px("light") == pytest.approx(64.0)  # trained on 128x128 renders, 90 degrees
+    held_out = validation_images(SegTrainConfig(size=96, net=net.config), per_scene=2)  # test scenes 100-104
     torch.manual_seed(0)
-    _, untrained = evaluate(SegNet(SegNetConfig()).eval(), held_out)
+    _, untrained = evaluate(SegNet(net.config).eval(), held_out)
     ious, trained = evaluate(net, held_out)
     assert trained > 15.0 and trained > 3 * untrained, (trained, untrained)
     assert ious[1] > 40 and ious[2] > 40  # wall and floor, the big classes
@@ -38,7 +34,10 @@ def test_bench_seg_reports_miou_and_fps(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = {row["net"]: row for row in json.loads(out.read_text())}
     assert set(rows) == {"light", "untrained:light"}
-    assert 0 < rows["light"]["miou"]["64"] <= 100 and len(rows["light"]["per_class_iou"]["64"]) == 21
+    for family in ("a", "b"):  # each family's test scenes scored on their own
+        assert 0 < rows["light"]["miou"][f"{family}/64"] <= 100
+        assert len(rows["light"]["per_class_iou"][f"{family}/64"]) == 21
+    assert rows["light"]["miou"]["a/64"] != rows["light"]["miou"]["b/64"]
     assert rows["untrained:light"]["miou"] == {} and rows["light"]["focal_px"] == pytest.approx(64.0)
     for row in rows.values():
         assert all(row[k] > 0 for k in ("fps_256x256", "fps_640x480", "fps_640x480_full_res"))
@@ -51,11 +50,12 @@ def test_bench_seg_reports_miou_and_fps(tmp_path):
 def test_bench_seg_measures_with_and_without_flip_averaging(tmp_path):
     out = tmp_path / "seg.json"
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--image-sizes",
-                        "64", "--per-scene", "1", "--frames", "1", "--flip", "both", "--out", str(out)],
+                        "64", "--per-scene", "1", "--frames", "1", "--flip", "both", "--families", "a", "--out",
+                        str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rows = {row["net"]: row for row in json.loads(out.read_text())}
     assert set(rows) == {"light", "light (no flip)"}
     assert rows["light"]["flip"] is True and rows["light (no flip)"]["flip"] is False
     for row in rows.values():
-        assert 0 < row["miou"]["64"] <= 100 and row["fps_256x256"] > 0
+        assert 0 < row["miou"]["a/64"] <= 100 and row["fps_256x256"] > 0 and "b/64" not in row["miou"]

@@ -38,7 +38,8 @@ def room_frames(n=16, size=96, period_ns=200_000_000, with_semantics=True):
 
 def scene_frames(seed=100, n=10, size=128, period_ns=200_000_000):
     """Colour, depth and pose (no labels) of a generated test scene, with its exact mesh."""
-    from jointfusion_ros.data.scenes import generate_scene, scene_gt_mesh
+    from jointfusion_ros.data.scene_truth import scene_gt_mesh
+    from jointfusion_ros.data.scenes import generate_scene
 
     scene = generate_scene(seed, n_frames=n)
     K = analytic.pinhole(size, size, 90.0)

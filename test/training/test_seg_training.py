@@ -1,6 +1,7 @@
 """Segmentation training: two stages through the CLI, weights that load, IoU bookkeeping."""
 
 import csv
+import json
 import subprocess
 import sys
 
@@ -9,7 +10,7 @@ import torch
 
 from jointfusion_ros.models.seg_checkpoint import load_seg_net
 from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state
-from jointfusion_ros.training.seg_trainer import SegBatches, confusion, iou_from_confusion
+from jointfusion_ros.training.seg_trainer import SegBatches, class_weights, confusion, iou_from_confusion
 
 TINY = ["--steps", "3", "--batch", "2", "--image-size", "32", "--val-every", "2", "--quiet", "--threads", "1"]
 
@@ -32,6 +33,41 @@ def test_batches_are_augmented_images_with_labels():
     rgb, depth, labels = SegBatches((1, 2), 40, ("harsh",), rng_seed=0).batch(3)
     assert rgb.shape == (3, 3, 40, 40) and depth.shape == (3, 1, 40, 40) and labels.shape == (3, 40, 40)
     assert 0 <= float(rgb.min()) and float(rgb.max()) <= 1 and int(labels.max()) <= 20 and (labels > 0).any()
+
+
+def test_gravity_aware_batches_from_both_families_with_appearance_randomisation():
+    data = SegBatches(tuple(range(3)), 40, ("tof",), rng_seed=1, families=("a", "b"), depth_input="hha",
+                      appearance=True)
+    rgb, hha, labels = data.batch(4)
+    assert rgb.shape == (4, 3, 40, 40) and hha.shape == (4, 3, 40, 40) and labels.shape == (4, 40, 40)
+    valid = hha[:, 0] > 0
+    assert valid.float().mean() > 0.5 and (hha[:, :, ~valid.all(0)] == 0).any()
+    assert float(hha[:, 2].max()) <= 1.0 + 1e-5 and float(hha[:, 2].min()) >= -1.0 - 1e-5
+    # the floor (at z = 0, seen with a few cm of error) is up-facing at height ~0
+    floor = (labels == 2) & (hha[:, 2] > 0.9)
+    if floor.sum() > 10:
+        assert float(hha[:, 1][floor].abs().median()) * 3.0 < 0.2
+    freq, w = class_weights(data, 21, images=4)
+    assert abs(sum(freq[1:]) - 1.0) < 1e-6 and w[0] == 0 and float(w.max()) <= 4.0
+    present = [c for c in range(1, 21) if freq[c] > 0]
+    rare, common = min(present, key=lambda c: freq[c]), max(present, key=lambda c: freq[c])
+    assert w[rare] > w[common]
+
+
+def test_a_gravity_aware_two_family_run_starts_from_the_shipped_net(tmp_path):
+    r = _cli("train-seg", "--out", tmp_path / "h", *TINY, "--depth-input", "hha", "--families", "a", "b",
+             "--appearance", "--class-balance", "--init", "light", "--optimizer", "adamw", "--lr", "0")
+    assert r.returncode == 0, r.stderr
+    net = load_seg_net(tmp_path / "h" / "seg_light_rgbd.safetensors")
+    assert net.config.depth_input == "hha" and net.depth_encoder.stem[0][0].weight.shape[1] == 3
+    shipped = load_seg_net("light")
+    # lr 0: the widened first layer is the shipped one with zeros for height and up-cosine
+    w = net.depth_encoder.stem[0][0].weight
+    assert torch.equal(w[:, :1], shipped.depth_encoder.stem[0][0].weight) and not w[:, 1:].any()
+    freq = json.loads((tmp_path / "h" / "class_frequencies.json").read_text())
+    assert len(freq["frequency"]) == 21 and len(freq["loss_weight"]) == 21
+    r = _cli("train-seg", "--out", tmp_path / "x", *TINY, "--families", "c")
+    assert r.returncode == 2
 
 
 def test_two_stage_training_initialises_the_fused_encoders(tmp_path):
