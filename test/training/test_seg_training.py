@@ -54,16 +54,28 @@ def test_gravity_aware_batches_from_both_families_with_appearance_randomisation(
     assert w[rare] > w[common]
 
 
-def test_a_gravity_aware_two_family_run_starts_from_the_shipped_net(tmp_path):
+def test_a_gravity_aware_two_family_run_starts_from_a_depth_only_net(tmp_path):
+    from jointfusion_ros.models.seg_checkpoint import save_seg_net
+
+    torch.manual_seed(0)
+    depth_only = SegNet(SegNetConfig()).eval()
+    save_seg_net(tmp_path / "depth_only.safetensors", depth_only)
     r = _cli("train-seg", "--out", tmp_path / "h", *TINY, "--depth-input", "hha", "--families", "a", "b",
-             "--appearance", "--class-balance", "--init", "light", "--optimizer", "adamw", "--lr", "0")
+             "--appearance", "--class-balance", "--init", tmp_path / "depth_only.safetensors", "--optimizer", "adamw",
+             "--lr", "0")
     assert r.returncode == 0, r.stderr
     net = load_seg_net(tmp_path / "h" / "seg_light_rgbd.safetensors")
     assert net.config.depth_input == "hha" and net.depth_encoder.stem[0][0].weight.shape[1] == 3
-    shipped = load_seg_net("light")
-    # lr 0: the widened first layer is the shipped one with zeros for height and up-cosine
+    # lr 0: the widened first layer is the depth-only one with zeros for height and up-cosine
     w = net.depth_encoder.stem[0][0].weight
-    assert torch.equal(w[:, :1], shipped.depth_encoder.stem[0][0].weight) and not w[:, 1:].any()
+    assert torch.equal(w[:, :1], depth_only.depth_encoder.stem[0][0].weight) and not w[:, 1:].any()
+    # the shipped net (gravity-aware) starts a run of its own kind as it is
+    r = _cli("train-seg", "--out", tmp_path / "s", *TINY, "--depth-input", "hha", "--init", "light", "--optimizer",
+             "adamw", "--lr", "0")
+    assert r.returncode == 0, r.stderr
+    shipped, tuned = load_seg_net("light"), load_seg_net(tmp_path / "s" / "seg_light_rgbd.safetensors")
+    assert shipped.config.depth_input == "hha"
+    assert all(torch.equal(p, q) for p, q in zip(shipped.parameters(), tuned.parameters()))
     freq = json.loads((tmp_path / "h" / "class_frequencies.json").read_text())
     assert len(freq["frequency"]) == 21 and len(freq["loss_weight"]) == 21
     r = _cli("train-seg", "--out", tmp_path / "x", *TINY, "--families", "c")
