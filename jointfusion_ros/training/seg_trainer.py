@@ -103,6 +103,11 @@ class SegBatches:
         self.frames_per_scene = frames_per_scene
         self._scenes: dict[tuple[str, int], IndoorScene] = {}
 
+    @property
+    def _earlier_stream(self) -> bool:
+        """Whether this sampler draws as it did before scene families, HHA and appearance."""
+        return self.families == ("a",) and self.depth_input == "depth" and not self.appearance
+
     def _scene(self, seed: int, family: str = "a") -> IndoorScene:
         if (family, seed) not in self._scenes:
             if len(self._scenes) > 16:
@@ -110,9 +115,13 @@ class SegBatches:
             self._scenes[(family, seed)] = generate_family_scene(family, seed, n_frames=self.frames_per_scene)
         return self._scenes[(family, seed)]
 
-    def render(self, seed: int, index: int, family: str = "a", noise: int = 0
+    def render(self, seed: int, index: int, family: str = "a", noise: int | None = 0
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One frame: (rgb uint8 (H, W, 3), noisy depth float32 (H, W), labels int64 (H, W), T_W_C)."""
+        """One frame: (rgb uint8 (H, W, 3), noisy depth float32 (H, W), labels int64 (H, W), T_W_C).
+
+        `noise` indexes the presets; None draws one after rendering (the random stream of
+        earlier runs without appearance randomisation is unchanged).
+        """
         rng = self.rng
         scene = self._scene(seed, family)
         lighting = None
@@ -123,6 +132,7 @@ class SegBatches:
                 lighting = random_lighting(rng, *scene.room.bounds)
         T = scene.poses[index]
         depth, rgb, labels = scene.render(self.K, T, self.size, self.size, lighting)
+        noise = int(rng.integers(len(self.noises))) if noise is None else noise
         depth = self.noises[noise].apply(depth, self.K, rng, labels)
         return rgb, depth, labels, T
 
@@ -138,15 +148,22 @@ class SegBatches:
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One (rgb uint8, depth input float32, labels int64) image, augmented when `augment`."""
         rng = self.rng
-        family = str(rng.choice(self.families)) if family is None else family
+        # The order of the random draws keeps every documented run reproducible: a family-A,
+        # depth-only run without appearance randomisation draws as before the families existed
+        # (seed, frame, render, noise); any other run draws the family, seed, frame and noise
+        # first, and a floor error.
+        first = not self._earlier_stream
+        if family is None:
+            family = str(rng.choice(self.families)) if first else self.families[0]
         seed = int(rng.choice(self.seeds)) if seed is None else seed
         index = int(rng.integers(self.frames_per_scene)) if index is None else index
-        noise = int(rng.integers(len(self.noises))) if self.augment else 0
+        noise = (int(rng.integers(len(self.noises))) if first else None) if self.augment else 0
         rgb, depth, labels, T = self.render(seed, index, family, noise)
         if not self.augment:
             return rgb, self.encode_depth(depth, T, 0.0), labels
-        floor_z = float(T[2, 3]) - CAMERA_HEIGHT_PRIOR_M if rng.random() < 0.1 else float(rng.normal(0.0, 0.03))
-        depth = self.encode_depth(depth, T, floor_z)
+        if not self._earlier_stream:
+            floor_z = float(T[2, 3]) - CAMERA_HEIGHT_PRIOR_M if rng.random() < 0.1 else float(rng.normal(0.0, 0.03))
+            depth = self.encode_depth(depth, T, floor_z)
         if rng.random() < 0.5:
             rgb, depth, labels = rgb[:, ::-1], depth[:, ::-1], labels[:, ::-1]
         scale = float(rng.uniform(0.75, 1.25))
