@@ -56,6 +56,40 @@ def camera_normals(points_C: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where((good & (norm[..., 0] > 0))[..., None], n, torch.zeros_like(n))
 
 
+def gravity_geometry(depth_m: torch.Tensor, K: torch.Tensor, T_W_C: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What the encoding and the floor tracker need from one depth image, computed once.
+
+    Args:
+        depth_m: (H, W) depth in metres, 0 (or not finite) = invalid.
+        K: (3, 3) intrinsics of this image.
+        T_W_C: (4, 4) pose of the optical frame in a z-up world.
+
+    Returns:
+        depth (H, W) float32 with invalid pixels at 0, validity (H, W) bool, world z of each
+        pixel (H, W; the camera's z where invalid) and the normal's up-cosine (H, W; 0 where no
+        normal).
+    """
+    if depth_m.ndim != 2 or tuple(K.shape) != (3, 3) or tuple(T_W_C.shape) != (4, 4):
+        raise ValueError(f"depth must be (H, W), K (3, 3), T_W_C (4, 4); got {tuple(depth_m.shape)}, "
+                         f"{tuple(K.shape)}, {tuple(T_W_C.shape)}")
+    d = torch.nan_to_num(depth_m.float(), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0)
+    valid = d > 0
+    pts = camera_points(d, K.float())
+    R = T_W_C[:3, :3].to(d)
+    z_W = pts @ R[2] + float(T_W_C[2, 3])
+    up = camera_normals(pts, valid) @ R[2]
+    return d, valid, z_W, up
+
+
+def hha_encoding(depth_m: torch.Tensor, valid: torch.Tensor, z_W: torch.Tensor, up: torch.Tensor, floor_z_m: float,
+                 depth_scale_m: float = 3.0) -> torch.Tensor:
+    """(3, H, W) float32 from `gravity_geometry`'s outputs: depth, height above the floor (both /
+    depth_scale_m) and up-cosine, 0 at invalid pixels."""
+    out = torch.stack([depth_m / depth_scale_m, (z_W - floor_z_m) / depth_scale_m, up])
+    return torch.where(valid[None], out, torch.zeros_like(out))
+
+
 def hha_from_depth(depth_m: torch.Tensor, K: torch.Tensor, T_W_C: torch.Tensor, floor_z_m: float,
                    depth_scale_m: float = 3.0) -> torch.Tensor:
     """The three-channel gravity-aware encoding of one depth image.
@@ -70,17 +104,7 @@ def hha_from_depth(depth_m: torch.Tensor, K: torch.Tensor, T_W_C: torch.Tensor, 
     Returns:
         (3, H, W) float32: depth, height above the floor (both / depth_scale_m), up-cosine.
     """
-    if depth_m.ndim != 2 or tuple(K.shape) != (3, 3) or tuple(T_W_C.shape) != (4, 4):
-        raise ValueError(f"depth must be (H, W), K (3, 3), T_W_C (4, 4); got {tuple(depth_m.shape)}, "
-                         f"{tuple(K.shape)}, {tuple(T_W_C.shape)}")
-    d = torch.nan_to_num(depth_m.float(), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0)
-    valid = d > 0
-    pts = camera_points(d, K.float())
-    R = T_W_C[:3, :3].to(d)
-    height = pts @ R[2] + float(T_W_C[2, 3]) - floor_z_m
-    up = camera_normals(pts, valid) @ R[2]
-    out = torch.stack([d / depth_scale_m, height / depth_scale_m, up])
-    return torch.where(valid[None], out, torch.zeros_like(out))
+    return hha_encoding(*gravity_geometry(depth_m, K, T_W_C), floor_z_m, depth_scale_m)
 
 
 class FloorTracker:
@@ -101,16 +125,14 @@ class FloorTracker:
 
     def update(self, depth_m: torch.Tensor, K: torch.Tensor, T_W_C: torch.Tensor) -> float:
         """Fold one frame in; returns the floor's z to use for this frame."""
-        d = torch.nan_to_num(depth_m.float(), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0)
-        valid = d > 0
-        pts = camera_points(d, K.float())
-        R = T_W_C[:3, :3].to(d)
-        cam_z = float(T_W_C[2, 3])
-        z = pts @ R[2] + cam_z
-        up = camera_normals(pts, valid) @ R[2]
-        floor = (up > UP_FACING_COS) & (z < cam_z - self.min_drop_m)
-        if int(floor.sum()) >= max(16, self.min_fraction * d.numel()):
-            est = float(torch.quantile(z[floor], 0.05))
+        _, _, z_W, up = gravity_geometry(depth_m, K, T_W_C)
+        return self.observe(z_W, up, float(T_W_C[2, 3]))
+
+    def observe(self, z_W: torch.Tensor, up: torch.Tensor, camera_z_m: float) -> float:
+        """`update` from `gravity_geometry`'s world z and up-cosine (invalid pixels have up 0)."""
+        floor = (up > UP_FACING_COS) & (z_W < camera_z_m - self.min_drop_m)
+        if int(floor.sum()) >= max(16, self.min_fraction * z_W.numel()):
+            est = float(torch.quantile(z_W[floor], 0.05))
             if math.isfinite(est):
                 self.floor_z_m = est if self.floor_z_m is None else min(self.floor_z_m, est)
-        return self.floor_z_m if self.floor_z_m is not None else cam_z - CAMERA_HEIGHT_PRIOR_M
+        return self.floor_z_m if self.floor_z_m is not None else camera_z_m - CAMERA_HEIGHT_PRIOR_M

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.threads import intra_op_threads
-from jointfusion_ros.models.hha import FloorTracker, hha_from_depth
+from jointfusion_ros.models.hha import FloorTracker, gravity_geometry, hha_encoding
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
 from jointfusion_ros.models.segmentation import SegNet
 
@@ -112,8 +112,9 @@ class Segmenter:
             assert K is not None and T_W_C is not None
             Ks = scaled_intrinsics(torch.as_tensor(K, dtype=torch.float64), (h, w), size).to(self.device)
             T = torch.as_tensor(T_W_C, dtype=torch.float64).to(self.device)
-            floor_z = self.floor.update(d[0, 0], Ks, T)
-            d = hha_from_depth(d[0, 0], Ks, T, floor_z, self.net.config.depth_scale_m)[None]
+            depth, valid, z_W, up = gravity_geometry(d[0, 0], Ks, T)  # once, for the floor and the encoding
+            floor_z = self.floor.observe(z_W, up, float(T[2, 3]))
+            d = hha_encoding(depth, valid, z_W, up, floor_z, self.net.config.depth_scale_m)[None]
         if self.flip:
             prob = torch.softmax(self.net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
             prob = 0.5 * (prob[:1] + prob[1:].flip(-1))
