@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -205,6 +206,19 @@ def downsample_pixels(depth_m: torch.Tensor, factor: int) -> tuple[torch.Tensor,
         out = torch.where(take, cand, out)
         index = torch.where(take, cand_index, index)
     return out, index
+
+
+def resized_intrinsics(K: torch.Tensor | np.ndarray, size_hw: tuple[int, int], new_size_hw: tuple[int, int]
+                       ) -> torch.Tensor | np.ndarray:
+    """(3, 3) intrinsics of an image of `size_hw` (H, W) resized (interpolated, not subsampled:
+    see `downsampled_intrinsics`) to `new_size_hw`: focal lengths and skew scale with the image,
+    and pixel centres stay pixel centres (c' = (c + 0.5) s - 0.5). A tensor gives a tensor, an
+    array a float64 array."""
+    sy, sx = new_size_hw[0] / size_hw[0], new_size_hw[1] / size_hw[1]
+    out = K[:3, :3].clone() if isinstance(K, torch.Tensor) else np.array(K[:3, :3], dtype=np.float64)
+    out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return out
 
 
 def downsampled_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:

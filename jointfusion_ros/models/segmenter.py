@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
+from jointfusion_ros.core.geometry import resized_intrinsics
 from jointfusion_ros.core.threads import intra_op_threads
 from jointfusion_ros.models.hha import FloorTracker, gravity_geometry, hha_encoding
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
@@ -110,7 +111,7 @@ class Segmenter:
             d = F.interpolate(d, size=size, mode="nearest")
         if self.uses_pose:
             assert K is not None and T_W_C is not None
-            Ks = scaled_intrinsics(torch.as_tensor(K, dtype=torch.float64), (h, w), size).to(self.device)
+            Ks = resized_intrinsics(torch.as_tensor(K, dtype=torch.float64), (h, w), size).to(self.device)
             T = torch.as_tensor(T_W_C, dtype=torch.float64).to(self.device)
             depth, valid, z_W, up = gravity_geometry(d[0, 0], Ks, T)  # once, for the floor and the encoding
             floor_z = self.floor.observe(z_W, up, float(T[2, 3]))
@@ -132,11 +133,3 @@ class Segmenter:
         labels, conf = self.segment(frame.rgb, frame.depth_m, float(frame.K[0, 0]), frame.K, frame.T_W_C)
         return dataclasses.replace(frame, labels=labels, confidence=conf)
 
-
-def scaled_intrinsics(K: torch.Tensor, size: tuple[int, int], new_size: tuple[int, int]) -> torch.Tensor:
-    """(3, 3) intrinsics of an image of `size` (H, W) resized to `new_size` (pixel centres kept)."""
-    sy, sx = new_size[0] / size[0], new_size[1] / size[1]
-    out = K.clone()
-    out[0, 0], out[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
-    return out

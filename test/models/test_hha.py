@@ -9,7 +9,8 @@ from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.scenes import FLOOR, TABLE, WALL, generate_scene
 from jointfusion_ros.models.hha import CAMERA_HEIGHT_PRIOR_M, FloorTracker, hha_from_depth
 from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, transfer_weights
-from jointfusion_ros.models.segmenter import Segmenter, scaled_intrinsics
+from jointfusion_ros.core.geometry import resized_intrinsics
+from jointfusion_ros.models.segmenter import Segmenter
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +119,9 @@ def test_a_gravity_aware_segmenter_needs_and_uses_the_pose(views):
     assert not torch.allclose(a, b)
 
 
-def test_scaled_intrinsics_keep_pixel_centres():
+def test_resized_intrinsics_keep_pixel_centres():
     K = torch.tensor([[100.0, 0, 49.5], [0, 100.0, 39.5], [0, 0, 1]], dtype=torch.float64)
-    Ks = scaled_intrinsics(K, (80, 100), (40, 50))
+    Ks = resized_intrinsics(K, (80, 100), (40, 50))
     assert Ks[0, 0] == 50 and Ks[1, 1] == 50 and Ks[0, 2] == pytest.approx(24.5) and Ks[1, 2] == pytest.approx(19.5)
+    Kn = resized_intrinsics(K.numpy(), (80, 100), (40, 50))
+    assert isinstance(Kn, np.ndarray) and np.allclose(Kn, Ks.numpy())

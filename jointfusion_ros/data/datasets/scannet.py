@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from jointfusion_ros.core.frame import FrameArrays
+from jointfusion_ros.core.geometry import resized_intrinsics
 from jointfusion_ros.data.datasets.sequence import (EPOCH_NS, DatasetError, FrameSelection, Sequence, check_pose,
                                                     numeric_files, read_matrix_file)
 
@@ -138,12 +139,6 @@ def register_color(rgb: np.ndarray, depth_m: np.ndarray, K_depth: np.ndarray, K_
     return cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-def _scaled_K(K: np.ndarray, size: tuple[int, int], K_size: tuple[int, int]) -> np.ndarray:
-    sx, sy = size[0] / K_size[0], size[1] / K_size[1]
-    return np.array([[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5], [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5],
-                     [0, 0, 1]])
-
-
 def read_sens(path: str | Path, selection: FrameSelection = FrameSelection(), hz: float = 30.0) -> Sequence:
     """A `.sens` file as a sequence; frames are decoded one at a time as they are iterated.
 
@@ -244,7 +239,8 @@ def read_export(folder: str | Path, selection: FrameSelection = FrameSelection()
                 # reader.py may export resized colour: scale K_color from the size its principal point implies
                 K_size = (int(round(2 * (K_color[0, 2] + 0.5))), int(round(2 * (K_color[1, 2] + 0.5))))
                 size = (rgb.shape[1], rgb.shape[0])
-                Kc = K_color if abs(size[0] - K_size[0]) < 0.05 * size[0] else _scaled_K(K_color, size, K_size)
+                Kc = (K_color if abs(size[0] - K_size[0]) < 0.05 * size[0]
+                      else resized_intrinsics(K_color, K_size[::-1], size[::-1]))
                 rgb = register_color(rgb, depth_m, K_depth, Kc, T_color_depth)
             yield FrameArrays(EPOCH_NS + int(round(i * 1e9 / hz)), depth_m, K_depth.copy(), T, rgb)
 
