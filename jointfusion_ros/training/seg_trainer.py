@@ -243,16 +243,13 @@ def evaluate(net: SegNet, images: list[tuple[np.ndarray, np.ndarray, np.ndarray]
 
 def validation_images(config: SegTrainConfig, per_scene: int = 6, families: tuple[str, ...] | None = None
                       ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Clean, unaugmented renders of the test scenes (`val_seeds`) of each family (default: the
-    families the run trains on), in the net's depth input."""
-    src = SegBatches(config.val_seeds, config.size, ("clean",), rng_seed=12345, augment=False,
+    """`validation_views` of the test scenes (`val_seeds`) of each family (default: the families
+    the run trains on) as (rgb, depth input, labels), the depth in the net's encoding (floor at
+    z = 0, where every generated scene has it)."""
+    enc = SegBatches(config.val_seeds, config.size, ("clean",), rng_seed=0, augment=False,
                      depth_input=config.net.depth_input, depth_scale_m=config.net.depth_scale_m)
-    out = []
-    for family in families or config.families:
-        for seed in config.val_seeds:
-            for i in np.linspace(0, src.frames_per_scene - 1, per_scene).astype(int):
-                out.append(src.sample(seed, int(i), family))
-    return out
+    return [(v.rgb, enc.encode_depth(v.depth_m, v.T_W_C, 0.0), v.labels) for family in families or config.families
+            for v in validation_views(config.size, per_scene, family, config.val_seeds)]
 
 
 @dataclass(frozen=True)
@@ -270,7 +267,8 @@ class ValidationView:
 
 def validation_views(size: int, per_scene: int = 6, family: str = "a",
                      seeds: tuple[int, ...] = SegTrainConfig.val_seeds) -> list[ValidationView]:
-    """The held-out renders of `validation_images` (same scenes and frames), raw, with poses."""
+    """Clean, unaugmented renders of the test scenes `seeds` of one family (`per_scene` frames
+    spread over each trajectory), raw, with poses."""
     src = SegBatches(seeds, size, ("clean",), rng_seed=12345, augment=False)
     out = []
     for seed in seeds:
