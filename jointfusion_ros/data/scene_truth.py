@@ -72,7 +72,6 @@ def scene_gt_mesh(scene: IndoorScene, step_m: float, palette: np.ndarray):  # no
     verts = verts + lo
     part = scene.nearest_part(verts, 2 * step_m)
     labels = np.array([p.label for p in scene.geometry.primitives])[part]
-    thin = (np.array([getattr(p, "thickness", math.inf) for p in scene.geometry.primitives])[part] < THIN_M
-            ).astype(np.float32)
+    thin = (scene.part_thickness[part] < THIN_M).astype(np.float32)
     return Mesh(verts.astype(np.float32), faces.astype(np.int32), palette[np.clip(labels, 0, len(palette) - 1)],
                 labels.astype(np.int64), thin)

@@ -232,11 +232,16 @@ class IndoorScene:
     def room(self) -> Room:
         return self.geometry.primitives[0]  # type: ignore[return-value]
 
+    @property
+    def part_thickness(self) -> np.ndarray:
+        """(P,) thickness of each part in metres (inf for the room)."""
+        return np.array([getattr(p, "thickness", math.inf) for p in self.geometry.primitives])
+
     def thin_part(self, points: np.ndarray) -> np.ndarray:
-        """Whether the nearest part of each point is thinner than 5 cm."""
+        """Whether the nearest part of each point is thinner than 5 cm (every part evaluated at
+        every point: the reference for `nearest_part`)."""
         d = np.stack([np.abs(p.sdf(points)) for p in self.geometry.primitives])
-        thick = np.array([getattr(p, "thickness", math.inf) for p in self.geometry.primitives])
-        return thick[np.argmin(d, axis=0)] < THIN_M
+        return self.part_thickness[np.argmin(d, axis=0)] < THIN_M
 
     def nearest_part(self, points: np.ndarray, within_m: float) -> np.ndarray:
         """(N, 3) points -> (N,) index of the part whose surface is nearest (`np.argmin` of the

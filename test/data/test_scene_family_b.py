@@ -92,3 +92,24 @@ def test_textures_and_camera_effects_stay_images():
     img = (rng.uniform(0, 255, (40, 50, 3))).astype(np.uint8)
     out = camera_effects(img, rng)
     assert out.shape == img.shape and out.dtype == np.uint8 and not np.array_equal(out, img)
+
+
+@pytest.mark.parametrize("family,seed", [("a", 100), ("b", 100)])
+def test_fast_ground_truth_equals_the_per_point_reference(family, seed):
+    """`sdf_volume` (separable boxes, per-part sub-grids) equals `sdf_clipped` on every grid point,
+    and the mesh's labels and thin flags equal `label_at` / `thin_part` evaluated on all parts."""
+    from jointfusion_ros.data.scene_truth import sdf_volume
+
+    s = generate_family_scene(family, seed, n_frames=2)
+    lo, hi = s.room.bounds
+    axes = [np.arange(lo[i] - 0.1, hi[i] + 0.1, 0.06) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    ref = s.sdf_clipped(grid, 0.18).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
+    np.testing.assert_allclose(sdf_volume(s, axes, 0.18), ref, atol=1e-6)
+    gt = scene_gt_mesh(s, 0.05, load_label_map().palette())
+    v = gt.vertices.astype(np.float64)  # (the float32 vertices: ties may break otherwise)
+    part = s.nearest_part(v, 0.1)
+    labels = np.array([p.label for p in s.geometry.primitives])
+    np.testing.assert_array_equal(labels[part], s.geometry.label_at(v))
+    np.testing.assert_array_equal(s.part_thickness[part] < 0.05, s.thin_part(v))
+    assert np.mean(gt.labels == s.geometry.label_at(v)) > 0.999
