@@ -312,8 +312,10 @@ def _sub_case(b: _Builder, rng: np.random.Generator, mat, label: int, w: float, 
 
 # ---------------------------------------------------------------------- walls and rooms
 def _wall_piece(kind: str, wall: _Builder, u: float, half_w: float, hz: float, rng: np.random.Generator,
-                mat) -> list:  # noqa: ANN001
-    """Parts of a wall object centred `u` along a wall (the builder's x axis; +y into the room)."""
+                mat) -> tuple[list, float]:  # noqa: ANN001
+    """Parts of a wall object centred `u` along a wall (the builder's x axis; +y into the room),
+    and the radius of the floor it keeps free in front of it (0: none; a door's swing, a
+    floor-length curtain)."""
     b = _Builder(*wall.at(u, 0.0), wall.yaw)
     if kind == "door":
         w, h, frame = min(half_w, rng.uniform(0.4, 0.5)), rng.uniform(2.0, 2.15), mat()
@@ -326,7 +328,7 @@ def _wall_piece(kind: str, wall: _Builder, u: float, half_w: float, hz: float, r
         b.box(hx, 0.05, 0.95, 1.0, 0.02, 0.03, DOOR, mat())
         if rng.random() < 0.4:  # a glass pane in the leaf
             b.box(0, 0.022, h * 0.55, h - 0.15, w * 0.6, 0.003, DOOR, mat())
-        return b.parts + [("keep_clear", u, 0.7)]
+        return b.parts, 0.7
     if kind == "window":
         w, z0, z1, frame = min(half_w, rng.uniform(0.35, 0.7)), rng.uniform(0.7, 1.0), rng.uniform(1.8, 2.2), mat()
         z1 = min(z1, hz - 0.15)
@@ -341,7 +343,7 @@ def _wall_piece(kind: str, wall: _Builder, u: float, half_w: float, hz: float, r
         if rng.random() < 0.5:
             b.box(0, 0.025, (z0 + z1) / 2 - 0.012, (z0 + z1) / 2 + 0.012, w, 0.025, WINDOW, frame)
         b.box(0, 0.07, z0 - 0.04, z0, w + 0.05, 0.07, WINDOW, frame)  # sill
-        return b.parts
+        return b.parts, 0.0
     if kind == "picture":
         w, hh = min(half_w, rng.uniform(0.12, 0.5)), rng.uniform(0.1, 0.4)
         zc = rng.uniform(1.2, min(1.8, hz - hh - 0.2))
@@ -351,7 +353,7 @@ def _wall_piece(kind: str, wall: _Builder, u: float, half_w: float, hz: float, r
             b.box(sx * (w - fw), depth, zc - hh, zc + hh, fw, depth, PICTURE, frame)
         for sz in (-1, 1):
             b.box(0, depth, zc + sz * (hh - fw) - fw, zc + sz * (hh - fw) + fw, w, depth, PICTURE, frame)
-        return b.parts
+        return b.parts, 0.0
     # curtain: folds at alternating depths, hanging from near the ceiling
     w, top, m = min(half_w, rng.uniform(0.3, 0.7)), hz - rng.uniform(0.05, 0.25), mat()
     bottom = rng.choice([0.02, rng.uniform(0.8, 1.1)])
@@ -359,7 +361,7 @@ def _wall_piece(kind: str, wall: _Builder, u: float, half_w: float, hz: float, r
     for k in range(n):
         fx = -w + w * (2 * k + 1) / n
         b.box(fx, 0.04 + 0.025 * (k % 2), bottom, top, w / n + 0.01, 0.012, CURTAIN, m)
-    return b.parts + ([("keep_clear", u, 0.3)] if bottom < 0.1 else [])
+    return b.parts, (0.3 if bottom < 0.1 else 0.0)
 
 
 def generate_scene_b(seed: int, n_frames: int = 100, n_objects: tuple[int, int] = (7, 14)) -> IndoorScene:
@@ -397,12 +399,10 @@ def generate_scene_b(seed: int, n_frames: int = 100, n_objects: tuple[int, int] 
             if kind == "none":
                 continue
             half = 0.42 * solid / n_slots
-            for part in _wall_piece(str(kind), wall, float(u), half, hz, rng, mat):
-                if isinstance(part, tuple):  # a footprint to keep free
-                    px, py = wall.at(part[1], part[2])
-                    placed.append((px, py, part[2]))
-                else:
-                    parts.append(part)
+            piece, clear_m = _wall_piece(str(kind), wall, float(u), half, hz, rng, mat)
+            parts += piece
+            if clear_m > 0:  # a circle of that radius just in front of it
+                placed.append((*wall.at(float(u), clear_m), clear_m))
     n_obj = int(rng.integers(n_objects[0], n_objects[1] + 1))
     parts += _place_pieces(rng, boxes, placed, n_obj, mat)
     geometry = AnalyticScene(tuple(parts))
