@@ -7,7 +7,7 @@ Every field carries its unit in its name where it has one. The ROS parameter tab
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 STORAGE_DTYPES = ("float16", "float32")
 STORAGE_LOCATIONS = ("host", "device")
@@ -17,6 +17,15 @@ COLOR_MODES = ("label", "rgb")
 CLASSIC_MODES = ("projective", "ray_splat")
 KERNEL_BACKENDS = ("warp", "eager")
 NETWORK_PRECISIONS = ("float32", "bfloat16", "auto")
+
+
+def _floats_as_float(config: object) -> None:
+    """Store whole numbers given for float fields (`max_weight=64`, a YAML `5`) as floats: the
+    kernels take float arguments only."""
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if f.type == "float" and isinstance(value, int) and not isinstance(value, bool):
+            object.__setattr__(config, f.name, float(value))
 
 
 @dataclass(frozen=True)
@@ -53,6 +62,7 @@ class MapConfig:
     origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        _floats_as_float(self)
         origin = tuple(self.origin_m)
         if len(origin) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in origin):
             raise ValueError(f"origin_m must be three finite numbers (x, y, z in metres), got {self.origin_m!r}")
@@ -146,6 +156,7 @@ class IntegratorConfig:
     label_score_max: float = 100.0
 
     def __post_init__(self) -> None:
+        _floats_as_float(self)
         if self.fusion not in FUSION_MODES:
             raise ValueError(f"fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
         if self.classic_distance not in ("ray", "normal"):
@@ -195,6 +206,7 @@ class MeshConfig:
     label_vote_radius: int = 0
 
     def __post_init__(self) -> None:
+        _floats_as_float(self)
         if self.min_weight < 0:
             raise ValueError(f"min_weight must be non-negative, got {self.min_weight}")
         if self.color_mode not in COLOR_MODES:

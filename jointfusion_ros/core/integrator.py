@@ -152,13 +152,15 @@ class Integrator:
         rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
-        offsets = fusion.offsets_vox.to(dev)
-        points = sample_points_vox(rays, offsets, mcfg.voxel_size_m).contiguous()
-        wp = kr.warp_module()
-        points_wp = wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3)  # the kernels' view, made once
+        offsets = fusion.offsets_vox.to(dev, torch.float32).contiguous()
+        points = points_wp = None
+        if not fusion.projective:  # projective fusion reads no samples: only their blocks, marked below
+            points = sample_points_vox(rays, offsets, mcfg.voxel_size_m).contiguous()
+            wp = kr.warp_module()
+            points_wp = wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3)  # the kernels' view, made once
         t1 = time.perf_counter()
 
-        blocks = self._mark_blocks(points, points_wp, apron=not fusion.projective)
+        blocks = self._mark_blocks(rays, offsets, apron=not fusion.projective)
         if blocks is None:
             if not self._warned_fallback:
                 _LOG.warning("a frame's blocks span more than %d table entries: integrating it eagerly "
@@ -202,15 +204,19 @@ class Integrator:
                                   (t0, t1, t2, t3, t4, t5))
 
     # ------------------------------------------------------------------ stages
-    def _mark_blocks(self, points: torch.Tensor, points_wp, apron: bool) -> FrameBlocks | None:  # noqa: ANN001
+    def _mark_blocks(self, rays: Rays, offsets: torch.Tensor, apron: bool) -> FrameBlocks | None:
         """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
         for projective fusion), in packed-key order (the table index runs x, y, z like the packed
-        key), or None when the box exceeds the table limit."""
-        b = self.map.config.block_size
-        dev = points.device
-        ends = points[:, [0, -1]].reshape(-1, 3)  # samples are monotonic along each ray: the box of the ends
-        lo_t = floor_div(torch.floor(ends.amin(dim=0)).to(torch.int64), b)
-        hi_t = floor_div(torch.floor(ends.amax(dim=0)).to(torch.int64) + 1, b)
+        key), or None when the box exceeds the table limit. The kernel makes the samples of
+        `geometry.sample_points_vox` itself (the same float32 operations, so the same points)."""
+        b, vox = self.map.config.block_size, self.map.config.voxel_size_m
+        dev = rays.points_W.device
+        centres = (rays.points_W / vox).contiguous()
+        dirs = rays.dirs_W.contiguous()
+        # samples are monotonic along each ray: the box of the first and last
+        low, high = torch.aminmax(torch.cat([centres + offsets[0] * dirs, centres + offsets[-1] * dirs]), dim=0)
+        lo_t = floor_div(torch.floor(low).to(torch.int64), b)
+        hi_t = floor_div(torch.floor(high).to(torch.int64) + 1, b)
         lo = tuple(int(v) for v in lo_t.tolist())
         dims = tuple(int(v) for v in (hi_t - lo_t + 1).tolist())
         n_table = dims[0] * dims[1] * dims[2]
@@ -218,10 +224,10 @@ class Integrator:
             return None
         table = torch.zeros(n_table, dtype=torch.int32, device=dev)
         wp, k = kr.warp_module(), self._kernels
-        n, t = points.shape[:2]
+        n, t = rays.n, int(offsets.shape[0])
         kr.launch(k.mark_blocks, n * t, kr.items_per_thread(dev, t),
-                  [points_wp, int(apron), b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev,
-                  self._threads)
+                  [wp.from_torch(centres, dtype=wp.vec3), wp.from_torch(dirs, dtype=wp.vec3), offsets, t, int(apron),
+                   b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev, self._threads)
         lin = torch.nonzero(table, as_tuple=True)[0]
         lo_d = torch.tensor(lo, dtype=torch.int64, device=dev)
         coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo_d

@@ -114,15 +114,25 @@ def corner_index(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, 
 
 
 @wp.kernel
-def mark_blocks(first_item: int, n_items: int, per_thread: int, points: wp.array(dtype=wp.vec3), apron: int,
+def mark_blocks(first_item: int, n_items: int, per_thread: int, centres: wp.array(dtype=wp.vec3),
+                dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32), n_samples: int, apron: int,
                 block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32)):
-    """Mark (1) every block that holds a trilinear corner of a sample point (voxel units), or
-    with `apron` 0 the block of the sample's own voxel."""
+    """Mark (1) every block that holds a trilinear corner of a sample point, or with `apron` 0
+    the block of the sample's own voxel. Sample `q` is `centres[r] + offsets[s] * dirs[r]` for
+    ray `r = q / n_samples`, `s = q % n_samples` (voxel units; the same float32 operations as
+    `geometry.sample_points_vox`, so the same points, without building them)."""
     tid = wp.tid()
+    q0 = first_item + tid * per_thread
+    ray = q0 / n_samples  # one division per thread; the loop steps to the next ray
+    s = q0 - ray * n_samples
     for k in range(per_thread):
-        q = first_item + tid * per_thread + k
+        q = q0 + k
+        if s == n_samples:
+            ray += 1
+            s = 0
         if q < n_items:
-            p = points[q]
+            p = centres[ray] + offsets[s] * dirs[ray]
+            s += 1
             v0 = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
             b0 = block_of(v0, shift)
             edge = v0 - b0 * block_size + wp.vec3i(1, 1, 1)  # == block_size on the last layer

@@ -208,3 +208,19 @@ def test_a_frame_too_wide_for_the_block_table_falls_back_to_the_same_eager_map(m
     for f in frames:
         warp.integrate(f)
     _assert_same_maps(eager, warp)
+
+
+def test_whole_numbers_for_float_settings_run_the_kernels():
+    """`max_weight=64`, `min_depth_m=0`, `min_weight=1` (ints, as a YAML file or a caller may give
+    them) are stored as floats, so that the kernels, which take float arguments only, run."""
+    from jointfusion_ros.core import MeshConfig
+
+    cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, max_weight=64),
+                       integrator=IntegratorConfig(min_depth_m=0, max_depth_m=5, label_score_max=2),
+                       mesh=MeshConfig(min_weight=1))
+    assert isinstance(cfg.map.max_weight, float) and isinstance(cfg.integrator.min_depth_m, float)
+    assert isinstance(cfg.mesh.min_weight, float) and isinstance(cfg.map.block_size, int)
+    m = Mapper(cfg, LM)
+    for f in _frames(2):
+        m.integrate(f)
+    assert m.map.n_blocks > 10 and len(m.extract_mesh().faces) > 100
