@@ -11,6 +11,7 @@ mapper:
     device: "cpu"  # compute device: cpu | cuda | cuda:N [ro]
     max_blocks: 400000  # memory budget [blocks]; farthest blocks are evicted past it [ro]
     max_weight: 1000.0  # cap of the accumulated weight per voxel [ro]
+    device_cache_blocks: 16384  # CUDA with host storage: blocks kept on the GPU between frames (least recently used out); 0 = copy each frame's blocks both ways [ro]
     map_origin_m: [0.0, 0.0, 0.0]  # world position [x, y, z] of the map's origin [m]: the map is stored relative to it (UTM-sized poses keep full precision); outputs are in world coordinates [ro]
     fusion: "v1"  # fusion: tsdf (classic) | v1 | v2 | v3 (learned) [ro]
     checkpoint: ""  # fusion network checkpoint; empty = the shipped weights [ro]

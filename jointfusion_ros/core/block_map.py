@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 
 from jointfusion_ros.core.config import MapConfig
+from jointfusion_ros.core.device_cache import FIELDS, DeviceBlockCache
 
 _LOG = logging.getLogger(__name__)
 
@@ -80,18 +81,68 @@ class BlockMap:
         # blocks count as changed (for meshing) only where an update can move the mesh: see dirty_rule
         self.dirty_min_weight = 0.0  # the mesh's outlier threshold (the Mapper sets it)
         self.dirty_near_m = 0.999 * config.truncation_m  # |tsdf| below: inside the band, not capped free space
+        self.cache: DeviceBlockCache | None = None
         self.reset()
+        if self.compute_device.type == "cuda" and not on_device and config.device_cache_blocks > 0:
+            self.enable_device_cache(config.device_cache_blocks)
+
+    def enable_device_cache(self, n_blocks: int) -> None:
+        """Keep up to `n_blocks` blocks on the compute device between frames (`DeviceBlockCache`).
+
+        Made by default for CUDA with host storage (`MapConfig.device_cache_blocks`). On a CPU map
+        the cache runs the same bookkeeping with CPU lines; the tests use that.
+        """
+        self.cache = DeviceBlockCache(n_blocks, self.host_fields(), self.compute_device)
+
+    def host_fields(self) -> dict[str, torch.Tensor]:
+        """The storage tensors by name, as they are (without flushing the device cache): for the
+        cache itself and for writes to blocks the cache cannot hold (new or freed slots)."""
+        return {name: getattr(self, "_" + name) for name in FIELDS}
+
+    def _synced(self, name: str) -> torch.Tensor:
+        cache = self.cache
+        if cache is not None and bool(cache.dirty.any()):
+            cache.write_back(self.host_fields())
+        return getattr(self, "_" + name)
+
+    # The storage, current: reading one writes the device cache's dirty blocks back first.
+    @property
+    def values(self) -> torch.Tensor:
+        """(slots, B^3) TSDF values [m] (storage dtype)."""
+        return self._synced("values")
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """(slots, B^3) float32 weights."""
+        return self._synced("weights")
+
+    @property
+    def labels(self) -> torch.Tensor:
+        """(slots, B^3) int16 label ids."""
+        return self._synced("labels")
+
+    @property
+    def scores(self) -> torch.Tensor:
+        """(slots, B^3) label scores (storage dtype)."""
+        return self._synced("scores")
+
+    @property
+    def colors(self) -> torch.Tensor:
+        """(slots, B^3, 3) uint8 RGB."""
+        return self._synced("colors")
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Forget every block."""
         self._capacity = 0
         v = self.config.voxels_per_block
-        self.values = self._storage_empty((0, v), self._value_dtype)
-        self.weights = self._storage_empty((0, v), torch.float32)
-        self.labels = self._storage_empty((0, v), torch.int16)
-        self.scores = self._storage_empty((0, v), self._value_dtype)
-        self.colors = self._storage_empty((0, v, 3), torch.uint8)
+        self._values = self._storage_empty((0, v), self._value_dtype)
+        self._weights = self._storage_empty((0, v), torch.float32)
+        self._labels = self._storage_empty((0, v), torch.int16)
+        self._scores = self._storage_empty((0, v), self._value_dtype)
+        self._colors = self._storage_empty((0, v, 3), torch.uint8)
+        if self.cache is not None:
+            self.cache.clear()
         dev = self.compute_device
         self.block_coords = torch.zeros((0, 3), dtype=torch.int64, device=dev)
         self.active = torch.zeros(0, dtype=torch.bool, device=dev)
@@ -183,11 +234,11 @@ class BlockMap:
 
     def _grow(self, capacity: int) -> None:
         old = self._capacity
-        for name in ("values", "weights", "labels", "scores", "colors"):
-            tensor = getattr(self, name)
+        for name in FIELDS:  # slots keep their numbers: the device cache's lines stay valid
+            tensor = getattr(self, "_" + name)
             bigger = self._storage_empty((capacity,) + tuple(tensor.shape[1:]), tensor.dtype)
             bigger[:old] = tensor
-            setattr(self, name, bigger)
+            setattr(self, "_" + name, bigger)
         dev = self.compute_device
         pad = capacity - old
         self.block_coords = torch.cat([self.block_coords, torch.zeros((pad, 3), dtype=torch.int64, device=dev)])
@@ -197,9 +248,10 @@ class BlockMap:
         self._capacity = capacity
 
     def _init_slots(self, slots: torch.Tensor) -> None:
+        # free slots are never cached (`remove` drops their lines): write the host copy directly
         idx = slots.to(self.storage_device)
-        self.values.index_fill_(0, idx, self.config.truncation_m)
-        for t in (self.weights, self.labels, self.scores, self.colors):
+        self._values.index_fill_(0, idx, self.config.truncation_m)
+        for t in (self._weights, self._labels, self._scores, self._colors):
             t.index_fill_(0, idx, 0)
 
     def _insert_keys(self, keys: torch.Tensor, slots: torch.Tensor) -> None:
@@ -288,6 +340,8 @@ class BlockMap:
         self.active[slots] = False
         self.dirty[slots] = False
         self._free = torch.cat([self._free, slots])
+        if self.cache is not None:
+            self.cache.drop(slots)
 
     # ------------------------------------------------------------------ transfer
     def gather(self, slots: torch.Tensor) -> WorkingSet:
@@ -318,6 +372,8 @@ class BlockMap:
         changed = self.dirty_rule(ws.slots, *new)
         for t, src in zip((self.values, self.weights, self.labels, self.scores, self.colors), new):
             t.index_copy_(0, idx, src.to(dev))
+        if self.cache is not None:  # the host copy is newer now
+            self.cache.drop(ws.slots)
         self.mark_changed(ws.slots[changed])
 
     # ------------------------------------------------------------------ voxel access

@@ -42,6 +42,10 @@ class MapConfig:
         storage: "host" keeps the volumes in (pinned, when CUDA is used) host memory and moves
             only the touched blocks to the compute device per frame; "device" keeps everything
             on the compute device.
+        device_cache_blocks: with CUDA and host storage, blocks kept on the device between frames
+            (least recently used out, `DeviceBlockCache`); only misses are copied in, and dirty
+            blocks go back when evicted or read on the host. 0 = copy every frame's blocks both
+            ways.
         device: compute device ("cpu", "cuda", "cuda:1", ...).
         max_blocks: memory budget in blocks; past it the blocks farthest from the camera are
             evicted with a warning.
@@ -60,6 +64,7 @@ class MapConfig:
     max_blocks: int = 400_000
     max_weight: float = 1000.0
     origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    device_cache_blocks: int = 16384
 
     def __post_init__(self) -> None:
         _floats_as_float(self)
@@ -83,6 +88,8 @@ class MapConfig:
             raise ValueError(f"max_blocks must be positive, got {self.max_blocks}")
         if not self.max_weight > 0:
             raise ValueError(f"max_weight must be positive, got {self.max_weight}")
+        if self.device_cache_blocks < 0:
+            raise ValueError(f"device_cache_blocks must be non-negative, got {self.device_cache_blocks}")
 
     @property
     def block_size_m(self) -> float:

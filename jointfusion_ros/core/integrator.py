@@ -196,6 +196,8 @@ class Integrator:
                                       store)
         except BaseException:
             self._acc.discard()
+            if store.lines is not None:  # as in place: what the kernels wrote stays (and reaches the host)
+                self.map.cache.mark_dirty(store.lines)
             raise
         store.close(self.map)
         self.map.mark_changed(blocks.slots.to(torch.int64)[self._row_changed[: blocks.n_rows].bool()])
@@ -312,7 +314,8 @@ class Integrator:
 @dataclass
 class _Store:
     """The flat voxel arrays the kernels address by `row_slot[row] * B**3 + local`: the map's own
-    storage when it lives on the compute device, else device copies of the frame's blocks."""
+    storage when it lives on the compute device, the device cache's lines (`DeviceBlockCache`)
+    when the map has one and the frame fits it, else device copies of the frame's blocks."""
 
     row_slot: torch.Tensor
     values: torch.Tensor
@@ -320,12 +323,20 @@ class _Store:
     colors: torch.Tensor
     labels: torch.Tensor
     scores: torch.Tensor
-    slots: torch.Tensor | None  # storage slots of copied rows (None: in place)
+    slots: torch.Tensor | None  # storage slots of copied rows (None: in place or cached)
+    lines: torch.Tensor | None = None  # cache lines of the rows (None: not cached)
 
     @staticmethod
     def open(block_map: BlockMap, slots: torch.Tensor) -> "_Store":
         m = block_map
-        if m.storage_device == m.compute_device:
+        cache = m.cache
+        if cache is not None:
+            lines = cache.acquire(m.host_fields(), slots)
+            if lines is not None:
+                c = cache.lines
+                return _Store(lines, c["values"].view(-1), c["weights"].view(-1), c["colors"].view(-1),
+                              c["labels"].view(-1), c["scores"].view(-1), None, lines)
+        if m.storage_device == m.compute_device and cache is None:
             return _Store(slots, m.values.view(-1), m.weights.view(-1), m.colors.view(-1), m.labels.view(-1),
                           m.scores.view(-1), None)
         dev = m.compute_device
@@ -338,10 +349,16 @@ class _Store:
         return _Store(rows, take(m.values), take(m.weights), take(m.colors), take(m.labels), take(m.scores), idx)
 
     def close(self, block_map: BlockMap) -> None:
-        """Write copied rows back to the map's storage."""
+        """Mark cached rows dirty, or write copied rows back to the map's storage."""
+        m = block_map
+        if self.lines is not None:
+            m.cache.mark_dirty(self.lines)
+            return
         if self.slots is None:
             return
-        m, idx = block_map, self.slots
+        idx = self.slots
         for name in ("values", "weights", "colors", "labels", "scores"):
             dst = getattr(m, name)
             dst.index_copy_(0, idx, getattr(self, name).reshape((-1,) + tuple(dst.shape[1:])).to(m.storage_device))
+        if m.cache is not None:  # a frame too large for the cache: its lines of these blocks are stale
+            m.cache.drop(idx)

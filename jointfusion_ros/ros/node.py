@@ -323,6 +323,10 @@ class MapperNode(Node):
             "queue_length": len(self.work),
             "mesh_backlog_chunks": self.mapper.mesh.backlog,
         }
+        cache = self.mapper.map.cache
+        if cache is not None:  # CUDA with host storage: the device block cache
+            values["device_cache_hit_rate"] = f"{cache.stats.hit_rate:.3f}"
+            values["device_cache_written_back"] = cache.stats.written_back
         if self.stage_ms:  # medians over the last 50 frames: where a frame's time goes
             columns = list(zip(*self.stage_ms))
             values.update({f"stage_ms_{name}": f"{statistics.median(c):.1f}" for name, c in zip(STAGES, columns)})

@@ -39,6 +39,8 @@ class NodeParams:
     device: str = _param("cpu", "compute device: cpu | cuda | cuda:N", True)
     max_blocks: int = _param(400000, "memory budget [blocks]; farthest blocks are evicted past it", True)
     max_weight: float = _param(1000.0, "cap of the accumulated weight per voxel", True)
+    device_cache_blocks: int = _param(16384, "CUDA with host storage: blocks kept on the GPU between frames "
+          "(least recently used out); 0 = copy each frame's blocks both ways", True)
     map_origin_m: tuple[float, float, float] = _param((0.0, 0.0, 0.0), "world position [x, y, z] of the map's "
           "origin [m]: the map is stored relative to it (UTM-sized poses keep full precision); outputs are in "
           "world coordinates", True)
@@ -135,6 +137,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             max_blocks=int(v["max_blocks"]),
             max_weight=float(v["max_weight"]),
             origin_m=tuple(float(x) for x in v["map_origin_m"]),
+            device_cache_blocks=int(v["device_cache_blocks"]),
         ),
         integrator=IntegratorConfig(
             fusion=str(v["fusion"]),

@@ -64,8 +64,11 @@ def main(argv: list[str] | None = None) -> int:
                 m = _mapper(mode, "warp", IntegrateBenchSettings(device="cuda", storage=storage))
                 m.integrator.warm_up()
                 ms = _median_ms(m.integrate, scene.frames)
-                rows.append({"check": f"integrate {mode}", "size": f"{width}x{height}", "storage": storage,
-                             "ms": ms, "fps": 1000.0 / ms})
+                row = {"check": f"integrate {mode}", "size": f"{width}x{height}", "storage": storage,
+                       "ms": ms, "fps": 1000.0 / ms}
+                if m.map.cache is not None:  # host storage: the device block cache's hit rate
+                    row["cache_hit_rate"] = round(m.map.cache.stats.hit_rate, 3)
+                rows.append(row)
                 print(rows[-1], flush=True)
 
     scene = render_scene(100, args.frames, 256, 256, "tof")

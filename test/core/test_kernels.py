@@ -174,13 +174,16 @@ def test_cuda_code_generation_compiles_ahead_of_time(tmp_path):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("storage", ["device", "host"])
-def test_cuda_kernels_match_the_cpu_map(storage):
+@pytest.mark.parametrize("storage,cache_blocks", [("device", 0), ("host", 16384), ("host", 64), ("host", 0)])
+def test_cuda_kernels_match_the_cpu_map(storage, cache_blocks):
+    """CUDA maps (all on the GPU; host storage with the device block cache, a cache too small for
+    the map, and no cache) against the CPU map."""
     frames = _frames()
     maps = []
     for device in ("cpu", "cuda"):
         cfg = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.08, device=device,
-                                         storage=storage if device == "cuda" else "device"),
+                                         storage=storage if device == "cuda" else "device",
+                                         device_cache_blocks=cache_blocks),
                            integrator=IntegratorConfig(kernels="warp"))
         m = Mapper(cfg, LM, fusion=NetworkFusion(ProjectiveSdfNet(9, 0.02, 0.08).to(device), 9, 7))
         for f in frames:
