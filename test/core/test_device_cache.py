@@ -11,27 +11,19 @@ slots reused), host reads in between (meshing, saving) and the eager path.
 import numpy as np
 import pytest
 import torch
+from test_kernels import _assert_same_maps
+from test_kernels import _frames as kernel_frames
 
-from jointfusion_ros.core import Frame, IntegratorConfig, MapConfig, Mapper, MapperConfig
+from jointfusion_ros.core import IntegratorConfig, MapConfig, Mapper, MapperConfig
 from jointfusion_ros.core.device_cache import FIELDS, DeviceBlockCache
 from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
-from jointfusion_ros.data import analytic
 from jointfusion_ros.resources import load_label_map
 
 LM = load_label_map()
 
 
-def _frames(n=6, width=48, height=36):
-    scene = analytic.demo_room()
-    K = analytic.pinhole(width, height, 75.0)
-    rng = np.random.default_rng(1)
-    frames = []
-    for i, T in enumerate(analytic.orbit_poses(n, np.array([0.0, 0.0]), 1.1, 1.5, 0.6)):
-        depth, labels = scene.render(K, T, height, width)
-        rgb = scene.render_rgb(K, T, depth, labels, LM.palette())
-        conf = rng.choice([0.3, 0.5, 0.9], size=labels.shape).astype(np.float32)
-        frames.append(Frame(depth, K, T, stamp_ns=i, rgb=rgb, labels=labels, confidence=conf))
-    return frames
+def _frames(n=6):
+    return kernel_frames(n, width=48, height=36, seed=1)
 
 
 def _mapper(path="projective", kernels="warp", max_blocks=400_000, cache_blocks=0):
@@ -43,15 +35,6 @@ def _mapper(path="projective", kernels="warp", max_blocks=400_000, cache_blocks=
     if cache_blocks:
         m.map.enable_device_cache(cache_blocks)
     return m
-
-
-def _assert_same(a: Mapper, b: Mapper) -> None:
-    sa, sb = a.map.active_slots(), b.map.active_slots()
-    assert sa.numel() > 10
-    assert torch.equal(a.map.block_coords[sa], b.map.block_coords[sb])
-    for name in FIELDS:
-        x, y = getattr(a.map, name)[sa], getattr(b.map, name)[sb]
-        assert torch.equal(x, y), f"{name}: {int((x != y).sum())} voxels differ"
 
 
 @pytest.mark.parametrize("path", ["projective", "ray_splat", "learned"])
@@ -72,7 +55,7 @@ def test_a_cached_map_is_the_map_integrated_in_place(path):
             assert cached.map.cache.n_dirty == 0
     stats = cached.map.cache.stats
     assert stats.hits > 0 and stats.misses > 0 and stats.evicted > 0 and stats.written_back > 0
-    _assert_same(plain, cached)
+    _assert_same_maps(plain, cached)
     mesh = cached.extract_mesh()
     assert len(mesh.faces) > 100 and np.array_equal(plain.extract_mesh().vertices, mesh.vertices)
 
@@ -84,7 +67,7 @@ def test_a_frame_larger_than_the_cache_is_copied_and_stays_identical():
         plain.integrate(f)
         assert cached.integrate(f).n_blocks_touched > 4
     assert cached.map.cache.stats.misses == 0  # every frame took the copy path
-    _assert_same(plain, cached)
+    _assert_same_maps(plain, cached)
 
 
 def test_the_memory_budget_reuses_slots_without_stale_lines(tmp_path):
@@ -98,7 +81,7 @@ def test_the_memory_budget_reuses_slots_without_stale_lines(tmp_path):
         plain.integrate(f)
         evicted += cached.integrate(f).n_blocks_evicted
     assert evicted > 0
-    _assert_same(plain, cached)
+    _assert_same_maps(plain, cached)
     plain.save(tmp_path / "plain.npz")
     cached.save(tmp_path / "cached.npz")
     a, b = np.load(tmp_path / "plain.npz"), np.load(tmp_path / "cached.npz")
@@ -120,7 +103,7 @@ def test_the_eager_path_and_a_reset_see_the_cached_voxels():
     for f in frames[2:]:
         plain.integrate(f)
         cached.integrate(f)
-    _assert_same(plain, cached)
+    _assert_same_maps(plain, cached)
     cached.reset()
     assert cached.map.cache.n_dirty == 0 and int((cached.map.cache.line_slot >= 0).sum()) == 0
 
