@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jointfusion_ros.core.config import (LABEL_UPDATES, NETWORK_PRECISIONS, IntegratorConfig, MapConfig, MapperConfig,
+from jointfusion_ros.core.config import (LABEL_UPDATES, NETWORK_PRECISIONS, SPLAT_WEIGHTS, IntegratorConfig, MapConfig, MapperConfig,
                                          MeshConfig)
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.kernel_runtime import KernelError
@@ -196,7 +196,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update,
                                         classic_mode=args.classic_mode, kernels=args.kernels,
                                         fusion_resolution=args.fusion_resolution,
-                                        network_precision=args.network_precision),
+                                        network_precision=args.network_precision, splat_weight=args.splat_weight),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
@@ -305,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--fusion-resolution", type=int, default=0,
                      help="learned fusion runs on the image downsampled to at most this width in pixels "
                           "(default: 0 = full image)")
+    rep.add_argument("--splat-weight", default=IntegratorConfig.splat_weight, choices=list(SPLAT_WEIGHTS),
+                     help="ray-splat integration (learned fusion, --classic-mode ray_splat): unit (each sample "
+                          "splats weight 1) or density (a frame adds about 1 per observed voxel)")
     rep.add_argument("--network-precision", default="float32", choices=list(NETWORK_PRECISIONS),
                      help="learned fusion's network: float32 (default; the same map bit for bit on every run), "
                           "bfloat16 (1.7x faster on CPUs with AMX or AVX512-BF16, not bit-reproducible) or auto "

@@ -17,6 +17,8 @@ COLOR_MODES = ("label", "rgb")
 CLASSIC_MODES = ("projective", "ray_splat")
 KERNEL_BACKENDS = ("warp", "eager")
 NETWORK_PRECISIONS = ("float32", "bfloat16", "auto")
+SPLAT_WEIGHTS = ("unit", "density")
+SPLAT_SCALE_MAX = 16.0  # cap of the "density" splat weight scale (rays 4x sparser than voxels)
 
 
 def _floats_as_float(config: object) -> None:
@@ -141,6 +143,14 @@ class IntegratorConfig:
             two fields: a frame that agrees adds its confidence to the score, one that disagrees
             subtracts it, and the label flips when the score would go negative (uncapped, this
             ends on the weighted majority whenever one label holds more than half the weight).
+        splat_weight: ray-splat integration (learned fusion and `classic_mode: ray_splat`):
+            "unit" (every sample splats total weight 1 to its 8 corners, the paper's rule: a voxel
+            gains about (f * voxel / z)**2 per frame, so near observations count more) or
+            "density" (each ray's weights scaled by (z / (f * voxel))**2, at most
+            `SPLAT_SCALE_MAX`, so that a frame adds about 1 to every voxel it observes, as
+            projective fusion does, whatever the range). Measured (README): "density" lifts the
+            shipped v1 by 7.7 points of F@1cm at 24 frames (recall) and loses 2.4 at 60 and 7.5 at
+            150 (precision), so "unit" stays the default.
         label_score_max: the vote score is clamped here, so that old evidence can be outvoted.
             Under "vote" the stored score (the confidence of meshes and points) is the vote
             margin, not a probability.
@@ -161,9 +171,12 @@ class IntegratorConfig:
     ray_chunk: int = 32768
     label_update: str = "max"
     label_score_max: float = 100.0
+    splat_weight: str = "unit"
 
     def __post_init__(self) -> None:
         _floats_as_float(self)
+        if self.splat_weight not in SPLAT_WEIGHTS:
+            raise ValueError(f"splat_weight must be one of {SPLAT_WEIGHTS}, got {self.splat_weight!r}")
         if self.fusion not in FUSION_MODES:
             raise ValueError(f"fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
         if self.classic_distance not in ("ray", "normal"):

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from jointfusion_ros.core.block_map import BlockMap, WorkingSet, pack_block_keys, unpack_block_keys
-from jointfusion_ros.core.config import IntegratorConfig
+from jointfusion_ros.core.config import SPLAT_SCALE_MAX, IntegratorConfig
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import (Rays, downsample_factor, downsample_pixels, downsampled_intrinsics,
@@ -215,7 +215,8 @@ class EagerIntegrator:
             obs = fusion.observations(rays.n, inputs, cos).to(dev)
             t4 = time.perf_counter()
             n_int = fusion.n_integrate
-            self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws)
+            scale = splat_scales(frame, rays, mcfg.voxel_size_m) if cfg.splat_weight == "density" else None
+            self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws, scale)
         t5 = time.perf_counter()
         return integration_result(frame, rays.n, layout.n_rows, alloc_new, alloc_evicted, self.map.n_blocks,
                                   (t0, t1, t2, t3, t4, t5))
@@ -257,6 +258,7 @@ class EagerIntegrator:
         obs: torch.Tensor,
         layout: PaddedLayout,
         ws: WorkingSet,
+        scale: torch.Tensor | None = None,
     ) -> None:
         dev = points.device
         r1 = ws.values.shape[0]
@@ -274,7 +276,8 @@ class EagerIntegrator:
         band = offsets.abs() <= self.label_band_vox  # (T,) samples near the surface
         for start in range(0, rays.n, self.config.ray_chunk):
             sl = slice(start, start + self.config.ray_chunk)
-            flat, w = layout.sample_stencil(points[sl], void_row=r1 - 1)  # (n, T, 8)
+            flat, cw = layout.sample_stencil(points[sl], void_row=r1 - 1)  # (n, T, 8) corner weights
+            w = cw if scale is None else cw * scale[sl, None, None]  # what the corners gain
             acc.w.index_add_(0, flat.reshape(-1), w.reshape(-1))
             acc.wv.index_add_(0, flat.reshape(-1), (w * obs[sl, :, None]).reshape(-1))
             if rgb is None and labels is None:
@@ -285,7 +288,7 @@ class EagerIntegrator:
                 acc.cw.index_add_(0, band_flat, band_w.reshape(-1))
             if labels is not None and conf is not None and acc.sem_key is not None:
                 key = label_keys(labels[sl], conf[sl])[:, None, None].expand_as(band_w).reshape(-1)
-                touched = band_w.reshape(-1) > LABEL_TOUCH_MIN_WEIGHT
+                touched = cw[:, band].reshape(-1) > LABEL_TOUCH_MIN_WEIGHT  # the unscaled corner weight
                 acc.sem_key.scatter_reduce_(0, band_flat[touched], key[touched], reduce="amax")
         self._apply(ws, acc)
         self.map.scatter(_without_void_row(ws))
@@ -445,6 +448,16 @@ def image_inputs(frame: Frame, rays: Rays, values: torch.Tensor, weights: torch.
         labels=None if frame.labels is None else frame.labels.to(dev),
         confidence=None if frame.confidence is None else frame.confidence.to(dev),
     )
+
+
+def splat_scales(frame: Frame, rays: Rays, voxel_size_m: float) -> torch.Tensor:
+    """(N,) float32 per-ray splat weight scales of `splat_weight: "density"`: (z / (f * voxel))**2
+    with f = sqrt(fx * fy), at most `SPLAT_SCALE_MAX` (z = the ray's depth)."""
+    dev = rays.points_W.device
+    z = frame.depth_m.to(dev, torch.float32).reshape(-1)[rays.pixel_index]
+    K = frame.K.to(torch.float64)
+    f_vox = float(torch.sqrt(K[0, 0] * K[1, 1])) * voxel_size_m
+    return ((z / f_vox) ** 2).clamp_max(SPLAT_SCALE_MAX).contiguous()
 
 
 def label_keys(labels: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:

@@ -31,7 +31,7 @@ from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
 from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs,
-                                        integration_result, label_keys)
+                                        integration_result, label_keys, splat_scales)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
@@ -268,13 +268,17 @@ class Integrator:
                           frame.confidence.to(dev).reshape(-1)[rays.pixel_index])
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
+        density = self.config.splat_weight == "density"
+        scale = (splat_scales(frame, rays, self.map.config.voxel_size_m) if density
+                 else torch.zeros(1, device=dev))
         nv = self.map.config.voxels_per_block
         acc = self._acc.get(blocks.n_rows * nv, has_color, has_labels)
         per = kr.items_per_thread(dev, n_int)
         # corners of different rays collide: the threads split the blocks, not the rays
         kr.launch_partitioned(k.splat_samples, n * n_int, per,
                               [points_wp, t, n_int, *self._table_args(blocks),
-                               obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, *acc], dev,
+                               obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, int(density), scale,
+                               *acc], dev,
                               self._threads)
         per = kr.items_per_thread(dev, nv)
         cfg = self.config

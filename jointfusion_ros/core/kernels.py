@@ -196,10 +196,12 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
                   block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
                   obs: wp.array(dtype=wp.float32), band: wp.array(dtype=wp.int32),
                   has_color: int, rgb: wp.array(dtype=wp.float32), has_labels: int,
-                  label_key: wp.array(dtype=wp.int64),
+                  label_key: wp.array(dtype=wp.int64), has_scale: int, ray_scale: wp.array(dtype=wp.float32),
                   acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64)):
     """Splat the first `n_int` samples of every ray (of `n_window`) to their 8 corners: weight,
-    weight x observation, and in the label band colour and the best label key.
+    weight x observation, and in the label band colour and the best label key. With `has_scale`
+    a ray's corner weights are scaled by `ray_scale[ray]` (`splat_weight: "density"`; the label
+    band test uses the unscaled weight).
 
     Only corners in blocks whose table row is `part` modulo `n_parts` are written: `n_parts`
     launches over all samples then share the work without colliding, and every voxel still sums
@@ -235,10 +237,13 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
                 if ri[0] >= 0 and ri[0] % n_parts == part:
                     a = ri[0] * nv + ri[1]
                     cw = corner_weight(c, fx, fy, fz)
-                    wp.atomic_add(acc_w, a, wp.vec2(cw, cw * o))
+                    sw = cw
+                    if has_scale == 1:
+                        sw = cw * ray_scale[i]
+                    wp.atomic_add(acc_w, a, wp.vec2(sw, sw * o))
                     if in_band == 1:
                         if has_color == 1:
-                            wp.atomic_add(acc_c, a, wp.vec4(cw * rgb[i * 3], cw * rgb[i * 3 + 1], cw * rgb[i * 3 + 2], cw))
+                            wp.atomic_add(acc_c, a, wp.vec4(sw * rgb[i * 3], sw * rgb[i * 3 + 1], sw * rgb[i * 3 + 2], sw))
                         if has_labels == 1 and cw > LABEL_TOUCH_MIN_WEIGHT:
                             wp.atomic_max(acc_key, a, label_key[i])
 

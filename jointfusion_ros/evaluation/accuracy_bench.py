@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from jointfusion_ros.core.config import LABEL_UPDATES, IntegratorConfig, MapConfig, MapperConfig, MeshConfig
+from jointfusion_ros.core.config import (LABEL_UPDATES, SPLAT_WEIGHTS, IntegratorConfig, MapConfig, MapperConfig,
+                                         MeshConfig)
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.analytic import pinhole
@@ -55,27 +56,35 @@ class Method:
     semantics: str = "none"  # none | gt | net
     checkpoint: str | None = None
     label_update: str = "max"  # IntegratorConfig.label_update
+    splat_weight: str = "unit"  # IntegratorConfig.splat_weight
 
     @staticmethod
     def parse(text: str) -> "Method":
-        """`NAME[+gt|+net][/max|/vote][@WEIGHTS]`, e.g. `tsdf+net/vote` or `v1@runs/v1/fusion_v1.safetensors`."""
+        """`NAME[+gt|+net][/max|/vote][:unit|:density][@WEIGHTS]`, e.g. `tsdf+net/vote`,
+        `v1+net:density` or `v1@runs/v1/fusion_v1.safetensors`."""
         name, _, ckpt = text.partition("@")
+        name, _, splat = name.partition(":")
         name, _, rule = name.partition("/")
         fusion, _, sem = name.partition("+")
-        if fusion not in METHOD_NAMES or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES):
-            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][@WEIGHTS], NAME one of "
-                             f"{', '.join(METHOD_NAMES)}")
-        if fusion == "open3d" and (sem or rule or ckpt):
-            raise ValueError(f"bad method {text!r}: open3d (the peer) fuses geometry only: no semantics, rule or weights")
+        if (fusion not in METHOD_NAMES or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES)
+                or splat not in ("", *SPLAT_WEIGHTS)):
+            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][:unit|:density][@WEIGHTS], NAME one "
+                             f"of {', '.join(METHOD_NAMES)}")
+        if fusion == "open3d" and (sem or rule or ckpt or splat):
+            raise ValueError(f"bad method {text!r}: open3d (the peer) fuses geometry only: no semantics, rule, splat "
+                             "weights or network weights")
         if fusion in ("tsdf", "splat") and ckpt:
             raise ValueError(f"bad method {text!r}: classic fusion has no weights")
-        return Method(fusion, sem or "none", ckpt or None, rule or "max")
+        if fusion == "tsdf" and splat:
+            raise ValueError(f"bad method {text!r}: projective classic fusion does not splat")
+        return Method(fusion, sem or "none", ckpt or None, rule or "max", splat or "unit")
 
     @property
     def label(self) -> str:
         s = {"splat": "tsdf ray_splat", "open3d": "open3d VoxelBlockGrid"}.get(self.fusion, self.fusion)
         s += {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
         s += f" ({self.label_update} rule)" if self.label_update != "max" else ""
+        s += f" ({self.splat_weight} splat weights)" if self.splat_weight != "unit" else ""
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
 
@@ -144,7 +153,8 @@ def _config(method: Method, settings: BenchSettings, min_weight: float) -> Mappe
     return MapperConfig(map=MapConfig(voxel_size_m=settings.voxel_size_m, device=settings.device),
                         integrator=IntegratorConfig(fusion="tsdf" if method.fusion == "splat" else method.fusion,
                                                     classic_mode=classic, max_depth_m=settings.max_depth_m,
-                                                    label_update=method.label_update),
+                                                    label_update=method.label_update,
+                                                    splat_weight=method.splat_weight),
                         mesh=MeshConfig(min_weight=min_weight))
 
 

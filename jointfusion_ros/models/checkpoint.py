@@ -85,8 +85,18 @@ def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
         raise CheckpointError(f"{path}: bad network config in the metadata ({exc})") from None
 
 
+_WARNED: set[tuple[str, str, str | None]] = set()
+
+
+def trained_splat_weight(info: dict) -> str:
+    """The `splat_weight` a fusion network was trained with (runs before the setting: "unit")."""
+    train = info.get("train_config") if isinstance(info, dict) else None
+    return str(train.get("splat_weight", "unit")) if isinstance(train, dict) else "unit"
+
+
 def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", variant: str | None = None,
-                    truncation_m: float | None = None, voxel_size_m: float | None = None) -> FusionNet:
+                    truncation_m: float | None = None, voxel_size_m: float | None = None,
+                    splat_weight: str | None = None) -> FusionNet:
     """A network in eval mode from a weights file, or from the shipped weights of a variant name.
 
     Args:
@@ -96,12 +106,19 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
         truncation_m: when given, the network must have been trained for this truncation.
         voxel_size_m: the map's voxel size; a residual network's classic base follows it (its
             learned corrections were trained at the voxel size in its config; a warning says so).
+        splat_weight: the map's `splat_weight`; a warning says so where the network was trained
+            with the other (the weights it reads then grow at another rate than in training).
 
     Raises:
         CheckpointError: missing or corrupt file, or a network that does not fit.
     """
     path = shipped_weights(str(source)) if str(source) in VARIANTS else Path(source)
-    config, _ = read_metadata(path)
+    config, info = read_metadata(path)
+    mismatch = (str(path), trained_splat_weight(info), splat_weight)
+    if splat_weight is not None and mismatch[1] != splat_weight and mismatch not in _WARNED:
+        _WARNED.add(mismatch)  # once per file and setting in a process
+        logging.getLogger("jointfusion").warning(
+            "%s was trained with splat_weight %s; the map uses %s", path.name, mismatch[1], splat_weight)
     if variant is not None and config.variant != variant:
         raise CheckpointError(f"{path}: holds fusion {config.variant}, not {variant}")
     if truncation_m is not None and abs(config.truncation_m - truncation_m) > 1e-9:

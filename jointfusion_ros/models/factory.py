@@ -26,7 +26,8 @@ def make_fusion(config: MapperConfig, checkpoint: str | None = None) -> Fusion |
             raise CheckpointError("a fusion checkpoint was given, but fusion is tsdf (classic); set fusion to v1|v2|v3")
         return None
     net = load_fusion_net(checkpoint or icfg.fusion, device=config.map.device, variant=icfg.fusion,
-                          truncation_m=config.map.truncation_m, voxel_size_m=config.map.voxel_size_m)
+                          truncation_m=config.map.truncation_m, voxel_size_m=config.map.voxel_size_m,
+                          splat_weight=icfg.splat_weight)
     # the sample window is the one the network was trained with (stored with its weights)
     precision = network_dtype(icfg.network_precision, torch.device(config.map.device))
     return NetworkFusion(net, net.config.n_samples, net.config.n_tail, precision)

@@ -70,6 +70,7 @@ class NodeParams:
     label_update: str = _param("max", "voxel label rule: max (most confident label, published) | vote "
           "(confidence-weighted running vote)", True)
     label_score_max: float = _param(100.0, "cap of the vote rule's score, so that old labels can be outvoted", True)
+    splat_weight: str = _param("unit", "ray-splat integration (learned fusion, classic_mode ray_splat): unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 per observed voxel)", True)
     label_map: str = _param("scannet20", "label map name (config/labels/NAME.yaml) or path", True)
     # meshing and outputs
     min_weight: float = _param(2.0, "outlier filter: voxels with less accumulated weight are not meshed")
@@ -154,6 +155,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             max_depth_m=float(v["max_depth_m"]),
             label_update=str(v["label_update"]),
             label_score_max=float(v["label_score_max"]),
+            splat_weight=str(v["splat_weight"]),
         ),
         mesh=MeshConfig(
             min_weight=float(v["min_weight"]),

@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import torch
 
+from jointfusion_ros.core.config import SPLAT_WEIGHTS
 from jointfusion_ros.models.fusion_nets import SEMANTIC_ENCODINGS, VARIANTS, FusionNetConfig
 from jointfusion_ros.training.fusion_trainer import FusionTrainConfig, train_fusion
 
@@ -60,6 +61,9 @@ def add_train_fusion(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--kernels", default="warp", choices=["warp", "eager"],
                    help="map kernels of the training map: warp (default) or eager (the PyTorch reference)")
+    p.add_argument("--splat-weight", default=d.splat_weight, choices=list(SPLAT_WEIGHTS),
+                   help="splat weights of the training map: unit (default, the mapper's: each sample splats weight "
+                        "1) or density (a frame adds about 1 per observed voxel); use the net with the same setting")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_fusion)
@@ -77,7 +81,7 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
         seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
         noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
         lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
-        checkpoint_every=args.checkpoint_every, kernels=args.kernels,
+        checkpoint_every=args.checkpoint_every, kernels=args.kernels, splat_weight=args.splat_weight,
     )
     summary = train_fusion(config, args.out, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
                            progress=not args.quiet)

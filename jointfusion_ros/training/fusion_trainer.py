@@ -60,6 +60,7 @@ class FusionTrainConfig:
     seed: int = 0
     checkpoint_every: int = 200
     kernels: str = "warp"  # IntegratorConfig.kernels of the training map ("eager": the PyTorch reference)
+    splat_weight: str = "unit"  # IntegratorConfig.splat_weight of the training map (the mapper's default)
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -70,6 +71,7 @@ class FusionTrainConfig:
         d = json.loads(text)
         if "n_tail" in d:  # older runs kept the window here
             d["net"].setdefault("n_tail", d.pop("n_tail"))
+        d.setdefault("splat_weight", "unit")  # runs before the setting splatted unit weights
         d["net"] = FusionNetConfig(**d["net"])
         d["seeds"], d["noise_presets"] = tuple(d["seeds"]), tuple(d["noise_presets"])
         return FusionTrainConfig(**d)
@@ -221,7 +223,7 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     # 4^3 blocks: the same voxels, but far less copying per frame for the sparse rays of small images
     mcfg = MapConfig(voxel_size_m=config.voxel_size_m, truncation_m=config.net.truncation_m, device=device,
                      block_size=4, max_blocks=1_000_000)
-    icfg = IntegratorConfig(fusion=config.net.variant, kernels=config.kernels)
+    icfg = IntegratorConfig(fusion=config.net.variant, kernels=config.kernels, splat_weight=config.splat_weight)
     fusion = _TrainingFusion(forward, config.net.n_samples, config.net.n_tail)
     mapper = Mapper(MapperConfig(map=mcfg, integrator=icfg), load_label_map(), fusion=fusion)
     # the data stream depends on (seed, rank, step): a resumed run continues with fresh scenes

@@ -37,11 +37,12 @@ def _frames(n=3, width=40, height=30, seed=0):
 
 
 def _mapper(kernels, mode="projective", learned=False, label_update="max", dtype="float16", max_blocks=400_000,
-            threads=2, block_size=8, voxel=0.02):
+            threads=2, block_size=8, voxel=0.02, splat_weight="unit"):
     cfg = MapperConfig(map=MapConfig(voxel_size_m=voxel, truncation_m=4 * voxel, block_size=block_size,
                                      storage_dtype=dtype, max_blocks=max_blocks),
                        integrator=IntegratorConfig(kernels=kernels, classic_mode=mode, label_update=label_update,
-                                                   kernel_threads=threads, label_score_max=1.5))
+                                                   kernel_threads=threads, label_score_max=1.5,
+                                                   splat_weight=splat_weight))
     fusion = None
     if learned:
         fusion = NetworkFusion(ProjectiveSdfNet(9, voxel, 4 * voxel), 9, 7)
@@ -80,6 +81,24 @@ def test_kernels_are_bit_identical_to_the_eager_reference(path, label_update):
     assert int(observed.sum()) > 1000
     assert int((vox.labels[observed] > 0).sum()) > 100
     assert int(warp.map.colors.reshape(-1, 3)[warp.map.active_slots()].sum()) > 0
+
+
+@pytest.mark.parametrize("path", ["ray_splat", "learned"])
+def test_density_splat_weights_are_bit_identical_and_count_observations(path):
+    """`splat_weight: "density"`: the kernels equal the eager reference; and where a frame sees a
+    surface, its voxels gain about 1 (they gain (f * voxel / z)**2 < 1 with unit weights here)."""
+    frames = _frames()
+    kw = {"mode": "ray_splat", "learned": False} if path == "ray_splat" else {"learned": True}
+    eager, warp = _run_both(frames, splat_weight="density", **kw)
+    _assert_same_maps(eager, warp)
+    unit = _mapper("warp", **kw)
+    dens = _mapper("warp", splat_weight="density", **kw)
+    unit.integrate(frames[0])
+    dens.integrate(frames[0])
+    near = lambda m: m.map.all_voxels().weights[m.map.all_voxels().values.abs() < 0.5 * 0.02]  # noqa: E731
+    w_unit, w_dens = near(unit), near(dens)
+    assert 0.3 < float(w_dens.median()) < 3.0
+    assert float(w_unit.median()) < 0.5 * float(w_dens.median())
 
 
 @pytest.mark.parametrize("dtype,block_size", [("float32", 8), ("float16", 4)])

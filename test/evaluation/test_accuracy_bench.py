@@ -21,7 +21,11 @@ def test_method_strings():
     assert Method.parse("v1+gt/max@/w.safetensors") == Method("v1", "gt", "/w.safetensors")
     assert Method.parse("splat").label == "tsdf ray_splat" and Method.parse("splat+gt") == Method("splat", "gt")
     assert Method.parse("open3d").label == "open3d VoxelBlockGrid"
-    for bad in ("v4", "tsdf+net/median", "tsdf+pred", "open3d+gt", "open3d/vote", "splat@w.safetensors"):
+    assert Method.parse("v1+net:density@/w.safetensors") == Method("v1", "net", "/w.safetensors", "max", "density")
+    assert Method.parse("v1+net:density").label == "v1 + predicted semantics (density splat weights)"
+    assert Method.parse("splat:unit") == Method("splat")
+    for bad in ("v4", "tsdf+net/median", "tsdf+pred", "open3d+gt", "open3d/vote", "splat@w.safetensors",
+                "tsdf:density", "open3d:unit", "v1:dense"):
         with pytest.raises(ValueError, match="bad method"):
             Method.parse(bad)
 

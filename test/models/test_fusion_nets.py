@@ -209,3 +209,23 @@ def test_network_precision_setting():
         cfg = MapperConfig(map=MapConfig(voxel_size_m=0.01, truncation_m=0.1),
                            integrator=IntegratorConfig(fusion="v1", network_precision=setting))
         assert make_fusion(cfg).precision == dtype
+
+
+def test_a_splat_weight_other_than_the_training_one_is_named_once(caplog):
+    """The shipped nets were trained with unit splat weights; a map with density weights gets one
+    warning per file, and a run config from before the setting reads as unit."""
+    import logging
+
+    from jointfusion_ros.models.checkpoint import trained_splat_weight
+    from jointfusion_ros.training.fusion_trainer import FusionTrainConfig
+
+    assert trained_splat_weight({}) == "unit" and trained_splat_weight({"train_config": {"splat_weight": "density"}}) \
+        == "density"
+    old = FusionTrainConfig().to_json().replace(', "splat_weight": "unit"', "")
+    assert "splat_weight" not in old and FusionTrainConfig.from_json(old).splat_weight == "unit"
+    with caplog.at_level(logging.WARNING, logger="jointfusion"):
+        load_fusion_net("v1", splat_weight="unit")
+        assert "splat_weight" not in caplog.text
+        load_fusion_net("v1", splat_weight="density")
+        load_fusion_net("v1", splat_weight="density")
+    assert caplog.text.count("was trained with splat_weight unit; the map uses density") == 1
