@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jointfusion_ros.core.config import (LABEL_UPDATES, NETWORK_PRECISIONS, SPLAT_WEIGHTS, IntegratorConfig, MapConfig, MapperConfig,
-                                         MeshConfig)
+from jointfusion_ros.core.config import (LABEL_UPDATES, NETWORK_PRECISIONS, SPLAT_WEIGHTS, IntegratorConfig, MapConfig,
+                                         MapperConfig, MeshConfig)
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import MapFileError

@@ -30,6 +30,7 @@ import torch
 from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
+from jointfusion_ros.core.device_cache import FIELDS
 from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs,
                                         integration_result, label_keys, splat_scales)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
@@ -337,20 +338,14 @@ class _Store:
         if cache is not None:
             lines = cache.acquire(m.host_fields(), slots)
             if lines is not None:
-                c = cache.lines
-                return _Store(lines, c["values"].view(-1), c["weights"].view(-1), c["colors"].view(-1),
-                              c["labels"].view(-1), c["scores"].view(-1), None, lines)
+                return _Store(lines, **{name: cache.lines[name].view(-1) for name in FIELDS}, slots=None, lines=lines)
         if m.storage_device == m.compute_device and cache is None:
-            return _Store(slots, m.values.view(-1), m.weights.view(-1), m.colors.view(-1), m.labels.view(-1),
-                          m.scores.view(-1), None)
+            return _Store(slots, **{name: getattr(m, name).view(-1) for name in FIELDS}, slots=None)
         dev = m.compute_device
         idx = slots.to(torch.int64).to(m.storage_device)
-
-        def take(t: torch.Tensor) -> torch.Tensor:
-            return t.index_select(0, idx).to(dev, non_blocking=True).reshape(-1)
-
         rows = torch.arange(slots.shape[0], dtype=torch.int32, device=dev)
-        return _Store(rows, take(m.values), take(m.weights), take(m.colors), take(m.labels), take(m.scores), idx)
+        copies = {name: getattr(m, name).index_select(0, idx).to(dev, non_blocking=True).reshape(-1) for name in FIELDS}
+        return _Store(rows, **copies, slots=idx)
 
     def close(self, block_map: BlockMap) -> None:
         """Mark cached rows dirty, or write copied rows back to the map's storage."""
@@ -361,7 +356,7 @@ class _Store:
         if self.slots is None:
             return
         idx = self.slots
-        for name in ("values", "weights", "colors", "labels", "scores"):
+        for name in FIELDS:
             dst = getattr(m, name)
             dst.index_copy_(0, idx, getattr(self, name).reshape((-1,) + tuple(dst.shape[1:])).to(m.storage_device))
         if m.cache is not None:  # a frame too large for the cache: its lines of these blocks are stale

@@ -221,6 +221,9 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
             p = points[i * n_window + t]
             o = obs[q]
             in_band = band[t]
+            ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
+            if has_scale == 1:
+                ray_w = ray_scale[i]
             b0, l0, f = sample_cell(p, block_size, shift)
             fx = f[0]
             fy = f[1]
@@ -237,9 +240,7 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
                 if ri[0] >= 0 and ri[0] % n_parts == part:
                     a = ri[0] * nv + ri[1]
                     cw = corner_weight(c, fx, fy, fz)
-                    sw = cw
-                    if has_scale == 1:
-                        sw = cw * ray_scale[i]
+                    sw = cw * ray_w
                     wp.atomic_add(acc_w, a, wp.vec2(sw, sw * o))
                     if in_band == 1:
                         if has_color == 1:
