@@ -13,7 +13,7 @@ mapper:
     max_weight: 1000.0  # cap of the accumulated weight per voxel [ro]
     device_cache_blocks: 16384  # CUDA with host storage: blocks kept on the GPU between frames (least recently used out); 0 = copy each frame's blocks both ways [ro]
     map_origin_m: [0.0, 0.0, 0.0]  # world position [x, y, z] of the map's origin [m]: the map is stored relative to it (UTM-sized poses keep full precision); outputs are in world coordinates [ro]
-    fusion: "v1"  # fusion: tsdf (classic) | v1 | v2 | v3 (learned) [ro]
+    fusion: "auto"  # fusion: auto (v1 on CUDA; tsdf on the CPU, where the network cannot keep up with a camera) | tsdf (classic) | v1 | v2 | v3 (learned) [ro]
     checkpoint: ""  # fusion network checkpoint; empty = the shipped weights [ro]
     classic_mode: "projective"  # classic fusion: projective (voxel-projective TSDF, as Open3D and nvblox) | ray_splat (the paper's ray-sample splat) [ro]
     classic_min_support: 5  # projective fusion: neighbours (of 8) within 3 % a depth pixel needs to be fused (drops speckles and flying pixels); 0 = off [ro]

@@ -51,12 +51,20 @@ class MappingPipeline:
         """
         t0 = time.perf_counter()
         frame = self.label(frame)
-        t1 = time.perf_counter()
+        self.last_label_ms = (time.perf_counter() - t0) * 1000.0
+        return self.integrate(frame, lock)
+
+    def integrate(self, frame: Frame, lock: AbstractContextManager | None = None) -> IntegrationResult:
+        """Integrate a frame labelled already (`label`) inside `lock`; the node labels the next
+        frame on another thread meanwhile.
+
+        Raises:
+            MapRangeError: the camera is outside the map's coordinate range.
+        """
+        t0 = time.perf_counter()
         with lock if lock is not None else nullcontext():
-            t2 = time.perf_counter()
-            result = self.mapper.integrate(frame)
-        self.last_label_ms, self.last_lock_wait_ms = (t1 - t0) * 1000.0, (t2 - t1) * 1000.0
-        return result
+            self.last_lock_wait_ms = (time.perf_counter() - t0) * 1000.0
+            return self.mapper.integrate(frame)
 
 
 def build_segmenter(seg_checkpoint: str | None = None, device: str = "cpu", flip: bool = True) -> object:

@@ -72,11 +72,12 @@ def test_bench_integrate_prints_a_table():
            "--min-weight", "0.5", "--truncation", "0.16", "--samples", "3000", "--quiet")
     assert r.returncode == 0, r.stderr
     rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| 32x24")]
-    assert [row[2].strip() for row in rows] == ["projective", "projective_unfiltered", "ray_splat", "extract+integrate"]
+    assert [row[2].strip() for row in rows] == ["projective", "projective_unfiltered", "projective_rgbd", "ray_splat",
+                                                "extract+integrate"]
     for row in rows:
         assert float(row[8]) > 0  # total ms
     # the classic modes' meshes are scored against the scene's ground truth (F@2cm of 4 cm voxels)
-    assert all(0.0 < float(row[12]) <= 100.0 for row in rows[:3])
+    assert all(0.0 < float(row[12]) <= 100.0 for row in rows[:4])
 
 
 def test_bench_integrate_peer_open3d_runs_or_says_what_to_install():

@@ -13,6 +13,7 @@ ground truth on the seen surface (DESIGN.md §4.4).
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 from dataclasses import dataclass, field
 
@@ -31,7 +32,7 @@ from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.resources import load_label_map
 
 STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "total_ms")
-MODES = ("projective", "projective_unfiltered", "ray_splat", "extract+integrate")
+MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate")
 BENCH_WINDOW = 9  # samples per ray extracted and integrated by the stand-in network: the shipped v1's 9 of 9
 
 
@@ -139,7 +140,10 @@ def _run_ours(mode: str, kernels: str, scene: _Scene, s: IntegrateBenchSettings,
               size: str) -> BenchRow:
     mapper = _mapper(mode, kernels, s)
     mapper.integrator.warm_up()
-    results = [mapper.integrate(f) for f in scene.frames]
+    frames = scene.frames
+    if mode == "projective_rgbd":  # depth and colour only, the inputs Open3D's integration takes
+        frames = [dataclasses.replace(f, labels=None, confidence=None) for f in frames]
+    results = [mapper.integrate(f) for f in frames]
     timed = results[s.warmup:] or results
     med = {k: statistics.median(getattr(r.timings, k) for r in timed) for k in STAGES}
     label = mode if kernels == "warp" else f"{mode} (eager)"

@@ -244,28 +244,47 @@ class FrameDispatcher:
             return None
         return frame
 
-    def integrate(self, s: FrameArrays, lock: AbstractContextManager | None = None,
-                  catch_all: bool = True) -> IntegrationResult | None:
-        """Label and integrate one frame (the mapper under `lock`); None (counted) when it is lost.
+    def label(self, s: FrameArrays, catch_all: bool = True) -> Frame | None:
+        """The checked frame with the segmenter's labels; None (counted) when it is lost.
 
-        `catch_all`: any integration failure is a counted drop (the node: never lose the map or the
-        node to one bad frame); else only a frame outside the map's range is.
+        `catch_all`: a segmenter failure is a counted drop (the node); else it is raised.
         """
         frame = self.frame_of(s)
         if frame is None:
             return None
         try:
-            result = self.pipeline.process(frame, lock)
+            return self.pipeline.label(frame)
+        except Exception as exc:
+            if not catch_all:
+                raise
+            self.drop("integration_error", f"frame {s.stamp_ns} failed to be labelled: {exc}")
+            return None
+
+    def integrate_labelled(self, frame: Frame, lock: AbstractContextManager | None = None,
+                           catch_all: bool = True) -> IntegrationResult | None:
+        """Integrate a frame from `label` (the mapper under `lock`); None (counted) when it is lost.
+
+        `catch_all`: any integration failure is a counted drop (the node: never lose the map or the
+        node to one bad frame); else only a frame outside the map's range is.
+        """
+        try:
+            result = self.pipeline.integrate(frame, lock)
         except MapRangeError as exc:
             self.drop("out_of_range", f"dropped frame: {exc}")
             return None
         except Exception as exc:
             if not catch_all:
                 raise
-            self.drop("integration_error", f"frame {s.stamp_ns} failed to integrate: {exc}")
+            self.drop("integration_error", f"frame {frame.stamp_ns} failed to integrate: {exc}")
             return None
         self.integrated += 1
         return result
+
+    def integrate(self, s: FrameArrays, lock: AbstractContextManager | None = None,
+                  catch_all: bool = True) -> IntegrationResult | None:
+        """`label`, then `integrate_labelled` (one thread; replay)."""
+        frame = self.label(s, catch_all)
+        return None if frame is None else self.integrate_labelled(frame, lock, catch_all)
 
     def reset(self) -> None:
         """Forget the synchroniser's timelines and the pose filter's last pose (`~/reset`)."""

@@ -33,6 +33,7 @@ class MeshPublisher:
         self.subscribers = 0
         self.version = 0  # the mesh version this stream has published
         self.full_resend = False
+        self.messages = 0  # MarkerArray messages published
 
     def request_resend(self) -> None:
         self.full_resend = True
@@ -76,4 +77,5 @@ class MeshPublisher:
         raw = cdr.mesh_marker_array_cdr(update.updated, update.removed, self.marker_ids.known(), stamp_ns,
                                         self.frame_id, origin_m=tuple(mapper.origin_m))
         self.publisher.publish(raw)
+        self.messages += 1
         return len(update.updated) + len(update.removed)

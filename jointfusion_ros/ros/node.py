@@ -1,7 +1,9 @@
 """The `mapper` ROS 2 node: a thin adapter around `jointfusion_ros.core.Mapper`.
 
-Callbacks convert a message, hand it to the synchroniser and return; a worker thread runs
-`mapper.integrate(frame)`; timers publish what the mapper holds. DESIGN.md §4.3 is the interface.
+Callbacks convert a message, hand it to the synchroniser and return; two worker threads form a
+pipeline, one labelling frame N + 1 (the frame's checks, the segmenter) while the other runs
+`mapper.integrate(frame)` on frame N; timers publish what the mapper holds. DESIGN.md §4.3 is the
+interface.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from jointfusion_ros.core.frame import FrameArrays
+from jointfusion_ros.core.frame import Frame, FrameArrays
 from jointfusion_ros.core.mapper import points_of, weld_chunks
 from jointfusion_ros.core.occupancy import occupancy_grid_from, occupancy_snapshot
 from jointfusion_ros.outputs import check_output_dir, write_outputs
@@ -53,6 +55,15 @@ MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durabili
 # mapper lock, then `StageTimings`
 STAGES = ("label", "lock_wait", "prepare", "allocate", "extract", "fuse", "integrate")
 LOSSLESS_QUEUE = 1000  # synchroniser buffers with queue_policy all [messages per input]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Labelled:
+    """A frame the label stage handed to the integration stage."""
+
+    frame: Frame
+    received: float  # time.monotonic() when its depth image arrived
+    label_s: float  # what labelling took
 
 
 class StartupError(RuntimeError):
@@ -100,8 +111,12 @@ class MapperNode(Node):
                                         world_frame=self.p.world_frame, warn=self.get_logger().warning, deferred=True)
         self.sync = sync
         self.started_wall = time.monotonic()
+        # two stages on two threads: one labels frame N + 1 (decoding checks, the segmenter) while
+        # the other integrates frame N; with the latest policy each queue keeps only its newest
         self.work: collections.deque[tuple[FrameArrays, float]] = collections.deque()
-        self.work_cv = threading.Condition()
+        self.labelled: collections.deque[_Labelled] = collections.deque()
+        self.busy = {"label": False, "integrate": False}  # a frame taken from a queue, not handed on yet
+        self.work_cv = threading.Condition()  # guards both queues and `busy`
         self.stop = threading.Event()
         self.receipt_wall: dict[int, float] = {}
         self.frame_times: collections.deque[float] = collections.deque(maxlen=50)
@@ -157,13 +172,16 @@ class MapperNode(Node):
         self.create_service(Trigger, "~/resend_mesh", self._on_resend, callback_group=services)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self.worker = threading.Thread(target=self._work_loop, name="jointfusion-integrate", daemon=True)
-        self.worker.start()
+        self.workers = [threading.Thread(target=self._label_loop, name="jointfusion-label", daemon=True),
+                        threading.Thread(target=self._work_loop, name="jointfusion-integrate", daemon=True)]
+        for worker in self.workers:
+            worker.start()
         precision = getattr(self.mapper.fusion, "precision", None)
-        network = "" if precision is None else f", {self.p.fusion} network in {str(precision).replace('torch.', '')}"
+        fusion = config.integrator.fusion + (" (fusion auto)" if self.p.fusion == "auto" else "")
+        network = "" if precision is None else f", network in {str(precision).replace('torch.', '')}"
         self.get_logger().info(
             f"mapping {self.p.depth_topic} + {self.p.pose_topic} at {config.map.voxel_size_m * 100:.1f} cm voxels "
-            f"on {config.map.device} ({self.p.queue_policy} policy{network})")
+            f"on {config.map.device} with {fusion} ({self.p.queue_policy} policy{network})")
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -225,38 +243,73 @@ class MapperNode(Node):
                     self.work.popleft()
                     self.dispatch.drops["backlog"] += 1
                 self.work.append((s, self.receipt_wall.pop(s.stamp_ns, time.monotonic())))
-                self.work_cv.notify()
+                self.work_cv.notify_all()
 
-    # ------------------------------------------------------------------ worker
-    def _work_loop(self) -> None:
-        while not self.stop.is_set():
-            with self.work_cv:
-                while not self.work and not self.stop.is_set():
-                    self.work_cv.wait(timeout=0.2)
-                if self.stop.is_set():
-                    return
-                s, received = self.work.popleft()
-            t0 = time.monotonic()
-            result = self.dispatch.integrate(s, self.lock)
-            if result is None:  # dropped and counted
+    # ------------------------------------------------------------------ workers
+    def _take(self, queue: collections.deque, stage: str) -> Any:
+        """The next item of `queue` (waiting for one), or None once the node stops."""
+        with self.work_cv:
+            while not queue and not self.stop.is_set():
+                self.work_cv.wait(timeout=0.2)
+            if self.stop.is_set():
+                return None
+            self.busy[stage] = True
+            return queue.popleft()
+
+    def _done(self, stage: str) -> None:
+        with self.work_cv:
+            self.busy[stage] = False
+            self.work_cv.notify_all()
+
+    def _label_loop(self) -> None:
+        while (item := self._take(self.work, "label")) is not None:
+            s, received = item
+            try:
+                t0 = time.monotonic()
+                frame = self.dispatch.label(s)  # failures are counted drops
+                label_s = time.monotonic() - t0
+                if frame is None:
+                    self._flush_log()
+                    continue
+                with self.work_cv:
+                    if self.p.queue_policy == "latest" and self.labelled:
+                        self.dispatch.drops["backlog"] += len(self.labelled)
+                        self.labelled.clear()
+                    self.labelled.append(_Labelled(frame, received, label_s))
+            except Exception as exc:  # never lose the stage (and with it every later frame) to one frame
+                self.dispatch.drop("integration_error", f"frame {s.stamp_ns} failed before integration: {exc}")
                 self._flush_log()
-                continue
-            done = time.monotonic()
-            t = result.timings
-            self.stage_ms.append((self.pipeline.last_label_ms, self.pipeline.last_lock_wait_ms, t.prepare_ms,
-                                  t.allocate_ms, t.extract_ms, t.fuse_ms, t.integrate_ms))
-            self.frame_times.append(done - t0)
-            self.latencies_ms.append((done - received) * 1000.0)
+            finally:
+                self._done("label")
+
+    def _work_loop(self) -> None:
+        while (item := self._take(self.labelled, "integrate")) is not None:
+            try:
+                t0 = time.monotonic()
+                result = self.dispatch.integrate_labelled(item.frame, self.lock)
+                if result is None:  # dropped and counted
+                    self._flush_log()
+                    continue
+                done = time.monotonic()
+                t = result.timings
+                self.stage_ms.append((item.label_s * 1000.0, self.pipeline.last_lock_wait_ms, t.prepare_ms,
+                                      t.allocate_ms, t.extract_ms, t.fuse_ms, t.integrate_ms))
+                # the pipeline's pace: its slower stage
+                self.frame_times.append(max(done - t0, item.label_s))
+                self.latencies_ms.append((done - item.received) * 1000.0)
+            finally:
+                self._done("integrate")
 
     def wait_idle(self, timeout_s: float) -> bool:
-        """Block until the work queue is empty (used at shutdown)."""
+        """Block until both queues are empty and no frame is in flight (used at shutdown)."""
         end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            with self.work_cv:
-                if not self.work:
-                    return True
-            time.sleep(0.02)
-        return False
+        with self.work_cv:
+            while self.work or self.labelled or any(self.busy.values()):
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self.work_cv.wait(timeout=min(left, 0.05))
+        return True
 
     # ------------------------------------------------------------------ outputs
     def _guarded(self, fn: Callable[[], None]) -> Callable[[], None]:
@@ -320,7 +373,7 @@ class MapperNode(Node):
             "frames_dropped": sum(drops.values()),
             "blocks_allocated": self.mapper.map.n_blocks,
             "map_bytes": self.mapper.map.storage_bytes,
-            "queue_length": len(self.work),
+            "queue_length": len(self.work) + len(self.labelled),
             "mesh_backlog_chunks": self.mapper.mesh.backlog,
         }
         cache = self.mapper.map.cache
@@ -401,10 +454,16 @@ class MapperNode(Node):
         self.stop.set()
         with self.work_cv:
             self.work_cv.notify_all()
-        self.worker.join(timeout=10.0)
+        for worker in self.workers:
+            worker.join(timeout=10.0)
         drops = self.all_drops()
         print(f"[mapper] {self.integrated} frames integrated, {sum(drops.values())} dropped "
               f"({', '.join(f'{k}: {v}' for k, v in sorted(drops.items())) or 'none'})", file=sys.stderr)
+        print(f"[mapper] {self.mesh_stream.messages} mesh marker messages published", file=sys.stderr)
+        if self.stage_ms:  # where the last 50 frames' time went, as /diagnostics reports it
+            columns = list(zip(*self.stage_ms))
+            print("[mapper] median stage ms: " + ", ".join(f"{name} {statistics.median(c):.1f}"
+                                                         for name, c in zip(STAGES, columns)), file=sys.stderr)
         if self.p.save_on_shutdown:
             out = self.save()
             print(f"[mapper] map saved to {out.resolve()}", file=sys.stderr)

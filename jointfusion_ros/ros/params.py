@@ -45,7 +45,8 @@ class NodeParams:
           "origin [m]: the map is stored relative to it (UTM-sized poses keep full precision); outputs are in "
           "world coordinates", True)
     # fusion
-    fusion: str = _param("v1", "fusion: tsdf (classic) | v1 | v2 | v3 (learned)", True)
+    fusion: str = _param("auto", "fusion: auto (v1 on CUDA; tsdf on the CPU, where the network cannot keep up with a "
+          "camera) | tsdf (classic) | v1 | v2 | v3 (learned)", True)
     checkpoint: str = _param("", "fusion network checkpoint; empty = the shipped weights", True)
     classic_mode: str = _param("projective", "classic fusion: projective (voxel-projective TSDF, as Open3D and nvblox) | "
           "ray_splat (the paper's ray-sample splat)", True)
@@ -126,8 +127,19 @@ PARAMS: tuple[Param, ...] = tuple(Param(f.name, _ros_default(f.default), f.metad
                                         f.metadata["read_only"]) for f in dataclasses.fields(NodeParams))
 
 
+def resolved_fusion(fusion: str, device: str) -> str:
+    """The fusion mode `fusion` names on `device`: "auto" is the learned v1 on CUDA and projective
+    classic fusion ("tsdf") on the CPU. On 2 CPU cores v1 with the segmenter takes about 0.45 s a
+    frame, so the node fed a 5 Hz camera integrates 40 % of the frames and its mesh scores lower
+    than classic fusion's from 80 % of them (README, *The node in real time*)."""
+    if fusion != "auto":
+        return fusion
+    return "v1" if str(device).startswith("cuda") else "tsdf"
+
+
 def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
-    """Build the core configuration from parameter values (missing ones take defaults)."""
+    """Build the core configuration from parameter values (missing ones take defaults; `fusion`
+    "auto" resolved for the device, `resolved_fusion`)."""
     v = {p.name: values.get(p.name, p.default) for p in PARAMS}
     return MapperConfig(
         map=MapConfig(
@@ -143,7 +155,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             device_cache_blocks=int(v["device_cache_blocks"]),
         ),
         integrator=IntegratorConfig(
-            fusion=str(v["fusion"]),
+            fusion=resolved_fusion(str(v["fusion"]), str(v["device"])),
             classic_mode=str(v["classic_mode"]),
             classic_min_support=int(v["classic_min_support"]),
             classic_distance=str(v["classic_distance"]),
@@ -246,6 +258,8 @@ def validate(values: dict[str, Any]) -> NodeParams:
 
     if "device" in values and not re.fullmatch(r"cpu|cuda(:\d+)?", str(values["device"])):
         raise ValueError(f"device must be cpu, cuda or cuda:N, got {values['device']!r}")
+    if values.get("fusion", NodeParams.fusion) == "auto" and str(values.get("checkpoint", "")).strip():
+        raise ValueError("checkpoint needs fusion set to the checkpoint's variant (v1, v2 or v3), not auto")
     params = NodeParams(**{p.name: values[p.name] for p in PARAMS if p.name in values})
     params.mapper_config()
     return params

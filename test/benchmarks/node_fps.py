@@ -7,7 +7,7 @@ Default: plays a synthetic room bag into the node (queue policy `all`, reliable 
 the node takes it, and times from the first published message to the last frame integrated
 (reported by /diagnostics); then replays the same bag offline.
 
-`--realtime`: the node with every default (learned v1, its own segmenter, queue policy `latest`,
+`--realtime`: the node with every default (fusion auto: projective classic on a CPU, its own segmenter, queue policy `latest`,
 mesh markers at 1 Hz) fed BAG at its recorded rate (`jointfusion play`, rate 1): the share of the
 bag's frames it integrates, the drops, the latency and the mesh messages received.
 
@@ -40,6 +40,8 @@ def main() -> int:
     ap.add_argument("--mesh-rate", type=float, default=1.0, help="node mesh_rate_hz (0 = no meshing)")
     ap.add_argument("--realtime", action="store_true", help="node defaults, BAG played at its own rate")
     ap.add_argument("--bag", default=None, help="--realtime: the bag to play (frames = its depth images)")
+    ap.add_argument("--gt", default=None, help="--realtime: score the node's saved mesh against this ground truth "
+                    "(`jointfusion eval`; the scene's gt_mesh.ply)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="--realtime: a node parameter other than its default (e.g. fusion=tsdf); repeatable")
     args = ap.parse_args()
@@ -94,6 +96,8 @@ def realtime(args: argparse.Namespace) -> int:
     listener = Listener(domain)
     listener.subscribe_outputs()
     params: dict[str, object] = {"diagnostics_rate_hz": 10.0}
+    if args.gt:  # the map as the node holds it at the end, saved on SIGINT
+        params.update({"output_dir": str(tmp / "map"), "save_on_shutdown": True})
     for item in args.set:
         name, _, value = item.partition("=")
         params[name] = value
@@ -123,7 +127,25 @@ def realtime(args: argparse.Namespace) -> int:
           f"{diag.get('frames_dropped')} dropped; processing {diag.get('processing_fps')} frames/s, latency median "
           f"{diag.get('latency_ms_median')} ms; {listener.mesh_msgs} mesh messages received")
     print(f"diagnostics: {json.dumps(diag)}")
+    published = re.search(r"\[mapper\] (\d+) mesh marker messages published", log)
+    print(f"node: {published.group(1) if published else '-'} mesh marker messages published "
+          f"in {t_play + 8.0:.0f} s (bag and wind-down)")
+    stages = re.search(r"\[mapper\] median stage ms: (.*)", log)
+    print(f"node stages (median ms): {stages.group(1) if stages else '-'}")
+    if args.gt:
+        return score_saved_mesh(tmp / "map" / "mesh.ply", Path(args.gt))
     return 0
+
+
+def score_saved_mesh(mesh: Path, gt: Path) -> int:
+    """`jointfusion eval` of the node's saved mesh (F-scores, and mIoU when the ground truth has labels)."""
+    if not mesh.is_file():
+        print(f"the node saved no mesh at {mesh}")
+        return 1
+    out = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "eval", "--gt", str(gt), str(mesh)],
+                         capture_output=True, text=True)
+    print("node mesh (jointfusion eval):\n" + out.stdout.rstrip() + (("\n" + out.stderr.rstrip()) if out.returncode else ""))
+    return out.returncode
 
 
 if __name__ == "__main__":

@@ -139,9 +139,9 @@ def test_the_saved_map_scores_as_the_offline_replay(room, played, tmp_path):
 
 
 def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
-    """semantics:=net with the shipped light weights (and label_update:=vote): a generated test
-    scene without label images comes out as a labelled mesh and point cloud, mostly with the right
-    classes."""
+    """semantics:=net with the shipped light weights (and fusion:=v1, label_update:=vote): a
+    generated test scene without label images comes out as a labelled mesh and point cloud, mostly
+    with the right classes; the segmenter labels each frame on its own thread, beside integration."""
     from scipy.spatial import cKDTree
 
     from jointfusion_ros.data.bags import write_bag
@@ -149,7 +149,8 @@ def test_the_node_labels_the_map_with_its_own_segmenter(tmp_path):
 
     frames, gt = scene_frames(seed=100, n=10, size=128)
     bag = write_bag(tmp_path / "scene", frames)
-    params = dict(BASE, queue_policy="all", semantics="net", label_update="vote")  # the rule the others do not use
+    # the learned fusion (auto picks classic fusion on a CPU) and the label rule the others do not use
+    params = dict(BASE, fusion="v1", queue_policy="all", semantics="net", label_update="vote")
     with _node_playing(tmp_path, params, bag, 1.0) as (_, node, listener):
         assert _wait_integrated(listener, 10), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
         listener.points = None

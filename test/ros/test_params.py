@@ -35,3 +35,19 @@ def test_values_are_coerced_and_checked():
         with pytest.raises(ValueError, match=message):
             validate(coerce(bad))
     assert unknown_names(["voxel_sise_m", "map_origin_m"]) == ["voxel_sise_m (did you mean voxel_size_m?)"]
+
+
+def test_fusion_auto_is_learned_on_cuda_and_projective_classic_on_the_cpu():
+    from jointfusion_ros.ros.params import resolved_fusion
+
+    assert NodeParams().fusion == "auto"
+    assert validate({}).mapper_config().integrator.fusion == "tsdf"  # the default device is the CPU
+    assert resolved_fusion("auto", "cpu") == "tsdf"
+    assert resolved_fusion("auto", "cuda") == resolved_fusion("auto", "cuda:1") == "v1"
+    for named in ("tsdf", "v1", "v2", "v3"):
+        assert resolved_fusion(named, "cpu") == resolved_fusion(named, "cuda") == named
+        assert validate({"fusion": named}).mapper_config().integrator.fusion == named
+    with pytest.raises(ValueError, match="checkpoint needs fusion set"):
+        validate({"checkpoint": "/data/my_v3.safetensors"})
+    with pytest.raises(ValueError, match="fusion"):
+        validate({"fusion": "v4"})
