@@ -182,6 +182,8 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
         log = node.stop(sig=signal.SIGTERM)
     assert node.proc.returncode == 0
     assert "frames integrated" in log and (tmp_path / "o" / "map.npz").is_file()  # saved on SIGTERM
+    assert "with tsdf (fusion auto)" in log  # the default on a CPU: projective classic fusion
+    assert "mesh marker messages published" in log and "median stage ms: label" in log
     # a saved map is loaded at start, and mapping goes on from it
     with np.load(tmp_path / "o" / "map.npz") as saved:
         blocks = saved["block_coords"].shape[0]
