@@ -419,7 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     integ.add_argument("--min-weight", type=float, default=2.0, help="outlier threshold of the meshes (default: 2)")
     integ.add_argument("--modes", nargs="+", default=list(INTEGRATE_MODES), choices=list(INTEGRATE_MODES),
                        help="our modes (default: all; projective_unfiltered: without the depth support filter; "
-                            "projective_rgbd: depth and colour only, the inputs Open3D takes, no labels)")
+                            "projective_rgbd: depth and colour only, the inputs Open3D takes, no labels; "
+                            "extract+integrate / extract+per_voxel: learned fusion's extraction with a stand-in "
+                            "network, then the splat / splat_weight projective)")
     integ.add_argument("--eager", action="store_true", help="also time the eager PyTorch reference of each mode")
     integ.add_argument("--peer", default=None, choices=["open3d"],
                        help="also run Open3D's VoxelBlockGrid on the same frames (needs open3d-cpu==0.19.0)")

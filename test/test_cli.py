@@ -73,7 +73,7 @@ def test_bench_integrate_prints_a_table():
     assert r.returncode == 0, r.stderr
     rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| 32x24")]
     assert [row[2].strip() for row in rows] == ["projective", "projective_unfiltered", "projective_rgbd", "ray_splat",
-                                                "extract+integrate"]
+                                                "extract+integrate", "extract+per_voxel"]
     for row in rows:
         assert float(row[8]) > 0  # total ms
     # the classic modes' meshes are scored against the scene's ground truth (F@2cm of 4 cm voxels)

@@ -17,7 +17,7 @@ COLOR_MODES = ("label", "rgb")
 CLASSIC_MODES = ("projective", "ray_splat")
 KERNEL_BACKENDS = ("warp", "eager")
 NETWORK_PRECISIONS = ("float32", "bfloat16", "auto")
-SPLAT_WEIGHTS = ("unit", "density")
+SPLAT_WEIGHTS = ("unit", "density", "projective")
 SPLAT_SCALE_MAX = 16.0  # cap of the "density" splat weight scale (rays 4x sparser than voxels)
 
 
@@ -150,7 +150,11 @@ class IntegratorConfig:
             `SPLAT_SCALE_MAX`, so that a frame adds about 1 to every voxel it observes, as
             projective fusion does, whatever the range). Measured (README): "density" lifts the
             shipped v1 by 7.7 points of F@1cm at 24 frames (recall) and loses 2.4 at 60 and 7.5 at
-            150 (precision), so "unit" stays the default.
+            150 (precision), so "unit" stays the default. "projective": no splat; every voxel of
+            the frame's blocks is projected to its nearest pixel and takes that pixel's ray
+            observation interpolated at its position along the ray, where it lies inside the
+            observation window, weight 1 per frame (as projective classic fusion; no scatter
+            collisions, so one kernel pass replaces the splat and the apply pass).
         label_score_max: the vote score is clamped here, so that old evidence can be outvoted.
             Under "vote" the stored score (the confidence of meshes and points) is the vote
             margin, not a probability.

@@ -215,8 +215,11 @@ class EagerIntegrator:
             obs = fusion.observations(rays.n, inputs, cos).to(dev)
             t4 = time.perf_counter()
             n_int = fusion.n_integrate
-            scale = splat_scales(frame, rays, mcfg.voxel_size_m) if cfg.splat_weight == "density" else None
-            self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws, scale)
+            if cfg.splat_weight == "projective":
+                self._integrate_profiles(frame, rays, offsets[:n_int], obs, layout, ws)
+            else:
+                scale = splat_scales(frame, rays, mcfg.voxel_size_m) if cfg.splat_weight == "density" else None
+                self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws, scale)
         t5 = time.perf_counter()
         return integration_result(frame, rays.n, layout.n_rows, alloc_new, alloc_evicted, self.map.n_blocks,
                                   (t0, t1, t2, t3, t4, t5))
@@ -312,17 +315,20 @@ class EagerIntegrator:
             seen = torch.nonzero(acc.sem_key >= 0, as_tuple=True)[0]
             L[seen], S[seen] = apply_label_rule(L[seen], S[seen], acc.sem_key[seen], self.config)
 
-    def _integrate_projective(self, frame: Frame, layout: PaddedLayout, ws: WorkingSet) -> None:
-        """Voxel-projective TSDF fusion of every voxel of the working set (the kernel's reference)."""
-        mcfg, cfg = self.map.config, self.config
-        dev = ws.values.device
-        b, vs, trunc = mcfg.block_size, mcfg.voxel_size_m, mcfg.truncation_m
+    def _project_voxels(self, frame: Frame, layout: PaddedLayout
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every voxel of the working set projected to its nearest pixel (the kernels' float32
+        operations): (V, 3) voxel coordinates relative to the camera's voxel, (V,) camera z in
+        metres, (V,) flat pixel index (clamped into the image) and (V,) whether it is in the image."""
+        mcfg = self.map.config
+        dev = layout.coords.device
+        b, vs = mcfg.block_size, mcfg.voxel_size_m
         g = torch.arange(b, device=dev)
         local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
         vox = (layout.coords[:, None, :] * b + local[None]).reshape(-1, 3)
         cam = ProjectiveCamera.from_frame(frame, vs)
-        rel = (vox - torch.tensor(cam.origin_vox, device=dev)).to(torch.float32) * vs - torch.tensor(
-            cam.origin_frac_m, dtype=torch.float32, device=dev)
+        q = (vox - torch.tensor(cam.origin_vox, device=dev)).to(torch.float32)
+        rel = q * vs - torch.tensor(cam.origin_frac_m, dtype=torch.float32, device=dev)
         R = torch.tensor(cam.R_C_W, dtype=torch.float32, device=dev)
         x, y, z = rel[:, 0], rel[:, 1], rel[:, 2]
         pc = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z for r in range(3)]
@@ -334,6 +340,14 @@ class EagerIntegrator:
         h, w = frame.height, frame.width
         inside = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
         pix = (v.clamp(0, h - 1) * w + u.clamp(0, w - 1)).to(torch.int64)
+        return q, zc, pix, inside
+
+    def _integrate_projective(self, frame: Frame, layout: PaddedLayout, ws: WorkingSet) -> None:
+        """Voxel-projective TSDF fusion of every voxel of the working set (the kernel's reference)."""
+        mcfg, cfg = self.map.config, self.config
+        dev = ws.values.device
+        vs, trunc = mcfg.voxel_size_m, mcfg.truncation_m
+        _, zc, pix, inside = self._project_voxels(frame, layout)
         depth = frame.depth_m.to(dev).reshape(-1)[pix]
         sdf = depth - zc
         upd = inside & (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m) & (sdf >= -trunc)
@@ -343,19 +357,73 @@ class EagerIntegrator:
         w_old = W[idx]
         w_new = w_old + 1.0
         near = sdf.abs() <= self.label_band_vox * vs
-        if frame.rgb is not None:
-            C = ws.colors.view(-1, 3)
-            ci = idx[near]
-            rgb = frame.rgb.to(dev).reshape(-1, 3)[pix[near]].to(torch.float32)
-            C[ci] = ((w_old[near][:, None] * C[ci] + rgb) / w_new[near][:, None]).round().clamp(0, 255)
+        self._pixel_semantics(frame, ws, idx[near], pix[near], w_old[near], w_new[near])
         V[idx] = (w_old * V[idx] + sdf.clamp_max(trunc)) / w_new
         W[idx] = w_new.clamp_max(mcfg.max_weight)
-        if frame.labels is not None and frame.confidence is not None:
-            li, lp = idx[near], pix[near]
-            key = label_keys(frame.labels.to(dev).reshape(-1)[lp], frame.confidence.to(dev).reshape(-1)[lp])
-            L, S = ws.labels.view(-1), ws.scores.view(-1)
-            L[li], S[li] = apply_label_rule(L[li], S[li], key, cfg)
         self.map.scatter(_without_void_row(ws))
+
+    def _pixel_semantics(self, frame: Frame, ws: WorkingSet, idx: torch.Tensor, pix: torch.Tensor,
+                         w_old: torch.Tensor, w_new: torch.Tensor) -> None:
+        """Colour (running average) and the label rule of voxels `idx` from pixels `pix`."""
+        dev = ws.values.device
+        if frame.rgb is not None:
+            C = ws.colors.view(-1, 3)
+            rgb = frame.rgb.to(dev).reshape(-1, 3)[pix].to(torch.float32)
+            C[idx] = ((w_old[:, None] * C[idx] + rgb) / w_new[:, None]).round().clamp(0, 255)
+        if frame.labels is not None and frame.confidence is not None:
+            key = label_keys(frame.labels.to(dev).reshape(-1)[pix], frame.confidence.to(dev).reshape(-1)[pix])
+            L, S = ws.labels.view(-1), ws.scores.view(-1)
+            L[idx], S[idx] = apply_label_rule(L[idx], S[idx], key, self.config)
+
+    def _integrate_profiles(self, frame: Frame, rays: Rays, offsets: torch.Tensor, obs: torch.Tensor,
+                            layout: PaddedLayout, ws: WorkingSet) -> None:
+        """Ray observations fused per voxel (`splat_weight: "projective"`, the kernel's reference):
+        each voxel of the working set takes the observation of its pixel's ray, interpolated at
+        its position along the ray, where that lies inside the observation window; weight 1."""
+        mcfg = self.map.config
+        dev = ws.values.device
+        n, n_obs = obs.shape
+        first, step = profile_window(offsets)
+        q, _, pix, inside = self._project_voxels(frame, layout)
+        ray_of_pixel = torch.full((frame.height * frame.width,), -1, dtype=torch.int64, device=dev)
+        ray_of_pixel[rays.pixel_index] = torch.arange(n, device=dev)
+        ray = torch.where(inside, ray_of_pixel[pix], torch.full_like(pix, -1))
+        idx = torch.nonzero(ray >= 0, as_tuple=True)[0]
+        ray, pix = ray[idx], pix[idx]
+        centres = profile_centres(rays, ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m), mcfg.voxel_size_m)
+        d = q[idx] - centres[ray]
+        e = rays.dirs_W[ray]
+        along = d[:, 0] * e[:, 0] + d[:, 1] * e[:, 1] + d[:, 2] * e[:, 2]
+        t = (along - first) / step
+        keep = (t >= 0) & (t <= n_obs - 1)
+        idx, ray, pix, along, t = idx[keep], ray[keep], pix[keep], along[keep], t[keep]
+        j = torch.floor(t).to(torch.int64).clamp_max(n_obs - 2)
+        fr = t - j.to(torch.float32)
+        o = obs[ray, j] * (1.0 - fr) + obs[ray, j + 1] * fr
+        W, V = ws.weights.view(-1), ws.values.view(-1)
+        w_old = W[idx]
+        w_new = w_old + 1.0
+        near = along.abs() <= self.label_band_vox
+        self._pixel_semantics(frame, ws, idx[near], pix[near], w_old[near], w_new[near])
+        V[idx] = (w_old * V[idx] + o) / w_new
+        W[idx] = w_new.clamp_max(mcfg.max_weight)
+        self.map.scatter(_without_void_row(ws))
+
+
+def profile_window(offsets_vox: torch.Tensor) -> tuple[float, float]:
+    """(first offset, spacing) of an evenly spaced observation window of at least 2 samples."""
+    o = offsets_vox.detach().to("cpu", torch.float64)
+    steps = o[1:] - o[:-1] if o.numel() > 1 else o[:0]
+    if o.numel() < 2 or not bool(torch.all(steps > 0)) or float(steps.max() - steps.min()) > 1e-6:
+        raise ValueError(f"per-voxel integration needs evenly spaced offsets (2 or more), got {o.tolist()}")
+    return float(o[0]), float(steps[0])
+
+
+def profile_centres(rays: Rays, cam: ProjectiveCamera, voxel_size_m: float) -> torch.Tensor:
+    """(N, 3) float32 measured points in voxel units relative to the camera's voxel `cam.origin_vox`
+    (computed in float64, so precise however far the map is from the world origin)."""
+    origin = torch.tensor(cam.origin_vox, dtype=torch.float64, device=rays.points_W.device)
+    return (rays.points_W.to(torch.float64) / voxel_size_m - origin).to(torch.float32).contiguous()
 
 
 @dataclass(frozen=True)

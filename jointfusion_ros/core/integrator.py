@@ -32,7 +32,7 @@ from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
 from jointfusion_ros.core.device_cache import FIELDS
 from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs,
-                                        integration_result, label_keys, splat_scales)
+                                        integration_result, label_keys, profile_centres, profile_window, splat_scales)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
@@ -193,8 +193,11 @@ class Integrator:
                 cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
                 obs = fusion.observations(rays.n, inputs, cos).to(dev, torch.float32).contiguous()
                 t4 = time.perf_counter()
-                self._splat_and_apply(frame, rays, points, points_wp, offsets, fusion.n_integrate, obs, blocks,
-                                      store)
+                if self.config.splat_weight == "projective":
+                    self._integrate_profiles(frame, rays, offsets[:fusion.n_integrate], obs, blocks, store)
+                else:
+                    self._splat_and_apply(frame, rays, points, points_wp, offsets, fusion.n_integrate, obs, blocks,
+                                          store)
         except BaseException:
             self._acc.discard()
             if store.lines is not None:  # as in place: what the kernels wrote stays (and reaches the host)
@@ -287,6 +290,33 @@ class Integrator:
                   [self.map.config.block_size, store.row_slot, store.values, store.weights,
                    store.colors, store.labels, store.scores, self.map.config.max_weight,
                    int(cfg.label_update == "vote"), cfg.label_score_max, int(has_color), int(has_labels), *acc,
+                   *self._dirty_args()], dev, self._threads)
+
+    def _integrate_profiles(self, frame: Frame, rays: Rays, offsets: torch.Tensor, obs: torch.Tensor,
+                            blocks: FrameBlocks, store: "_Store") -> None:
+        wp, k = kr.warp_module(), self._kernels
+        mcfg, cfg = self.map.config, self.config
+        dev = self.map.compute_device
+        n, n_obs = obs.shape
+        cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
+        first, step = profile_window(offsets)
+        ray_of_pixel = torch.full((frame.height * frame.width,), -1, dtype=torch.int32, device=dev)
+        ray_of_pixel[rays.pixel_index] = torch.arange(n, dtype=torch.int32, device=dev)
+        centres = profile_centres(rays, cam, mcfg.voxel_size_m)
+        has_color, has_labels = frame.rgb is not None, frame.labels is not None
+        rgb = frame.rgb.to(dev).reshape(-1) if has_color else torch.zeros(1, dtype=torch.uint8, device=dev)
+        key = (label_keys(frame.labels.to(dev).reshape(-1), frame.confidence.to(dev).reshape(-1))
+               if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
+        nv = mcfg.voxels_per_block
+        coords = blocks.coords.to(torch.int32).contiguous()
+        kr.launch(k.integrate_profiles, blocks.n_rows * nv, kr.items_per_thread(dev, nv),
+                  [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
+                   wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
+                   cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height, ray_of_pixel,
+                   wp.from_torch(centres, dtype=wp.vec3), wp.from_torch(rays.dirs_W.contiguous(), dtype=wp.vec3),
+                   obs.reshape(-1), n_obs, first, step, mcfg.voxel_size_m, self.label_band_vox, mcfg.max_weight,
+                   store.values, store.weights, int(has_color), rgb, store.colors, int(has_labels), key,
+                   store.labels, store.scores, int(cfg.label_update == "vote"), cfg.label_score_max,
                    *self._dirty_args()], dev, self._threads)
 
     def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: "_Store") -> None:

@@ -419,6 +419,79 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                                 row_changed[row] = 1
 
 
+@wp.kernel
+def integrate_profiles(first_item: int, n_items: int, per_thread: int, block_size: int, shift: int,
+                       row_slot: wp.array(dtype=wp.int32), row_coords: wp.array(dtype=wp.vec3i), origin_vox: wp.vec3i,
+                       origin_frac_m: wp.vec3, R_C_W: wp.mat33, fx: float, fy: float, cx: float, cy: float,
+                       skew: float, width: int, height: int, ray_of_pixel: wp.array(dtype=wp.int32),
+                       centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.float32),
+                       n_obs: int, first_offset: float, step: float, voxel_size_m: float, band_vox: float,
+                       max_weight: float, values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
+                       has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
+                       has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
+                       scores: wp.array(dtype=Any), vote: int, score_max: float,
+                       min_weight: float, near_m: float, row_changed: wp.array(dtype=wp.int32)):
+    """Ray observations fused per voxel (`splat_weight: "projective"`): every voxel of the frame's
+    blocks is projected to its nearest pixel; where that pixel has a ray and the voxel lies inside
+    the ray's observation window (`first_offset + step * [0, n_obs - 1]` voxels along the ray from
+    the measured point, `centres` and voxel coordinates relative to `origin_vox`), it takes the
+    observation interpolated linearly at its position, weight 1. Colour and the label rule apply
+    within `band_vox` of the measured point; `row_changed` as in `apply_accumulators`."""
+    tid = wp.tid()
+    nv = block_size * block_size * block_size
+    first = first_item + tid * per_thread  # per_thread divides nv: one row per thread
+    row = first / nv
+    slot_base = int(row_slot[row]) * nv
+    corner = row_coords[row] * block_size - origin_vox
+    last = float(n_obs - 1)
+    for k in range(per_thread):
+        a = first + k
+        if a < n_items:
+            local = a - row * nv
+            ijk = local_ijk(local, block_size, shift) + corner
+            q = wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2]))
+            rel = q * voxel_size_m - origin_frac_m
+            pc = R_C_W * rel
+            z = pc[2]
+            if z > 0.0:
+                u = wp.rint((fx * pc[0] + skew * pc[1]) / z + cx)
+                v = wp.rint(fy * pc[1] / z + cy)
+                if u >= 0.0 and v >= 0.0 and u < float(width) and v < float(height):
+                    pix = int(v) * width + int(u)
+                    ray = ray_of_pixel[pix]
+                    if ray >= 0:
+                        d = q - centres[ray]
+                        e = dirs[ray]
+                        along = d[0] * e[0] + d[1] * e[1] + d[2] * e[2]
+                        t = (along - first_offset) / step
+                        if t >= 0.0 and t <= last:
+                            j = wp.min(int(wp.floor(t)), n_obs - 2)
+                            fr = t - float(j)
+                            o = obs[ray * n_obs + j] * (1.0 - fr) + obs[ray * n_obs + j + 1] * fr
+                            idx = slot_base + local
+                            w_old = weights[idx]
+                            v_old = float(values[idx])
+                            w_new = w_old + 1.0
+                            near = wp.abs(along) <= band_vox
+                            other = int(0)
+                            if has_color == 1 and near:
+                                other += store_color(colors, idx * 3,
+                                                     (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
+                                other += store_color(colors, idx * 3 + 1,
+                                                     (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
+                                other += store_color(colors, idx * 3 + 2,
+                                                     (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
+                            values[idx] = values.dtype((w_old * v_old + o) / w_new)
+                            weights[idx] = wp.min(w_new, max_weight)
+                            if has_labels == 1 and near:
+                                key = pixel_key[pix]
+                                if key >= wp.int64(0):
+                                    other += store_label(labels, scores, idx, key, vote, score_max)
+                            if mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight,
+                                             near_m) == 1:
+                                row_changed[row] = 1
+
+
 # Explicit overloads for both storage dtypes, so that ahead-of-time compilation (CUDA code
 # generation is tested on CPU-only machines) covers the generic kernels too.
 for _dtype in (wp.float16, wp.float32):
@@ -426,3 +499,4 @@ for _dtype in (wp.float16, wp.float32):
     wp.overload(extract_samples, {"values": _arr})
     wp.overload(apply_accumulators, {"values": _arr, "scores": _arr})
     wp.overload(integrate_projective, {"values": _arr, "scores": _arr})
+    wp.overload(integrate_profiles, {"values": _arr, "scores": _arr})

@@ -60,15 +60,16 @@ class Method:
 
     @staticmethod
     def parse(text: str) -> "Method":
-        """`NAME[+gt|+net][/max|/vote][:unit|:density][@WEIGHTS]`, e.g. `tsdf+net/vote`,
-        `v1+net:density` or `v1@runs/v1/fusion_v1.safetensors`."""
+        """`NAME[+gt|+net][/max|/vote][:unit|:density|:projective][@WEIGHTS]` (the suffix is
+        `IntegratorConfig.splat_weight`), e.g. `tsdf+net/vote`, `v1+net:projective` or
+        `v1@runs/v1/fusion_v1.safetensors`."""
         name, _, ckpt = text.partition("@")
         name, _, splat = name.partition(":")
         name, _, rule = name.partition("/")
         fusion, _, sem = name.partition("+")
         if (fusion not in METHOD_NAMES or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES)
                 or splat not in ("", *SPLAT_WEIGHTS)):
-            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][:unit|:density][@WEIGHTS], NAME one "
+            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][:unit|:density|:projective][@WEIGHTS], NAME one "
                              f"of {', '.join(METHOD_NAMES)}")
         if fusion == "open3d" and (sem or rule or ckpt or splat):
             raise ValueError(f"bad method {text!r}: open3d (the peer) fuses geometry only: no semantics, rule, splat "
@@ -84,7 +85,7 @@ class Method:
         s = {"splat": "tsdf ray_splat", "open3d": "open3d VoxelBlockGrid"}.get(self.fusion, self.fusion)
         s += {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
         s += f" ({self.label_update} rule)" if self.label_update != "max" else ""
-        s += f" ({self.splat_weight} splat weights)" if self.splat_weight != "unit" else ""
+        s += {"unit": "", "density": " (density splat weights)", "projective": " (per-voxel integration)"}[self.splat_weight]
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
 

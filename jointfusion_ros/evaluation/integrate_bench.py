@@ -32,7 +32,7 @@ from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.resources import load_label_map
 
 STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "total_ms")
-MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate")
+MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate", "extract+per_voxel")
 BENCH_WINDOW = 9  # samples per ray extracted and integrated by the stand-in network: the shipped v1's 9 of 9
 
 
@@ -108,10 +108,11 @@ def _mapper(mode: str, kernels: str, s: IntegrateBenchSettings) -> Mapper:
     config = MapperConfig(map=MapConfig(voxel_size_m=s.voxel_size_m, truncation_m=s.truncation_m, device=s.device,
                                         storage=s.storage),
                           integrator=IntegratorConfig(classic_mode=classic, classic_min_support=support, kernels=kernels,
-                                                      max_depth_m=s.max_depth_m),
+                                                      max_depth_m=s.max_depth_m,
+                                                      splat_weight="projective" if mode == "extract+per_voxel" else "unit"),
                           mesh=MeshConfig(min_weight=s.min_weight))
     fusion = None
-    if mode == "extract+integrate":
+    if mode.startswith("extract+"):
         net = ProjectiveSdfNet(BENCH_WINDOW, s.voxel_size_m, s.truncation_m).to(s.device)
         fusion = NetworkFusion(net, BENCH_WINDOW, BENCH_WINDOW)
     return Mapper(config, load_label_map(), fusion=fusion)
@@ -148,7 +149,7 @@ def _run_ours(mode: str, kernels: str, scene: _Scene, s: IntegrateBenchSettings,
     med = {k: statistics.median(getattr(r.timings, k) for r in timed) for k in STAGES}
     label = mode if kernels == "warp" else f"{mode} (eager)"
     row = BenchRow(size, label, med)
-    if scorer is not None and mode != "extract+integrate":
+    if scorer is not None and not mode.startswith("extract+"):
         mesh = mapper.extract_mesh()
         row.fscore, row.precision, row.recall = scorer.score(mesh.vertices, mesh.faces)
     return row

@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     for width, height in ((128, 128), (256, 256), (320, 240), (640, 480)):
         scene = render_scene(100, args.frames, width, height, "tof")
         for storage in ("device", "host"):
-            for mode in ("projective", "ray_splat", "extract+integrate"):
+            for mode in ("projective", "ray_splat", "extract+integrate", "extract+per_voxel"):
                 m = _mapper(mode, "warp", IntegrateBenchSettings(device="cuda", storage=storage))
                 m.integrator.warm_up()
                 ms = _median_ms(m.integrate, scene.frames)

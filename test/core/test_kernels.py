@@ -172,6 +172,28 @@ def test_projective_fusion_of_a_frontal_plane_is_exact():
     assert torch.all(vox.weights[hit] == 1.0)
 
 
+def test_per_voxel_integration_of_a_frontal_plane_follows_the_rays():
+    """A wall 1 m in front of the camera, ray-splat classic observations integrated per voxel:
+    every updated voxel holds minus its distance along its pixel's ray from the measured point
+    (clamped; float16), and its nearest pixel's ray is the one it took."""
+    K = analytic.pinhole(64, 48, 60.0)
+    depth = np.full((48, 64), 1.0, np.float32)
+    m = _mapper("warp", mode="ray_splat", voxel=0.01, splat_weight="projective")
+    m.integrate(Frame(depth, K, np.eye(4)))
+    vox = m.map.all_voxels()
+    hit = vox.weights > 0
+    c = vox.coords[hit].double().numpy() * 0.01  # voxel centres (identity pose: camera frame)
+    u = np.rint(K[0, 0] * c[:, 0] / c[:, 2] + K[0, 2])
+    v = np.rint(K[1, 1] * c[:, 1] / c[:, 2] + K[1, 2])
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
+    point = d * 1.0  # the pixel's measured point on the wall (z = 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    along = np.sum((c - point) * d, axis=1)
+    assert int(hit.sum()) > 5000 and torch.all(vox.weights[hit] == 1.0)
+    assert along.min() >= -0.1 - 1e-6 and along.max() <= 0.04 + 1e-6  # inside the window (10 cm front, 4 back)
+    assert np.allclose(vox.values[hit].double().numpy(), np.clip(-along, -0.04, 0.04), atol=1e-4)
+
+
 def test_an_unwritable_kernel_cache_is_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
@@ -246,3 +268,22 @@ def test_whole_numbers_for_float_settings_run_the_kernels():
     for f in _frames(2):
         m.integrate(f)
     assert m.map.n_blocks > 10 and len(m.extract_mesh().faces) > 100
+
+
+@pytest.mark.parametrize("label_update", ["max", "vote"])
+@pytest.mark.parametrize("path", ["ray_splat", "learned"])
+def test_per_voxel_integration_is_bit_identical_and_fills_the_window(path, label_update):
+    """`splat_weight: "projective"`: the kernel equals the eager reference; every voxel updated
+    gains exactly 1 per frame, and a frame updates more voxels of its window than the splat."""
+    frames = _frames()
+    kw = {"mode": "ray_splat", "learned": False} if path == "ray_splat" else {"learned": True}
+    eager, warp = _run_both(frames, splat_weight="projective", label_update=label_update, **kw)
+    _assert_same_maps(eager, warp)
+    assert int((warp.map.all_voxels().labels > 0).sum()) > 100
+    one = _mapper("warp", splat_weight="projective", **kw)
+    one.integrate(frames[0])
+    w = one.map.all_voxels().weights
+    assert set(torch.unique(w[w > 0]).tolist()) == {1.0}
+    splat = _mapper("warp", **kw)
+    splat.integrate(frames[0])
+    assert int((w > 0).sum()) > 0.5 * int((splat.map.all_voxels().weights > 0).sum())

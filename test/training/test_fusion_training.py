@@ -93,6 +93,20 @@ def test_a_short_run_learns_and_resumes(tmp_path):
     assert r.returncode == 2 and "differs" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_training_with_per_voxel_integration_records_it_with_the_weights(tmp_path):
+    """`--splat-weight projective`: the training map integrates per voxel, and the checkpoint says
+    so (loading it into a splatting map warns)."""
+    from jointfusion_ros.models.checkpoint import read_metadata, trained_splat_weight
+
+    out = tmp_path / "run"
+    r = _cli("train-fusion", "--out", str(out), "--steps", "6", "--splat-weight", "projective", *TINY)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert len(rows) == 6 and all(np.isfinite(float(x["loss"])) for x in rows)
+    _, info = read_metadata(out / "fusion_v1.safetensors")
+    assert trained_splat_weight(info) == "projective"
+
+
 def test_two_process_ddp_keeps_replicas_identical(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     out = tmp_path / "ddp"
