@@ -354,6 +354,45 @@ def apply_accumulators(first_item: int, n_items: int, per_thread: int, block_siz
                     row_changed[row] = 1
 
 
+@wp.func
+def pixel_of(pc: wp.vec3, fx: float, fy: float, cx: float, cy: float, skew: float, width: int, height: int) -> int:
+    """The flat index of the pixel nearest the projection of camera-frame point `pc`; -1 behind
+    the camera or outside the image."""
+    z = pc[2]
+    if z > 0.0:
+        u = wp.rint((fx * pc[0] + skew * pc[1]) / z + cx)
+        v = wp.rint(fy * pc[1] / z + cy)
+        if u >= 0.0 and v >= 0.0 and u < float(width) and v < float(height):
+            return int(v) * width + int(u)
+    return -1
+
+
+@wp.func
+def fuse_voxel(idx: int, pix: int, observation: float, near: bool, max_weight: float, values: wp.array(dtype=Any),
+               weights: wp.array(dtype=wp.float32), has_color: int, rgb: wp.array(dtype=wp.uint8),
+               colors: wp.array(dtype=wp.uint8), has_labels: int, pixel_key: wp.array(dtype=wp.int64),
+               labels: wp.array(dtype=wp.int16), scores: wp.array(dtype=Any), vote: int, score_max: float,
+               min_weight: float, near_m: float) -> int:
+    """A projective update of voxel `idx` from pixel `pix`: the running average of `observation`
+    with weight 1, colour and the label rule where `near`; 1 where it matters for the mesh
+    (`mesh_relevant`)."""
+    w_old = weights[idx]
+    v_old = float(values[idx])
+    w_new = w_old + 1.0
+    other = int(0)
+    if has_color == 1 and near:
+        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
+        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
+        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
+    values[idx] = values.dtype((w_old * v_old + observation) / w_new)
+    weights[idx] = wp.min(w_new, max_weight)
+    if has_labels == 1 and near:
+        key = pixel_key[pix]
+        if key >= wp.int64(0):
+            other += store_label(labels, scores, idx, key, vote, score_max)
+    return mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight, near_m)
+
+
 @wp.kernel
 def integrate_projective(first_item: int, n_items: int, per_thread: int, block_size: int, shift: int, row_slot: wp.array(dtype=wp.int32),
                          row_coords: wp.array(dtype=wp.vec3i), origin_vox: wp.vec3i, origin_frac_m: wp.vec3,
@@ -382,41 +421,17 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
             local = a - row * nv
             ijk = local_ijk(local, block_size, shift) + corner
             # voxel centre relative to the camera, from integer voxel offsets (precise far from 0)
-            rel = wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2])) * voxel_size_m - origin_frac_m
-            pc = R_C_W * rel
-            z = pc[2]
-            if z > 0.0:
-                u = wp.rint((fx * pc[0] + skew * pc[1]) / z + cx)
-                v = wp.rint(fy * pc[1] / z + cy)
-                if u >= 0.0 and v >= 0.0 and u < float(width) and v < float(height):
-                    pix = int(v) * width + int(u)
-                    d = depth[pix]
-                    if d >= min_depth_m and d <= max_depth_m:
-                        sdf = d - z
-                        if sdf >= -truncation_m:
-                            tsdf = wp.min(sdf, truncation_m)
-                            idx = slot_base + local
-                            w_old = weights[idx]
-                            v_old = float(values[idx])
-                            w_new = w_old + 1.0
-                            near = wp.abs(sdf) <= band_m
-                            other = int(0)
-                            if has_color == 1 and near:
-                                other += store_color(colors, idx * 3,
-                                                     (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
-                                other += store_color(colors, idx * 3 + 1,
-                                                     (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
-                                other += store_color(colors, idx * 3 + 2,
-                                                     (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
-                            values[idx] = values.dtype((w_old * v_old + tsdf) / w_new)
-                            weights[idx] = wp.min(w_new, max_weight)
-                            if has_labels == 1 and near:
-                                key = pixel_key[pix]
-                                if key >= wp.int64(0):
-                                    other += store_label(labels, scores, idx, key, vote, score_max)
-                            if mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight,
-                                             near_m) == 1:
-                                row_changed[row] = 1
+            pc = R_C_W * (wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2])) * voxel_size_m - origin_frac_m)
+            pix = pixel_of(pc, fx, fy, cx, cy, skew, width, height)
+            if pix >= 0:
+                d = depth[pix]
+                if d >= min_depth_m and d <= max_depth_m:
+                    sdf = d - pc[2]
+                    if sdf >= -truncation_m:
+                        if fuse_voxel(slot_base + local, pix, wp.min(sdf, truncation_m), wp.abs(sdf) <= band_m,
+                                      max_weight, values, weights, has_color, rgb, colors, has_labels, pixel_key,
+                                      labels, scores, vote, score_max, min_weight, near_m) == 1:
+                            row_changed[row] = 1
 
 
 @wp.kernel
@@ -450,46 +465,22 @@ def integrate_profiles(first_item: int, n_items: int, per_thread: int, block_siz
             local = a - row * nv
             ijk = local_ijk(local, block_size, shift) + corner
             q = wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2]))
-            rel = q * voxel_size_m - origin_frac_m
-            pc = R_C_W * rel
-            z = pc[2]
-            if z > 0.0:
-                u = wp.rint((fx * pc[0] + skew * pc[1]) / z + cx)
-                v = wp.rint(fy * pc[1] / z + cy)
-                if u >= 0.0 and v >= 0.0 and u < float(width) and v < float(height):
-                    pix = int(v) * width + int(u)
-                    ray = ray_of_pixel[pix]
-                    if ray >= 0:
-                        d = q - centres[ray]
-                        e = dirs[ray]
-                        along = d[0] * e[0] + d[1] * e[1] + d[2] * e[2]
-                        t = (along - first_offset) / step
-                        if t >= 0.0 and t <= last:
-                            j = wp.min(int(wp.floor(t)), n_obs - 2)
-                            fr = t - float(j)
-                            o = obs[ray * n_obs + j] * (1.0 - fr) + obs[ray * n_obs + j + 1] * fr
-                            idx = slot_base + local
-                            w_old = weights[idx]
-                            v_old = float(values[idx])
-                            w_new = w_old + 1.0
-                            near = wp.abs(along) <= band_vox
-                            other = int(0)
-                            if has_color == 1 and near:
-                                other += store_color(colors, idx * 3,
-                                                     (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
-                                other += store_color(colors, idx * 3 + 1,
-                                                     (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
-                                other += store_color(colors, idx * 3 + 2,
-                                                     (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
-                            values[idx] = values.dtype((w_old * v_old + o) / w_new)
-                            weights[idx] = wp.min(w_new, max_weight)
-                            if has_labels == 1 and near:
-                                key = pixel_key[pix]
-                                if key >= wp.int64(0):
-                                    other += store_label(labels, scores, idx, key, vote, score_max)
-                            if mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight,
-                                             near_m) == 1:
-                                row_changed[row] = 1
+            pix = pixel_of(R_C_W * (q * voxel_size_m - origin_frac_m), fx, fy, cx, cy, skew, width, height)
+            if pix >= 0:
+                ray = ray_of_pixel[pix]
+                if ray >= 0:
+                    d = q - centres[ray]
+                    e = dirs[ray]
+                    along = d[0] * e[0] + d[1] * e[1] + d[2] * e[2]
+                    t = (along - first_offset) / step
+                    if t >= 0.0 and t <= last:
+                        j = wp.min(int(wp.floor(t)), n_obs - 2)
+                        fr = t - float(j)
+                        o = obs[ray * n_obs + j] * (1.0 - fr) + obs[ray * n_obs + j + 1] * fr
+                        if fuse_voxel(slot_base + local, pix, o, wp.abs(along) <= band_vox, max_weight, values,
+                                      weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores, vote,
+                                      score_max, min_weight, near_m) == 1:
+                            row_changed[row] = 1
 
 
 # Explicit overloads for both storage dtypes, so that ahead-of-time compilation (CUDA code
