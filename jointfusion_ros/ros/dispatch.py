@@ -60,7 +60,7 @@ class FrameDispatcher:
         self.throttle_s = throttle_s
         self.deferred = deferred
         self._lines: list[str] = []
-        self._lines_lock = threading.Lock()  # the node's worker thread notes drops too
+        self._lines_lock = threading.Lock()  # the node's worker threads note drops too
         self.drops: collections.Counter[str] = collections.Counter()  # lost frames, by reason
         self.errors: collections.Counter[str] = collections.Counter()  # messages left out, frames kept
         self.received: collections.Counter[str] = collections.Counter()
@@ -96,8 +96,9 @@ class FrameDispatcher:
             self.warn_fn(line)  # type: ignore[misc]
 
     def drop(self, reason: str, text: str) -> None:
-        """A frame lost."""
-        self.drops[reason] += 1
+        """A frame lost (thread-safe: the node's two worker threads both count)."""
+        with self._lines_lock:
+            self.drops[reason] += 1
         self.warn(reason, text)
 
     def ignore(self, reason: str, text: str) -> None:
