@@ -8,15 +8,13 @@ is deterministic.
 from __future__ import annotations
 
 import logging
-import queue
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-from jointfusion_ros.core.frame import Frame, FrameArrays
+from jointfusion_ros.core.frame import FrameArrays
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.bags import (CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagDamage, BagError,
                                        bag_message_count, bag_topics, read_bag)
@@ -236,52 +234,6 @@ def _dispatcher(pipeline: MappingPipeline, topics: ReplayTopics, tolerance_s: fl
                            warn=_LOG.warning)
 
 
-class _LabelStage:
-    """Iterates the labelled frames of `frames()` (`FrameDispatcher.label`), produced on a thread
-    of their own at most `depth` ahead; an error there is raised here, in the consumer, and a
-    consumer that stops early stops the thread."""
-
-    _END = object()
-
-    def __init__(self, frames: Callable[[], Iterator[FrameArrays]], dispatch: FrameDispatcher, depth: int = 2) -> None:
-        self._frames = frames
-        self._dispatch = dispatch
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._stop = threading.Event()
-        self._error: BaseException | None = None
-
-    def _put(self, item: object) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _run(self) -> None:
-        try:
-            for s in self._frames():
-                frame = self._dispatch.label(s, catch_all=False)
-                if frame is not None and not self._put(frame):
-                    return
-        except BaseException as exc:  # handed to the consumer
-            self._error = exc
-        self._put(self._END)
-
-    def __iter__(self) -> Iterator[Frame]:
-        worker = threading.Thread(target=self._run, name="jointfusion-replay-label", daemon=True)
-        worker.start()
-        try:
-            while (item := self._queue.get()) is not self._END:
-                yield item  # type: ignore[misc]
-            if self._error is not None:
-                raise self._error
-        finally:
-            self._stop.set()
-            worker.join()
-
-
 def replay(bag: str, pipeline: MappingPipeline | Mapper, topics: ReplayTopics, tolerance_s: float = 0.02,
            max_pose_jump_m: float = 1.0, progress: bool = False, skip_corrupt: bool = False) -> RunStats:
     """Integrate every frame of the bag through the node's dispatch path (`FrameDispatcher`: the
@@ -292,11 +244,10 @@ def replay(bag: str, pipeline: MappingPipeline | Mapper, topics: ReplayTopics, t
     dispatch = _dispatcher(pipeline, topics, tolerance_s, max_pose_jump_m)
     stats = RunStats()
     t0 = time.perf_counter()
-    # reading, synchronising and labelling frame N + 1 on a second thread while frame N integrates;
-    # each stage keeps the bag's order, so the map is the one the stages give one after the other
-    labelled = _LabelStage(lambda: _dispatch_bag(bag, topics, dispatch, progress, skip_corrupt), dispatch)
-    for frame in labelled:
-        result = dispatch.integrate_labelled(frame, catch_all=False)  # offline, a failure is a bug to see
+    # one thread, frame after frame: with the bag read and labelled on a second thread beside the
+    # network (tried in session 12), one CI run's map differed from another's for the same bag
+    for s in _dispatch_bag(bag, topics, dispatch, progress, skip_corrupt):
+        result = dispatch.integrate(s, catch_all=False)  # offline, a failure is a bug to see, not a drop
         if result is not None:
             stats.results.append(result)
     stats.wall_s = time.perf_counter() - t0

@@ -86,34 +86,3 @@ def test_a_frame_without_valid_depth_is_dropped_before_the_segmenter_sees_it():
     empty = FrameArrays(s.stamp_ns, np.full_like(s.depth_m, np.nan), s.K, s.T_W_C)
     assert dispatch.label(empty) is None and seg.seen == []
     assert dispatch.drops == {"empty_depth": 1}
-
-
-def test_replay_labels_on_its_own_thread_in_order_and_hands_its_errors_to_the_caller():
-    import threading
-
-    from jointfusion_ros.ros.replay import _LabelStage
-
-    frames = _frames(4)
-    dispatch, seg = _dispatcher(set())
-    got = list(_LabelStage(lambda: iter(frames), dispatch))
-    assert [f.stamp_ns for f in got] == [s.stamp_ns for s in frames] == seg.seen
-
-    def broken():
-        yield frames[0]
-        raise OSError("bag truncated")
-
-    dispatch, _ = _dispatcher(set())
-    seen = []
-    with pytest.raises(OSError, match="bag truncated"):
-        for f in _LabelStage(broken, dispatch):
-            seen.append(f.stamp_ns)
-    assert seen == [frames[0].stamp_ns]  # what came before the error was handed over first
-    dispatch, seg = _dispatcher({frames[2].stamp_ns})
-    with pytest.raises(RuntimeError, match="out of memory"):  # offline, a segmenter failure is raised
-        list(_LabelStage(lambda: iter(frames), dispatch))
-    # a caller that stops early (an integration error) stops the thread, which was ahead of it
-    dispatch, seg = _dispatcher(set())
-    for _ in _LabelStage(lambda: iter(frames * 5), dispatch, depth=1):
-        break
-    assert not any(t.name == "jointfusion-replay-label" for t in threading.enumerate())
-    assert len(seg.seen) < 20
