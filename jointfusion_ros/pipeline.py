@@ -31,8 +31,7 @@ class MappingPipeline:
 
     mapper: Mapper
     segmenter: object | None = None  # jointfusion_ros.models.segmenter.Segmenter
-    last_label_ms: float = 0.0  # the last `process` call: segmenting, and waiting for the lock
-    last_lock_wait_ms: float = 0.0
+    last_lock_wait_ms: float = 0.0  # the last `integrate` call's wait for the lock
 
     def label(self, frame: Frame) -> Frame:
         """The frame with the segmenter's labels (unchanged without a segmenter)."""
@@ -42,17 +41,6 @@ class MappingPipeline:
         """Forget what the segmenter tracks across frames (the floor's height), for a new map."""
         if self.segmenter is not None:
             self.segmenter.reset()
-
-    def process(self, frame: Frame, lock: AbstractContextManager | None = None) -> IntegrationResult:
-        """Label the frame (outside `lock`), then integrate it (inside `lock`, which guards the mapper).
-
-        Raises:
-            MapRangeError: the camera is outside the map's coordinate range.
-        """
-        t0 = time.perf_counter()
-        frame = self.label(frame)
-        self.last_label_ms = (time.perf_counter() - t0) * 1000.0
-        return self.integrate(frame, lock)
 
     def integrate(self, frame: Frame, lock: AbstractContextManager | None = None) -> IntegrationResult:
         """Integrate a frame labelled already (`label`) inside `lock`; the node labels the next

@@ -315,7 +315,7 @@ class EagerIntegrator:
             seen = torch.nonzero(acc.sem_key >= 0, as_tuple=True)[0]
             L[seen], S[seen] = apply_label_rule(L[seen], S[seen], acc.sem_key[seen], self.config)
 
-    def _project_voxels(self, frame: Frame, layout: PaddedLayout
+    def _project_voxels(self, frame: Frame, layout: PaddedLayout, cam: ProjectiveCamera
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Every voxel of the working set projected to its nearest pixel (the kernels' float32
         operations): (V, 3) voxel coordinates relative to the camera's voxel, (V,) camera z in
@@ -326,7 +326,6 @@ class EagerIntegrator:
         g = torch.arange(b, device=dev)
         local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
         vox = (layout.coords[:, None, :] * b + local[None]).reshape(-1, 3)
-        cam = ProjectiveCamera.from_frame(frame, vs)
         q = (vox - torch.tensor(cam.origin_vox, device=dev)).to(torch.float32)
         rel = q * vs - torch.tensor(cam.origin_frac_m, dtype=torch.float32, device=dev)
         R = torch.tensor(cam.R_C_W, dtype=torch.float32, device=dev)
@@ -347,7 +346,7 @@ class EagerIntegrator:
         mcfg, cfg = self.map.config, self.config
         dev = ws.values.device
         vs, trunc = mcfg.voxel_size_m, mcfg.truncation_m
-        _, zc, pix, inside = self._project_voxels(frame, layout)
+        _, zc, pix, inside = self._project_voxels(frame, layout, ProjectiveCamera.from_frame(frame, vs))
         depth = frame.depth_m.to(dev).reshape(-1)[pix]
         sdf = depth - zc
         upd = inside & (depth >= cfg.min_depth_m) & (depth <= cfg.max_depth_m) & (sdf >= -trunc)
@@ -384,13 +383,14 @@ class EagerIntegrator:
         dev = ws.values.device
         n, n_obs = obs.shape
         first, step = profile_window(offsets)
-        q, _, pix, inside = self._project_voxels(frame, layout)
+        cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
+        q, _, pix, inside = self._project_voxels(frame, layout, cam)
         ray_of_pixel = torch.full((frame.height * frame.width,), -1, dtype=torch.int64, device=dev)
         ray_of_pixel[rays.pixel_index] = torch.arange(n, device=dev)
         ray = torch.where(inside, ray_of_pixel[pix], torch.full_like(pix, -1))
         idx = torch.nonzero(ray >= 0, as_tuple=True)[0]
         ray, pix = ray[idx], pix[idx]
-        centres = profile_centres(rays, ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m), mcfg.voxel_size_m)
+        centres = profile_centres(rays, cam, mcfg.voxel_size_m)
         d = q[idx] - centres[ray]
         e = rays.dirs_W[ray]
         along = d[:, 0] * e[:, 0] + d[:, 1] * e[:, 1] + d[:, 2] * e[:, 2]
