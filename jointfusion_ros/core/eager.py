@@ -21,7 +21,6 @@ the working set (apron voxels to the neighbour blocks), so each sample needs one
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -468,7 +467,7 @@ def fusion_input(frame: Frame, fusion: Fusion, config: IntegratorConfig) -> Fram
     if fusion.projective:
         if config.classic_min_support == 0:
             return frame
-        return dataclasses.replace(frame, depth_m=support_filtered(frame.depth_m, config.classic_min_support))
+        return frame.with_depth(support_filtered(frame.depth_m, config.classic_min_support))
     factor = downsample_factor(frame.width, config.fusion_resolution) if fusion.needs_extraction else 1
     if factor == 1:
         return frame

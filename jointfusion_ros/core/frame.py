@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,6 +116,16 @@ class Frame:
     @property
     def width(self) -> int:
         return int(self.depth_m.shape[1])
+
+    def with_depth(self, depth_m: torch.Tensor) -> Frame:
+        """This frame with another depth image of its shape, without checking the rest again:
+        `depth_m` is an (H, W) float32 tensor with 0 at invalid pixels (a filter's output)."""
+        if depth_m.shape != self.depth_m.shape or depth_m.dtype != torch.float32:
+            raise FrameError(f"depth_m must be float32 of shape {tuple(self.depth_m.shape)}, "
+                             f"got {depth_m.dtype} of shape {tuple(depth_m.shape)}")
+        frame = copy.copy(self)
+        object.__setattr__(frame, "depth_m", depth_m)
+        return frame
 
 
 @dataclass(frozen=True)

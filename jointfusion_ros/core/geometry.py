@@ -56,26 +56,37 @@ def rays_from_depth(
         raise ValueError("K must be (3, 3) and T_W_C (4, 4)")
     depth = depth_m.to(device=device, dtype=torch.float32)
     height, width = depth.shape
-    valid = (depth >= min_depth_m) & (depth <= max_depth_m) & torch.isfinite(depth)
-    pixel_index = torch.nonzero(valid.reshape(-1), as_tuple=False).squeeze(1)
+    pixel_index = valid_pixel_index(depth, min_depth_m, max_depth_m)
     z = depth.reshape(-1)[pixel_index].to(torch.float64)
     rows = torch.div(pixel_index, width, rounding_mode="floor").to(torch.float64)
     cols = (pixel_index % width).to(torch.float64)
-    K64 = K.to(device=device, dtype=torch.float64)
-    fx, fy, cx, cy, skew = K64[0, 0], K64[1, 1], K64[0, 2], K64[1, 2], K64[0, 1]
+    fx, fy, cx, cy, skew = intrinsics64(K)
     y_c = (rows - cy) / fy * z
     x_c = ((cols - cx) - skew * (rows - cy) / fy) / fx * z
-    points_C = torch.stack([x_c, y_c, z], dim=1)
-    T = T_W_C.to(device=device, dtype=torch.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    points_W = points_C @ R.T + t
-    dirs_W = points_C / torch.linalg.norm(points_C, dim=1, keepdim=True).clamp_min(1e-12) @ R.T
+    # sums written out term by term (not a matmul or a norm), the order the ray kernel follows
+    n = (x_c * x_c + y_c * y_c + z * z).sqrt().clamp_min(1e-12)
+    unit = (x_c / n, y_c / n, z / n)
+    T = T_W_C.to(device="cpu", dtype=torch.float64).tolist()
+    points_W = torch.stack([T[r][0] * x_c + T[r][1] * y_c + T[r][2] * z + T[r][3] for r in range(3)], dim=1)
+    dirs_W = torch.stack([T[r][0] * unit[0] + T[r][1] * unit[1] + T[r][2] * unit[2] for r in range(3)], dim=1)
     return Rays(
         pixel_index=pixel_index,
         points_W=points_W.to(torch.float32),
         dirs_W=dirs_W.to(torch.float32),
-        origin_W=t.to(torch.float32),
+        origin_W=torch.tensor([T[r][3] for r in range(3)], dtype=torch.float64, device=device).to(torch.float32),
     )
+
+
+def valid_pixel_index(depth_m: torch.Tensor, min_depth_m: float, max_depth_m: float) -> torch.Tensor:
+    """(N,) int64 flat indices of the (H, W) float32 depth's pixels inside [min, max] metres."""
+    valid = (depth_m >= min_depth_m) & (depth_m <= max_depth_m) & torch.isfinite(depth_m)
+    return torch.nonzero(valid.reshape(-1), as_tuple=False).squeeze(1)
+
+
+def intrinsics64(K: torch.Tensor) -> tuple[float, float, float, float, float]:
+    """(fx, fy, cx, cy, skew) of (3, 3) intrinsics as Python (float64) numbers."""
+    k = K.to(device="cpu", dtype=torch.float64).tolist()
+    return k[0][0], k[1][1], k[0][2], k[1][2], k[0][1]
 
 
 def sample_points_vox(rays: Rays, offsets_vox: torch.Tensor, voxel_size_m: float) -> torch.Tensor:
@@ -136,7 +147,11 @@ def incidence_cosines(depth_m: torch.Tensor, K: torch.Tensor, rays: Rays, max_re
     return cos.reshape(-1)[rays.pixel_index]
 
 
-def support_filtered(depth_m: torch.Tensor, min_support: int, max_rel_diff: float = 0.03) -> torch.Tensor:
+SUPPORT_MAX_REL_DIFF = 0.03  # the support filter's neighbour tolerance, relative to the depth
+
+
+def support_filtered(depth_m: torch.Tensor, min_support: int, max_rel_diff: float = SUPPORT_MAX_REL_DIFF
+                     ) -> torch.Tensor:
     """Depth with unsupported pixels removed: a valid pixel stays when at least `min_support` of
     its 8 neighbours are valid and within `max_rel_diff` of its depth (relative). Isolated
     speckles and flying pixels at depth edges have too few such neighbours.

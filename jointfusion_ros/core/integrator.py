@@ -13,7 +13,8 @@ row in the frame. Then, by fusion mode:
 - projective classic: one kernel projects every voxel of the frame's blocks into the depth image
   and updates it in place.
 
-The kernels (`kernels.py`, NVIDIA Warp) read and write the map's flat storage where it lives on
+The support filter of projective fusion and the rays are kernels too
+(`projective_kernels.py`). The kernels (NVIDIA Warp) read and write the map's flat storage where it lives on
 the compute device; with CUDA and host storage the frame's blocks travel to the device and back.
 `IntegratorConfig.kernels = "eager"` runs the PyTorch reference (`eager.py`) instead.
 """
@@ -35,7 +36,8 @@ from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor
                                         integration_result, label_keys, profile_centres, profile_window, splat_scales)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
-from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
+from jointfusion_ros.core.geometry import (SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64,
+                                           sample_points_vox, valid_pixel_index)
 
 _LOG = logging.getLogger(__name__)
 
@@ -135,6 +137,7 @@ class Integrator:
                                  f"(at most {_INDEX_MAX // (3 * block_map.config.voxels_per_block)} blocks "
                                  f"of {block_map.config.block_size}^3 voxels)")
             self._kernels = kr.kernels_module()
+            self._projective = kr.projective_kernels_module()
 
     def warm_up(self) -> None:
         """Load (or compile, the first time on a machine) the kernels for the compute device."""
@@ -145,12 +148,12 @@ class Integrator:
         """Fuse one frame into the map (see the module docstring)."""
         if self._kernels is None:
             return self.eager.integrate(frame, fusion)
-        cfg, mcfg = self.config, self.map.config
+        mcfg = self.map.config
         dev = self.map.compute_device
         t0 = time.perf_counter()
         given = frame  # the eager fallback below transforms the frame itself
-        frame = fusion_input(frame, fusion, cfg)
-        rays = rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m, dev)
+        frame = self._fusion_input(frame, fusion)
+        rays = self._rays(frame)
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
         offsets = fusion.offsets_vox.to(dev, torch.float32).contiguous()
@@ -210,6 +213,38 @@ class Integrator:
                                   (t0, t1, t2, t3, t4, t5))
 
     # ------------------------------------------------------------------ stages
+    def _fusion_input(self, frame: Frame, fusion: Fusion) -> Frame:
+        """`eager.fusion_input`, with the support filter of projective fusion as a kernel."""
+        min_support = self.config.classic_min_support
+        if not fusion.projective or min_support == 0:
+            return fusion_input(frame, fusion, self.config)
+        if frame.depth_m.ndim != 2:
+            raise ValueError(f"depth_m must have shape (H, W), got {tuple(frame.depth_m.shape)}")
+        dev = self.map.compute_device
+        depth = frame.depth_m.to(dev, torch.float32).contiguous()
+        out = torch.empty_like(depth)
+        h, w = depth.shape
+        kr.launch(self._projective.support_filter, h * w, kr.items_per_thread(dev, w),
+                  [depth.reshape(-1), w, h, min_support, SUPPORT_MAX_REL_DIFF, out.reshape(-1)], dev, self._threads)
+        return frame.with_depth(out)
+
+    def _rays(self, frame: Frame) -> Rays:
+        """`geometry.rays_from_depth` (the same bits), the rays made by a kernel."""
+        cfg, dev = self.config, self.map.compute_device
+        depth = frame.depth_m.to(dev, torch.float32).contiguous()
+        pixel_index = valid_pixel_index(depth, cfg.min_depth_m, cfg.max_depth_m)
+        n = int(pixel_index.shape[0])
+        points = torch.empty((n, 3), dtype=torch.float32, device=dev)
+        dirs = torch.empty((n, 3), dtype=torch.float32, device=dev)
+        T = frame.T_W_C.to("cpu", torch.float64)
+        wp = kr.warp_module()
+        R = wp.mat33d(*T[:3, :3].reshape(-1).tolist())
+        kr.launch(self._projective.rays_from_pixels, n, kr.items_per_thread(dev, 256),
+                  [pixel_index, depth.reshape(-1), frame.width, *intrinsics64(frame.K), R,
+                   wp.vec3d(*T[:3, 3].tolist()), wp.from_torch(points, dtype=wp.vec3), wp.from_torch(dirs, dtype=wp.vec3)],
+                  dev, self._threads)
+        return Rays(pixel_index=pixel_index, points_W=points, dirs_W=dirs, origin_W=T[:3, 3].to(dev, torch.float32))
+
     def _mark_blocks(self, rays: Rays, offsets: torch.Tensor, apron: bool) -> FrameBlocks | None:
         """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
         for projective fusion), in packed-key order (the table index runs x, y, z like the packed
@@ -294,7 +329,7 @@ class Integrator:
 
     def _integrate_profiles(self, frame: Frame, rays: Rays, offsets: torch.Tensor, obs: torch.Tensor,
                             blocks: FrameBlocks, store: "_Store") -> None:
-        wp, k = kr.warp_module(), self._kernels
+        wp = kr.warp_module()
         mcfg, cfg = self.map.config, self.config
         dev = self.map.compute_device
         n, n_obs = obs.shape
@@ -309,7 +344,7 @@ class Integrator:
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         nv = mcfg.voxels_per_block
         coords = blocks.coords.to(torch.int32).contiguous()
-        kr.launch(k.integrate_profiles, blocks.n_rows * nv, kr.items_per_thread(dev, nv),
+        kr.launch(self._projective.integrate_profiles, blocks.n_rows * nv, kr.items_per_thread(dev, nv),
                   [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
                    wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
                    cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height, ray_of_pixel,
@@ -320,7 +355,7 @@ class Integrator:
                    *self._dirty_args()], dev, self._threads)
 
     def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: "_Store") -> None:
-        wp, k = kr.warp_module(), self._kernels
+        wp = kr.warp_module()
         mcfg, cfg = self.map.config, self.config
         dev = self.map.compute_device
         cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
@@ -331,7 +366,7 @@ class Integrator:
         nv = mcfg.voxels_per_block
         per = kr.items_per_thread(dev, nv)
         coords = blocks.coords.to(torch.int32).contiguous()
-        kr.launch(k.integrate_projective, blocks.n_rows * nv, per,
+        kr.launch(self._projective.integrate_projective, blocks.n_rows * nv, per,
                   [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
                    wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
                    cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height,

@@ -1,7 +1,7 @@
 """Start-up of the Warp kernel runtime: the kernel cache, devices, warm-up and launch shapes.
 
-Warp compiles `jointfusion_ros.core.kernels` once per machine (3-5 s on the CPU) and loads it
-from its cache afterwards (milliseconds). The cache is `$WARP_CACHE_PATH/<version>` when the variable is
+Warp compiles `jointfusion_ros.core.kernels` and `jointfusion_ros.core.projective_kernels` once per
+machine (3-5 s each on the CPU) and loads them from its cache afterwards (milliseconds). The cache is `$WARP_CACHE_PATH/<version>` when the variable is
 set, else `~/.cache/warp/<version>`; an unwritable one is a `KernelError` with the path and the fix, not an
 `OSError` from deep inside Warp.
 """
@@ -88,18 +88,34 @@ def warp_device(device: torch.device) -> str:
 
 
 def kernels_module():  # noqa: ANN201
-    """`jointfusion_ros.core.kernels`, imported after the runtime is initialised."""
+    """`jointfusion_ros.core.kernels` (marking, extraction, the splat), imported after the
+    runtime is initialised."""
     warp_module()
     from jointfusion_ros.core import kernels
 
     return kernels
 
 
+def projective_kernels_module():  # noqa: ANN201
+    """`jointfusion_ros.core.projective_kernels` (the support filter, rays, projective
+    integration), imported after the runtime is initialised."""
+    warp_module()
+    from jointfusion_ros.core import projective_kernels
+
+    return projective_kernels
+
+
+def kernel_modules() -> tuple:
+    """Every Warp module of the map core (each compiles on its own)."""
+    return kernels_module(), projective_kernels_module()
+
+
 def warm_up(device: torch.device) -> None:
     """Compile (first run on a machine) or load the kernels for `device`, so that the first frame
     does not pay for it."""
     wp = warp_module()
-    wp.load_module(kernels_module(), device=warp_device(device))
+    for module in kernel_modules():
+        wp.load_module(module, device=warp_device(device))
 
 
 def items_per_thread(device: torch.device, per_ray: int) -> int:

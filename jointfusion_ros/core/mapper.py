@@ -59,7 +59,7 @@ class Mapper:
                 )
             icfg, mcfg = config.integrator, config.map
             fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
-                                   icfg.classic_distance, icfg.classic_mode)
+                                   icfg.classic_distance, icfg.classic_mode, mark_step_vox=max(1, mcfg.block_size // 2))
         self.config = config
         self.label_map = label_map
         self._far_warned = False

@@ -6,6 +6,7 @@ error for an unwritable kernel cache, CUDA code generation on a CPU-only machine
 and, where a GPU exists, the CUDA kernels themselves.
 """
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -130,6 +131,69 @@ def test_split_cpu_launches_give_the_same_map():
     _assert_same_maps(*maps)
 
 
+@pytest.mark.parametrize("path", ["projective", "ray_splat", "learned", "learned_per_voxel"])
+def test_one_item_per_thread_the_cuda_layout_gives_the_same_map_on_the_cpu(path, monkeypatch):
+    """CUDA launches one work item per thread; the CPU gives a thread a whole ray or block (the
+    projective kernels then walk a block in nested loops). Both layouts run the same kernels on
+    the CPU here and must write the same bits."""
+    from jointfusion_ros.core import kernel_runtime
+
+    kw = {"mode": "ray_splat" if path == "ray_splat" else "projective", "learned": path.startswith("learned"),
+          "splat_weight": "projective" if path == "learned_per_voxel" else "unit"}
+    frames = _frames()
+    whole = _mapper("warp", **kw)
+    for f in frames:
+        whole.integrate(f)
+    monkeypatch.setattr(kernel_runtime, "items_per_thread", lambda device, per_ray: 1)
+    single = _mapper("warp", **kw)
+    for f in frames:
+        single.integrate(f)
+    _assert_same_maps(whole, single)
+    dirty = [m.map.take_changed_blocks()[0] for m in (whole, single)]
+    assert dirty[0].shape[0] > 10 and torch.equal(dirty[0], dirty[1])
+
+
+def test_support_filter_and_ray_kernels_equal_their_torch_twins():
+    """On a noisy depth image with holes, NaN, inf and out-of-range values, a skewed camera and
+    a general pose: the same kept pixels and the same ray bits as `geometry`."""
+    from jointfusion_ros.core import geometry
+    from jointfusion_ros.core.integrator import Integrator
+
+    rng = np.random.default_rng(3)
+    h, w = 37, 53
+    depth = 1.0 + 0.01 * np.arange(w)[None, :] + 0.005 * rng.random((h, w))  # a slanted wall
+    depth[rng.random((h, w)) < 0.15] = 0.0
+    depth[rng.random((h, w)) < 0.2] *= 1.03  # at the 3 % tolerance
+    depth[rng.random((h, w)) < 0.05] *= 1.5  # flying pixels
+    depth[0, 0], depth[5, 7], depth[9, 9], depth[h - 1, w - 1] = np.nan, np.inf, 9.0, 0.05
+    depth = torch.from_numpy(depth.astype(np.float32))
+    K = torch.tensor([[41.3, 0.7, 26.1], [0.0, 39.9, 17.8], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    angle = 0.7
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = torch.tensor([[np.cos(angle), 0.0, np.sin(angle)], [0.0, 1.0, 0.0], [-np.sin(angle), 0.0, np.cos(angle)]])
+    T[:3, 3] = torch.tensor([12.3, -4.56, 0.789])
+    m = _mapper("warp", threads=2)
+    frame = Frame(depth.numpy(), K.numpy(), T.numpy())
+    for min_support in (1, 4, 8):
+        m.integrator.config = dataclasses.replace(m.integrator.config, classic_min_support=min_support)
+        got = m.integrator._fusion_input(frame, m.fusion).depth_m
+        want = geometry.support_filtered(frame.depth_m, min_support)
+        assert torch.equal(got, want), min_support
+        assert 0 < int((got > 0).sum()) < int((torch.nan_to_num(frame.depth_m) > 0).sum())
+    assert isinstance(m.integrator, Integrator)
+    cfg = m.integrator.config
+    got = m.integrator._rays(frame)
+    want = geometry.rays_from_depth(frame.depth_m, frame.K, frame.T_W_C, cfg.min_depth_m, cfg.max_depth_m)
+    assert got.n == want.n > 1000
+    for name in ("pixel_index", "points_W", "dirs_W", "origin_W"):
+        assert torch.equal(getattr(got, name), getattr(want, name)), name
+    # and the torch twin is the pinhole model: points at depth z along unit directions from the camera
+    assert torch.allclose(torch.linalg.norm(want.dirs_W, dim=1), torch.ones(want.n), atol=1e-6)
+    z = frame.depth_m.reshape(-1)[want.pixel_index].double()
+    cam = (want.points_W.double() - T[:3, 3].float().double()) @ T[:3, :3]
+    assert torch.allclose(cam[:, 2], z, atol=1e-5)
+
+
 def test_extraction_reads_what_integration_wrote():
     """The learned path's extracted inputs equal the eager reference's (trilinear reads)."""
     from jointfusion_ros.core.fusion import FusionInputs
@@ -210,8 +274,9 @@ def test_cuda_code_generation_compiles_ahead_of_time(tmp_path):
     from jointfusion_ros.core import kernel_runtime as kr
 
     wp = kr.warp_module()
-    files = wp.compile_aot_module(kr.kernels_module(), device=None, arch=90, module_dir=str(tmp_path))
-    assert files and all(p.suffix == ".cubin" and p.stat().st_size > 10_000 for p in files)
+    for module in kr.kernel_modules():
+        files = wp.compile_aot_module(module, device=None, arch=90, module_dir=str(tmp_path / module.__name__))
+        assert files and all(p.suffix == ".cubin" and p.stat().st_size > 10_000 for p in files)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
