@@ -82,7 +82,7 @@ class ClassicFusion:
     included: with half a block (the mapper's choice) a block is missed only where a ray's window
     clips less than half a block of it, and a neighbouring ray marks most of those. Measured on
     a 50-frame 320x240 ToF-like scene at 1 cm: 15 points a ray -> 5, 1.3 % fewer blocks, the
-    block marking 6.6 -> 2.6 ms, F@1cm 66.85 -> 66.86.
+    marking kernel 6.5 -> 1.7 ms, F@1cm 66.85 -> 66.86.
 
     Args:
         distance: ray-splat only: "ray" measures along the ray; "normal" multiplies by the
