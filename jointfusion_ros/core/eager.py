@@ -325,11 +325,18 @@ class EagerIntegrator:
         g = torch.arange(b, device=dev)
         local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
         vox = (layout.coords[:, None, :] * b + local[None]).reshape(-1, 3)
-        q = (vox - torch.tensor(cam.origin_vox, device=dev)).to(torch.float32)
-        rel = q * vs - torch.tensor(cam.origin_frac_m, dtype=torch.float32, device=dev)
+        q_int = vox - torch.tensor(cam.origin_vox, device=dev)
+        q = q_int.to(torch.float32)
+        # the centre of each voxel line's first voxel (k = 0 of its block), then a step per voxel
+        # along the line (`projective_kernels.line_start`)
+        k = local[:, 2].repeat(layout.coords.shape[0])
+        start = q_int.clone()
+        start[:, 2] -= k
+        rel = start.to(torch.float32) * vs - torch.tensor(cam.origin_frac_m, dtype=torch.float32, device=dev)
         R = torch.tensor(cam.R_C_W, dtype=torch.float32, device=dev)
         x, y, z = rel[:, 0], rel[:, 1], rel[:, 2]
-        pc = [R[r, 0] * x + R[r, 1] * y + R[r, 2] * z for r in range(3)]
+        dline = R[:, 2] * vs
+        pc = [(R[r, 0] * x + R[r, 1] * y + R[r, 2] * z) + k.to(torch.float32) * dline[r] for r in range(3)]
         zc = pc[2]
         front = zc > 0
         zs = torch.where(front, zc, torch.ones_like(zc))

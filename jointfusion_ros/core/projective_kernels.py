@@ -126,18 +126,25 @@ def fuse_voxel(idx: int, pix: int, observation: float, near: bool, max_weight: f
 
 
 @wp.func
-def projective_voxel(ijk: wp.vec3i, idx: int, origin_frac_m: wp.vec3, R_C_W: wp.mat33, fx: float, fy: float,
+def line_start(q0: wp.vec3i, R_C_W: wp.mat33, voxel_size_m: float, origin_frac_m: wp.vec3) -> wp.vec3:
+    """The camera-frame centre of voxel `q0` (voxels from the camera's voxel; from integer
+    offsets, so precise far from the origin). The kernels take it for the first voxel of a line
+    of a block (k = 0) and step along the line: voxel k of it is `start + float(k) * dline`, with
+    `dline` the third column of R_C_W times the voxel size, as `eager._project_voxels` does."""
+    return R_C_W * (wp.vec3(float(q0[0]), float(q0[1]), float(q0[2])) * voxel_size_m - origin_frac_m)
+
+
+@wp.func
+def projective_voxel(pc: wp.vec3, idx: int, fx: float, fy: float,
                      cx: float, cy: float, skew: float, width: int, height: int, depth: wp.array(dtype=wp.float32),
-                     min_depth_m: float, max_depth_m: float, voxel_size_m: float, truncation_m: float, band_m: float,
+                     min_depth_m: float, max_depth_m: float, truncation_m: float, band_m: float,
                      max_weight: float, values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
                      has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
                      has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
                      scores: wp.array(dtype=Any), vote: int, score_max: float, min_weight: float,
                      near_m: float) -> int:
-    """The projective update of the voxel at `ijk` (voxels from the camera's voxel), stored at
-    `idx`: 1 where it matters for the mesh."""
-    # voxel centre relative to the camera, from integer voxel offsets (precise far from 0)
-    pc = R_C_W * (wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2])) * voxel_size_m - origin_frac_m)
+    """The projective update of the voxel whose centre is at `pc` in the camera frame, stored
+    at `idx`: 1 where it matters for the mesh."""
     pix = pixel_of(pc, fx, fy, cx, cy, skew, width, height)
     if pix >= 0:
         d = depth[pix]
@@ -168,53 +175,57 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
     label rule apply where |sdf| <= `band_m`; `row_changed` as in `apply_accumulators`.
 
     A thread that takes a whole block (the CPU) walks it in three nested loops, without the
-    per-voxel index arithmetic of the general case (11 % faster on one core); the voxels and
-    their order are the same, so are the bits."""
+    per-voxel index arithmetic of the general case (11 % faster on one core); the voxels, their
+    order and their arithmetic are the same, so are the bits. Both step along each voxel line of
+    a block from its start (`line_start`), 4 % faster than a full projection per voxel."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
     first = first_item + tid * per_thread  # per_thread divides nv: one row per thread
     row = first / nv
     slot_base = int(row_slot[row]) * nv
     corner = row_coords[row] * block_size - origin_vox
+    dline = wp.vec3(R_C_W[0, 2], R_C_W[1, 2], R_C_W[2, 2]) * voxel_size_m
     changed = int(0)
     if per_thread == nv:
         for i in range(block_size):
             for j in range(block_size):
                 line = (i * block_size + j) * block_size
+                start = line_start(corner + wp.vec3i(i, j, 0), R_C_W, voxel_size_m, origin_frac_m)
                 for k in range(block_size):
                     changed = changed | projective_voxel(
-                        corner + wp.vec3i(i, j, k), slot_base + line + k, origin_frac_m, R_C_W, fx, fy, cx, cy, skew,
-                        width, height, depth, min_depth_m, max_depth_m, voxel_size_m, truncation_m, band_m,
-                        max_weight, values, weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores,
-                        vote, score_max, min_weight, near_m)
+                        start + float(k) * dline, slot_base + line + k, fx, fy, cx, cy, skew, width, height, depth,
+                        min_depth_m, max_depth_m, truncation_m, band_m, max_weight, values, weights, has_color, rgb,
+                        colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight, near_m)
     else:
         for k in range(per_thread):
             a = first + k
             if a < n_items:
                 local = a - row * nv
+                ijk = local_ijk(local, block_size, shift)
+                start = line_start(corner + wp.vec3i(ijk[0], ijk[1], 0), R_C_W, voxel_size_m, origin_frac_m)
                 changed = changed | projective_voxel(
-                    local_ijk(local, block_size, shift) + corner, slot_base + local, origin_frac_m, R_C_W, fx, fy,
-                    cx, cy, skew, width, height, depth, min_depth_m, max_depth_m, voxel_size_m, truncation_m, band_m,
-                    max_weight, values, weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores,
-                    vote, score_max, min_weight, near_m)
+                    start + float(ijk[2]) * dline, slot_base + local, fx, fy, cx, cy, skew, width, height, depth,
+                    min_depth_m, max_depth_m, truncation_m, band_m, max_weight, values, weights, has_color, rgb,
+                    colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight, near_m)
     if changed == 1:
         row_changed[row] = 1
 
 
 @wp.func
-def profile_voxel(ijk: wp.vec3i, idx: int, origin_frac_m: wp.vec3, R_C_W: wp.mat33, fx: float, fy: float, cx: float,
+def profile_voxel(ijk: wp.vec3i, pc: wp.vec3, idx: int, fx: float, fy: float, cx: float,
                   cy: float, skew: float, width: int, height: int, ray_of_pixel: wp.array(dtype=wp.int32),
                   centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), obs: wp.array(dtype=wp.float32),
-                  n_obs: int, first_offset: float, step: float, voxel_size_m: float, band_vox: float,
+                  n_obs: int, first_offset: float, step: float, band_vox: float,
                   max_weight: float, values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
                   has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
                   has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
                   scores: wp.array(dtype=Any), vote: int, score_max: float, min_weight: float,
                   near_m: float) -> int:
-    """The update of the voxel at `ijk` (voxels from the camera's voxel), stored at `idx`, from
-    its pixel's ray profile: 1 where it matters for the mesh."""
+    """The update of the voxel at `ijk` (voxels from the camera's voxel; its centre at `pc` in
+    the camera frame), stored at `idx`, from its pixel's ray profile: 1 where it matters for the
+    mesh."""
     q = wp.vec3(float(ijk[0]), float(ijk[1]), float(ijk[2]))
-    pix = pixel_of(R_C_W * (q * voxel_size_m - origin_frac_m), fx, fy, cx, cy, skew, width, height)
+    pix = pixel_of(pc, fx, fy, cx, cy, skew, width, height)
     if pix >= 0:
         ray = ray_of_pixel[pix]
         if ray >= 0:
@@ -257,27 +268,31 @@ def integrate_profiles(first_item: int, n_items: int, per_thread: int, block_siz
     row = first / nv
     slot_base = int(row_slot[row]) * nv
     corner = row_coords[row] * block_size - origin_vox
+    dline = wp.vec3(R_C_W[0, 2], R_C_W[1, 2], R_C_W[2, 2]) * voxel_size_m
     changed = int(0)
     if per_thread == nv:
         for i in range(block_size):
             for j in range(block_size):
                 line = (i * block_size + j) * block_size
+                start = line_start(corner + wp.vec3i(i, j, 0), R_C_W, voxel_size_m, origin_frac_m)
                 for k in range(block_size):
                     changed = changed | profile_voxel(
-                        corner + wp.vec3i(i, j, k), slot_base + line + k, origin_frac_m, R_C_W, fx, fy, cx, cy, skew,
-                        width, height, ray_of_pixel, centres, dirs, obs, n_obs, first_offset, step, voxel_size_m,
-                        band_vox, max_weight, values, weights, has_color, rgb, colors, has_labels, pixel_key, labels,
-                        scores, vote, score_max, min_weight, near_m)
+                        corner + wp.vec3i(i, j, k), start + float(k) * dline, slot_base + line + k, fx, fy, cx, cy,
+                        skew, width, height, ray_of_pixel, centres, dirs, obs, n_obs, first_offset, step, band_vox,
+                        max_weight, values, weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores,
+                        vote, score_max, min_weight, near_m)
     else:
         for k in range(per_thread):
             a = first + k
             if a < n_items:
                 local = a - row * nv
+                ijk = local_ijk(local, block_size, shift)
+                start = line_start(corner + wp.vec3i(ijk[0], ijk[1], 0), R_C_W, voxel_size_m, origin_frac_m)
                 changed = changed | profile_voxel(
-                    local_ijk(local, block_size, shift) + corner, slot_base + local, origin_frac_m, R_C_W, fx, fy,
-                    cx, cy, skew, width, height, ray_of_pixel, centres, dirs, obs, n_obs, first_offset, step,
-                    voxel_size_m, band_vox, max_weight, values, weights, has_color, rgb, colors, has_labels,
-                    pixel_key, labels, scores, vote, score_max, min_weight, near_m)
+                    ijk + corner, start + float(ijk[2]) * dline, slot_base + local, fx, fy, cx, cy, skew, width,
+                    height, ray_of_pixel, centres, dirs, obs, n_obs, first_offset, step, band_vox, max_weight,
+                    values, weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores, vote, score_max,
+                    min_weight, near_m)
     if changed == 1:
         row_changed[row] = 1
 
