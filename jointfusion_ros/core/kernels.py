@@ -3,7 +3,8 @@
 Every kernel walks a flat range of work items, `first_item + tid * per_thread + k` for
 `k < per_thread`, below `n_items`. On the CPU (Warp's CPU backend runs one thread at a time) a thread takes one ray's samples
 or a run of voxels, so the loop overhead is paid once per ray; on CUDA a thread takes one item.
-The launch helpers in `jointfusion_ros.core.kernel_launch` choose `per_thread`.
+The launch helpers in `jointfusion_ros.core.kernel_runtime` choose `per_thread`. The kernels that read the
+frame's images (support filter, rays, projective integration) are in `projective_kernels`.
 
 Block sizes are powers of two (`MapConfig` checks it): the kernels shift where they would divide,
 which keeps the per-voxel loops free of integer division (tens of cycles each).
