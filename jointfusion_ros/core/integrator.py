@@ -36,8 +36,7 @@ from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor
                                         integration_result, label_keys, profile_centres, profile_window, splat_scales)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
-from jointfusion_ros.core.geometry import (SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64,
-                                           sample_points_vox, valid_pixel_index)
+from jointfusion_ros.core.geometry import SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64, valid_pixel_index
 
 _LOG = logging.getLogger(__name__)
 
@@ -157,14 +156,12 @@ class Integrator:
         if rays.n == 0:
             return IntegrationResult(frame.stamp_ns, 0, 0, 0, 0, self.map.n_blocks, StageTimings())
         offsets = fusion.offsets_vox.to(dev, torch.float32).contiguous()
-        points = points_wp = None
-        if not fusion.projective:  # projective fusion reads no samples: only their blocks, marked below
-            points = sample_points_vox(rays, offsets, mcfg.voxel_size_m).contiguous()
-            wp = kr.warp_module()
-            points_wp = wp.from_torch(points.reshape(-1, 3), dtype=wp.vec3)  # the kernels' view, made once
+        # the kernels make every sample `centres[ray] + offsets[s] * dirs[ray]` themselves (the
+        # float32 operations of `geometry.sample_points_vox`): no (rays x samples x 3) tensor
+        samples = _Samples.of(rays, offsets, mcfg.voxel_size_m)
         t1 = time.perf_counter()
 
-        blocks = self._mark_blocks(rays, offsets, apron=not fusion.projective)
+        blocks = self._mark_blocks(samples, apron=not fusion.projective)
         if blocks is None:
             if not self._warned_fallback:
                 _LOG.warning("a frame's blocks span more than %d table entries: integrating it eagerly "
@@ -191,7 +188,7 @@ class Integrator:
             else:
                 inputs = None
                 if fusion.needs_extraction:
-                    inputs = self._extract(frame, rays, points, points_wp, blocks, store)
+                    inputs = self._extract(frame, rays, samples, blocks, store)
                 t3 = time.perf_counter()
                 cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
                 obs = fusion.observations(rays.n, inputs, cos).to(dev, torch.float32).contiguous()
@@ -199,7 +196,7 @@ class Integrator:
                 if self.config.splat_weight == "projective":
                     self._integrate_profiles(frame, rays, offsets[:fusion.n_integrate], obs, blocks, store)
                 else:
-                    self._splat_and_apply(frame, rays, points, points_wp, offsets, fusion.n_integrate, obs, blocks,
+                    self._splat_and_apply(frame, rays, samples, fusion.n_integrate, obs, blocks,
                                           store)
         except BaseException:
             self._acc.discard()
@@ -245,15 +242,13 @@ class Integrator:
                   dev, self._threads)
         return Rays(pixel_index=pixel_index, points_W=points, dirs_W=dirs, origin_W=T[:3, 3].to(dev, torch.float32))
 
-    def _mark_blocks(self, rays: Rays, offsets: torch.Tensor, apron: bool) -> FrameBlocks | None:
+    def _mark_blocks(self, samples: "_Samples", apron: bool) -> FrameBlocks | None:
         """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
         for projective fusion), in packed-key order (the table index runs x, y, z like the packed
-        key), or None when the box exceeds the table limit. The kernel makes the samples of
-        `geometry.sample_points_vox` itself (the same float32 operations, so the same points)."""
-        b, vox = self.map.config.block_size, self.map.config.voxel_size_m
-        dev = rays.points_W.device
-        centres = (rays.points_W / vox).contiguous()
-        dirs = rays.dirs_W.contiguous()
+        key), or None when the box exceeds the table limit."""
+        b = self.map.config.block_size
+        centres, dirs, offsets = samples.centres, samples.dirs, samples.offsets
+        dev = centres.device
         # samples are monotonic along each ray: the box of the first and last
         low, high = torch.aminmax(torch.cat([centres + offsets[0] * dirs, centres + offsets[-1] * dirs]), dim=0)
         lo_t = floor_div(torch.floor(low).to(torch.int64), b)
@@ -264,11 +259,10 @@ class Integrator:
         if n_table > DENSE_TABLE_MAX:
             return None
         table = torch.zeros(n_table, dtype=torch.int32, device=dev)
-        wp, k = kr.warp_module(), self._kernels
-        n, t = rays.n, int(offsets.shape[0])
-        kr.launch(k.mark_blocks, n * t, kr.items_per_thread(dev, t),
-                  [wp.from_torch(centres, dtype=wp.vec3), wp.from_torch(dirs, dtype=wp.vec3), offsets, t, int(apron),
-                   b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev, self._threads)
+        n, t = samples.n_rays, samples.n_samples
+        kr.launch(self._kernels.mark_blocks, n * t, kr.items_per_thread(dev, t),
+                  [*samples.args(), int(apron), b, _shift(b), kr.warp_module().vec3i(*lo),
+                   kr.warp_module().vec3i(*dims), table], dev, self._threads)
         lin = torch.nonzero(table, as_tuple=True)[0]
         lo_d = torch.tensor(lo, dtype=torch.int64, device=dev)
         coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo_d
@@ -279,25 +273,24 @@ class Integrator:
         b = self.map.config.block_size
         return [b, _shift(b), wp.vec3i(*blocks.lo), wp.vec3i(*blocks.dims), blocks.table]
 
-    def _extract(self, frame: Frame, rays: Rays, points: torch.Tensor, points_wp, blocks: FrameBlocks,  # noqa: ANN001
+    def _extract(self, frame: Frame, rays: Rays, samples: "_Samples", blocks: FrameBlocks,
                  store: "_Store") -> FusionInputs:
         k = self._kernels
-        dev = points.device
-        n, t = points.shape[:2]
+        dev = samples.centres.device
+        n, t = samples.n_rays, samples.n_samples
         values = torch.empty(n * t, device=dev)
         weights = torch.empty(n * t, device=dev)
         per = kr.items_per_thread(dev, t)
         kr.launch(k.extract_samples, n * t, per,
-                  [points_wp, *self._table_args(blocks), store.row_slot, store.values, store.weights,
+                  [*samples.args(), *self._table_args(blocks), store.row_slot, store.values, store.weights,
                    self.map.config.truncation_m, values, weights], dev, self._threads)
         return image_inputs(frame, rays, values.reshape(n, t), weights.reshape(n, t), self.map.config.truncation_m)
 
-    def _splat_and_apply(self, frame: Frame, rays: Rays, points: torch.Tensor, points_wp,  # noqa: ANN001
-                         offsets: torch.Tensor, n_int: int, obs: torch.Tensor, blocks: FrameBlocks,
-                         store: "_Store") -> None:
+    def _splat_and_apply(self, frame: Frame, rays: Rays, samples: "_Samples", n_int: int, obs: torch.Tensor,
+                         blocks: FrameBlocks, store: "_Store") -> None:
         k = self._kernels
-        dev = points.device
-        n, t = points.shape[:2]
+        dev = samples.centres.device
+        n, offsets = samples.n_rays, samples.offsets
         if obs.shape != (n, n_int):
             raise ValueError(f"observations have shape {tuple(obs.shape)}, expected {(n, n_int)}")
         has_color, has_labels = frame.rgb is not None, frame.labels is not None
@@ -315,7 +308,7 @@ class Integrator:
         per = kr.items_per_thread(dev, n_int)
         # corners of different rays collide: the threads split the blocks, not the rays
         kr.launch_partitioned(k.splat_samples, n * n_int, per,
-                              [points_wp, t, n_int, *self._table_args(blocks),
+                              [*samples.args(), n_int, *self._table_args(blocks),
                                obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, int(density), scale,
                                *acc], dev,
                               self._threads)
@@ -379,6 +372,34 @@ class Integrator:
     def _dirty_args(self) -> list:
         """The kernels' arguments of the mesh-relevance rule (`BlockMap.dirty_rule`)."""
         return [self.map.dirty_min_weight, self.map.dirty_near_m, self._row_changed]
+
+
+@dataclass
+class _Samples:
+    """A frame's ray samples as the kernels make them: sample `s` of ray `r` is
+    `centres[r] + offsets[s] * dirs[r]` in voxel units (`geometry.sample_points_vox`)."""
+
+    centres: torch.Tensor  # (N, 3) float32 measured points / voxel size
+    dirs: torch.Tensor  # (N, 3) float32 unit directions
+    offsets: torch.Tensor  # (T,) float32 offsets along the ray, voxels
+
+    @staticmethod
+    def of(rays: Rays, offsets: torch.Tensor, voxel_size_m: float) -> "_Samples":
+        return _Samples((rays.points_W / voxel_size_m).contiguous(), rays.dirs_W.contiguous(), offsets)
+
+    @property
+    def n_rays(self) -> int:
+        return int(self.centres.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.offsets.shape[0])
+
+    def args(self) -> list:
+        """The kernels' arguments (centres, dirs, offsets, T)."""
+        wp = kr.warp_module()
+        return [wp.from_torch(self.centres, dtype=wp.vec3), wp.from_torch(self.dirs, dtype=wp.vec3), self.offsets,
+                self.n_samples]
 
 
 @dataclass

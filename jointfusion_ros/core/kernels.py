@@ -150,18 +150,27 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, centres: wp.arra
 
 
 @wp.kernel
-def extract_samples(first_item: int, n_items: int, per_thread: int, points: wp.array(dtype=wp.vec3), block_size: int,
-                    shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
+def extract_samples(first_item: int, n_items: int, per_thread: int, centres: wp.array(dtype=wp.vec3),
+                    dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32), n_samples: int,
+                    block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
                     row_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=Any),
                     weights: wp.array(dtype=wp.float32), truncation_m: float,
                     out_values: wp.array(dtype=wp.float32), out_weights: wp.array(dtype=wp.float32)):
-    """Trilinear TSDF value and weight at every sample; unobserved corners read (+trunc, 0)."""
+    """Trilinear TSDF value and weight at every sample (`centres[r] + offsets[s] * dirs[r]`, as
+    in `mark_blocks`); unobserved corners read (+trunc, 0)."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
+    q0 = first_item + tid * per_thread
+    ray = q0 / n_samples  # one division per thread; the loop steps to the next ray
+    s = q0 - ray * n_samples
     for k in range(per_thread):
-        q = first_item + tid * per_thread + k
+        q = q0 + k
+        if s == n_samples:
+            ray += 1
+            s = 0
         if q < n_items:
-            p = points[q]
+            p = centres[ray] + offsets[s] * dirs[ray]
+            s += 1
             b0, l0, f = sample_cell(p, block_size, shift)
             fx = f[0]
             fy = f[1]
@@ -193,13 +202,15 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, points: wp.a
 
 @wp.kernel
 def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_parts: int,
-                  points: wp.array(dtype=wp.vec3), n_window: int, n_int: int,
+                  centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3),
+                  offsets: wp.array(dtype=wp.float32), n_window: int, n_int: int,
                   block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
                   obs: wp.array(dtype=wp.float32), band: wp.array(dtype=wp.int32),
                   has_color: int, rgb: wp.array(dtype=wp.float32), has_labels: int,
                   label_key: wp.array(dtype=wp.int64), has_scale: int, ray_scale: wp.array(dtype=wp.float32),
                   acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64)):
-    """Splat the first `n_int` samples of every ray (of `n_window`) to their 8 corners: weight,
+    """Splat the first `n_int` samples of every ray (of `n_window`; sample `t` of ray `i` at
+    `centres[i] + offsets[t] * dirs[i]`, as in `mark_blocks`) to their 8 corners: weight,
     weight x observation, and in the label band colour and the best label key. With `has_scale`
     a ray's corner weights are scaled by `ray_scale[ray]` (`splat_weight: "density"`; the label
     band test uses the unscaled weight).
@@ -219,7 +230,7 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
             t = 0
             i = i + 1
         if q < n_items:
-            p = points[i * n_window + t]
+            p = centres[i] + offsets[t] * dirs[i]
             o = obs[q]
             in_band = band[t]
             ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
