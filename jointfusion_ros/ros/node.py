@@ -464,6 +464,9 @@ class MapperNode(Node):
             columns = list(zip(*self.stage_ms))
             print("[mapper] median stage ms: " + ", ".join(f"{name} {statistics.median(c):.1f}"
                                                          for name, c in zip(STAGES, columns)), file=sys.stderr)
+        if self.latencies_ms:  # receipt of a frame to the end of its integration
+            print(f"[mapper] median latency ms: {statistics.median(self.latencies_ms):.1f} "
+                  f"(last {len(self.latencies_ms)} frames)", file=sys.stderr)
         if self.p.save_on_shutdown:
             out = self.save()
             print(f"[mapper] map saved to {out.resolve()}", file=sys.stderr)

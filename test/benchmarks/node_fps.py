@@ -121,12 +121,18 @@ def realtime(args: argparse.Namespace) -> int:
     integrated = int(final.group(1)) if final else int(diag.get("frames_integrated", 0))
     if final:
         diag["frames_dropped"] = f"{final.group(2)} ({final.group(3)})"
+    latency = re.search(r"\[mapper\] median latency ms: ([0-9.]+)", log)
+    if latency:
+        diag["latency_ms_median"] = latency.group(1)
+    diag["frames_integrated"] = str(integrated)
+    diag["processing_fps"] = f"{integrated / max(t_play, 1e-9):.2f}"  # integrated frames per second of playback
     print(f"bag {args.bag}: {args.frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults"
           + (f" but {', '.join(args.set)}" if args.set else ""))
     print(f"node: {integrated} integrated ({100.0 * integrated / max(args.frames, 1):.0f} %), "
           f"{diag.get('frames_dropped')} dropped; processing {diag.get('processing_fps')} frames/s, latency median "
           f"{diag.get('latency_ms_median')} ms; {listener.mesh_msgs} mesh messages received")
-    print(f"diagnostics: {json.dumps(diag)}")
+    print(f"diagnostics (the listener's last message; counts, latency and fps from the node's shutdown lines): "
+          f"{json.dumps(diag)}")
     published = re.search(r"\[mapper\] (\d+) mesh marker messages published", log)
     print(f"node: {published.group(1) if published else '-'} mesh marker messages published "
           f"in {t_play + 8.0:.0f} s (bag and wind-down)")
