@@ -53,7 +53,8 @@ class FrameBlocks:
     Attributes:
         lo: (3,) lowest block coordinate of the box.
         dims: (3,) box size in blocks.
-        table: (prod(dims),) int32: the block's row in the frame, -1 where none.
+        table: (prod(dims),) int32: the block's row in the frame, -1 where none. Projective
+            fusion walks the rows and never reads the table: there it keeps the marks (1, else 0).
         lin: (R,) int64 table index of each row.
         coords: (R, 3) int64 block coordinates of the rows, in packed-key order.
         slots: (R,) int32 storage slots of the rows.
@@ -170,10 +171,11 @@ class Integrator:
             return self.eager.integrate(given, fusion)
         alloc = self.map.allocate(blocks.coords, rays.origin_W)
         ok = alloc.slots >= 0
-        blocks.table.fill_(-1)
         blocks.lin, blocks.coords = blocks.lin[ok], blocks.coords[ok]
         blocks.slots = alloc.slots[ok].to(torch.int32)
-        blocks.table[blocks.lin] = torch.arange(blocks.n_rows, dtype=torch.int32, device=dev)
+        if not fusion.projective:  # the samples find their blocks' rows here; projective kernels walk the rows
+            blocks.table.fill_(-1)
+            blocks.table[blocks.lin] = torch.arange(blocks.n_rows, dtype=torch.int32, device=dev)
         store = _Store.open(self.map, blocks.slots)
         if self._row_changed.shape[0] < blocks.n_rows or self._row_changed.device != dev:
             self._row_changed = torch.zeros(max(blocks.n_rows, 2 * self._row_changed.shape[0]), dtype=torch.int32,
