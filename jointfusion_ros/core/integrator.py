@@ -21,6 +21,7 @@ the compute device; with CUDA and host storage the frame's blocks travel to the 
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -217,10 +218,8 @@ class Integrator:
         min_support = self.config.classic_min_support
         if not fusion.projective or min_support == 0:
             return fusion_input(frame, fusion, self.config)
-        if frame.depth_m.ndim != 2:
-            raise ValueError(f"depth_m must have shape (H, W), got {tuple(frame.depth_m.shape)}")
         dev = self.map.compute_device
-        depth = frame.depth_m.to(dev, torch.float32).contiguous()
+        depth = frame.depth_m.to(dev, torch.float32).contiguous()  # (H, W): a Frame checks it
         out = torch.empty_like(depth)
         h, w = depth.shape
         kr.launch(self._projective.support_filter, h * w, kr.items_per_thread(dev, w),
@@ -262,9 +261,10 @@ class Integrator:
             return None
         table = torch.zeros(n_table, dtype=torch.int32, device=dev)
         n, t = samples.n_rays, samples.n_samples
+        wp = kr.warp_module()
         kr.launch(self._kernels.mark_blocks, n * t, kr.items_per_thread(dev, t),
-                  [*samples.args(), int(apron), b, _shift(b), kr.warp_module().vec3i(*lo),
-                   kr.warp_module().vec3i(*dims), table], dev, self._threads)
+                  [*samples.args(), int(apron), b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev,
+                  self._threads)
         lin = torch.nonzero(table, as_tuple=True)[0]
         lo_d = torch.tensor(lo, dtype=torch.int64, device=dev)
         coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo_d
@@ -324,49 +324,45 @@ class Integrator:
 
     def _integrate_profiles(self, frame: Frame, rays: Rays, offsets: torch.Tensor, obs: torch.Tensor,
                             blocks: FrameBlocks, store: "_Store") -> None:
+        mcfg, dev = self.map.config, self.map.compute_device
         wp = kr.warp_module()
-        mcfg, cfg = self.map.config, self.config
-        dev = self.map.compute_device
         n, n_obs = obs.shape
         cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
         first, step = profile_window(offsets)
         ray_of_pixel = torch.full((frame.height * frame.width,), -1, dtype=torch.int32, device=dev)
         ray_of_pixel[rays.pixel_index] = torch.arange(n, dtype=torch.int32, device=dev)
         centres = profile_centres(rays, cam, mcfg.voxel_size_m)
-        has_color, has_labels = frame.rgb is not None, frame.labels is not None
-        rgb = frame.rgb.to(dev).reshape(-1) if has_color else torch.zeros(1, dtype=torch.uint8, device=dev)
-        key = (label_keys(frame.labels.to(dev).reshape(-1), frame.confidence.to(dev).reshape(-1))
-               if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
-        nv = mcfg.voxels_per_block
-        coords = blocks.coords.to(torch.int32).contiguous()
-        kr.launch(self._projective.integrate_profiles, blocks.n_rows * nv, kr.items_per_thread(dev, nv),
-                  [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
-                   wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
-                   cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height, ray_of_pixel,
-                   wp.from_torch(centres, dtype=wp.vec3), wp.from_torch(rays.dirs_W.contiguous(), dtype=wp.vec3),
-                   obs.reshape(-1), n_obs, first, step, mcfg.voxel_size_m, self.label_band_vox, mcfg.max_weight,
-                   store.values, store.weights, int(has_color), rgb, store.colors, int(has_labels), key,
-                   store.labels, store.scores, int(cfg.label_update == "vote"), cfg.label_score_max,
-                   *self._dirty_args()], dev, self._threads)
+        self._launch_per_voxel(self._projective.integrate_profiles, frame, blocks, store, cam,
+                               [ray_of_pixel, wp.from_torch(centres, dtype=wp.vec3),
+                                wp.from_torch(rays.dirs_W.contiguous(), dtype=wp.vec3), obs.reshape(-1), n_obs, first,
+                                step, mcfg.voxel_size_m, self.label_band_vox])
 
     def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: "_Store") -> None:
+        mcfg, cfg = self.map.config, self.config
+        cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
+        self._launch_per_voxel(self._projective.integrate_projective, frame, blocks, store, cam,
+                               [frame.depth_m.to(self.map.compute_device).reshape(-1).contiguous(), cfg.min_depth_m,
+                                cfg.max_depth_m, mcfg.voxel_size_m, mcfg.truncation_m,
+                                self.label_band_vox * mcfg.voxel_size_m])
+
+    def _launch_per_voxel(self, kernel, frame: Frame, blocks: FrameBlocks, store: "_Store",  # noqa: ANN001
+                          cam: ProjectiveCamera, middle: list) -> None:
+        """Launch a per-voxel kernel of `projective_kernels` over the frame's blocks: the block and
+        camera arguments both kernels take first, the kernel's own `middle` ones, then the storage,
+        colour, label and mesh-relevance arguments both take last."""
         wp = kr.warp_module()
         mcfg, cfg = self.map.config, self.config
         dev = self.map.compute_device
-        cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
         has_color, has_labels = frame.rgb is not None, frame.labels is not None
         rgb = frame.rgb.to(dev).reshape(-1) if has_color else torch.zeros(1, dtype=torch.uint8, device=dev)
         key = (label_keys(frame.labels.to(dev).reshape(-1), frame.confidence.to(dev).reshape(-1))
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         nv = mcfg.voxels_per_block
-        per = kr.items_per_thread(dev, nv)
         coords = blocks.coords.to(torch.int32).contiguous()
-        kr.launch(self._projective.integrate_projective, blocks.n_rows * nv, per,
+        kr.launch(kernel, blocks.n_rows * nv, kr.items_per_thread(dev, nv),
                   [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
                    wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
-                   cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height,
-                   frame.depth_m.to(dev).reshape(-1).contiguous(), cfg.min_depth_m, cfg.max_depth_m,
-                   mcfg.voxel_size_m, mcfg.truncation_m, self.label_band_vox * mcfg.voxel_size_m, mcfg.max_weight,
+                   cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height, *middle, mcfg.max_weight,
                    store.values, store.weights, int(has_color), rgb, store.colors, int(has_labels), key,
                    store.labels, store.scores, int(cfg.label_update == "vote"), cfg.label_score_max,
                    *self._dirty_args()], dev, self._threads)
@@ -397,11 +393,14 @@ class _Samples:
     def n_samples(self) -> int:
         return int(self.offsets.shape[0])
 
-    def args(self) -> list:
-        """The kernels' arguments (centres, dirs, offsets, T)."""
+    @functools.cached_property
+    def _views(self) -> list:
         wp = kr.warp_module()
-        return [wp.from_torch(self.centres, dtype=wp.vec3), wp.from_torch(self.dirs, dtype=wp.vec3), self.offsets,
-                self.n_samples]
+        return [wp.from_torch(self.centres, dtype=wp.vec3), wp.from_torch(self.dirs, dtype=wp.vec3)]
+
+    def args(self) -> list:
+        """The kernels' arguments (centres, dirs, offsets, T); the Warp views are made once."""
+        return [*self._views, self.offsets, self.n_samples]
 
 
 @dataclass
