@@ -511,6 +511,16 @@ def image_inputs(frame: Frame, rays: Rays, values: torch.Tensor, weights: torch.
     img_weights = torch.zeros((h * wd, t), device=dev)
     img_values[rays.pixel_index] = values
     img_weights[rays.pixel_index] = weights
+    return inputs_from_images(frame, rays, img_values, img_weights)
+
+
+def inputs_from_images(frame: Frame, rays: Rays, img_values: torch.Tensor, img_weights: torch.Tensor
+                       ) -> FusionInputs:
+    """`image_inputs` from the (H * W, T) value and weight images themselves (the kernels'
+    extraction writes them in place)."""
+    dev = img_values.device
+    h, wd = frame.height, frame.width
+    t = img_values.shape[1]
     valid = torch.zeros(h * wd, dtype=torch.bool, device=dev)
     valid[rays.pixel_index] = True
     depth = torch.where(valid, frame.depth_m.to(dev).reshape(-1), torch.zeros(1, device=dev))

@@ -6,10 +6,13 @@ block bounding box; the blocks are allocated (`BlockMap.allocate`) and the table
 row in the frame. Then, by fusion mode:
 
 - learned (and ray-splat classic): extraction reads the trilinear value and weight of every
-  sample, the fusion strategy makes observations, one kernel splats every sample to its 8
-  corners into per-row accumulators (weight, weight x observation, colour and the best label key
-  in the label band), and one pass applies `V <- (W V + sum w v) / (W + sum w)`,
-  `W <- min(W + sum w, max_weight)` and the label rule to the voxels it touched;
+  sample, the fusion strategy makes observations, the splat sends every sample to its 8 corners
+  (weight, weight x observation, colour and the best label key in the label band), and an apply
+  step runs `V <- (W V + sum w v) / (W + sum w)`, `W <- min(W + sum w, max_weight)` and the label
+  rule on the voxels it touched. On CUDA one kernel splats into per-row accumulators and one pass
+  applies them. On the CPU the splat runs binned by block (`splat_kernels.py`): the marking
+  counts every sample into the bins of its blocks, extraction files it there, and one kernel
+  splats and applies block by block in a scratch block that stays in cache (same bits);
 - projective classic: one kernel projects every voxel of the frame's blocks into the depth image
   and updates it in place.
 
@@ -21,21 +24,21 @@ the compute device; with CUDA and host storage the frame's blocks travel to the 
 
 from __future__ import annotations
 
-import functools
 import logging
 import os
 import time
-from dataclasses import dataclass
 
 import torch
 
 from jointfusion_ros.core import kernel_runtime as kr
+from jointfusion_ros.core.binned_splat import INDEX_MAX, BinnedSplat, Bins, entries_fit
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
-from jointfusion_ros.core.device_cache import FIELDS
-from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, image_inputs,
+from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, inputs_from_images,
                                         integration_result, label_keys, profile_centres, profile_window, splat_scales)
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
+from jointfusion_ros.core.frame_work import (Accumulators, FrameBlocks, FrameSamples, FrameStore, WorkBuffers,
+                                             block_shift)
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64, valid_pixel_index
 
@@ -44,70 +47,6 @@ _LOG = logging.getLogger(__name__)
 # Largest dense block table per frame (int32 entries): 2**25 is a 128 MiB table, a 32 m cube of
 # 8 cm blocks. A frame whose blocks span more is integrated by the eager path.
 DENSE_TABLE_MAX = 1 << 25
-_INDEX_MAX = (1 << 31) - 1  # Warp indexes arrays with int32
-
-
-@dataclass
-class FrameBlocks:
-    """A frame's blocks and the dense table over their bounding box.
-
-    Attributes:
-        lo: (3,) lowest block coordinate of the box.
-        dims: (3,) box size in blocks.
-        table: (prod(dims),) int32: the block's row in the frame, -1 where none. Projective
-            fusion walks the rows and never reads the table: there it keeps the marks (1, else 0).
-        lin: (R,) int64 table index of each row.
-        coords: (R, 3) int64 block coordinates of the rows, in packed-key order.
-        slots: (R,) int32 storage slots of the rows.
-    """
-
-    lo: tuple[int, int, int]
-    dims: tuple[int, int, int]
-    table: torch.Tensor
-    lin: torch.Tensor
-    coords: torch.Tensor
-    slots: torch.Tensor
-
-    @property
-    def n_rows(self) -> int:
-        return int(self.slots.shape[0])
-
-
-class _Accumulators:
-    """Per-row accumulators, kept across frames (the apply pass zeroes what it used): (weight,
-    weight x observation) and (weight x RGB, weight) interleaved per voxel, so that a corner
-    update touches one cache line per pair, and the best label key."""
-
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.n_voxels = 0
-        self.tensors: dict[str, torch.Tensor] = {}
-
-    def get(self, n_voxels: int, color: bool, labels: bool) -> list:
-        """Warp arrays (w, c, key) for `n_voxels` row voxels; unused ones are 1-element dummies."""
-        wp = kr.warp_module()
-        if n_voxels > self.n_voxels:
-            self.tensors = {}
-            self.n_voxels = max(n_voxels, 2 * self.n_voxels)
-        dev = self.device
-        make = {"w": lambda n: torch.zeros((n, 2), device=dev), "c": lambda n: torch.zeros((n, 4), device=dev),
-                "key": lambda n: torch.full((n,), -1, dtype=torch.int64, device=dev)}
-        got = {}
-        for name, want in (("w", True), ("c", color), ("key", labels)):
-            if want and name not in self.tensors:
-                self.tensors[name] = make[name](self.n_voxels)
-            got[name] = self.tensors[name] if want else make[name](1)
-        return [wp.from_torch(got["w"], dtype=wp.vec2), wp.from_torch(got["c"], dtype=wp.vec4),
-                wp.from_torch(got["key"])]
-
-    def discard(self) -> None:
-        """Forget the accumulators (after a failed frame, which may have left them non-zero)."""
-        self.tensors = {}
-
-
-def _shift(block_size: int) -> int:
-    """log2 of the (power-of-two) block size: the kernels shift instead of dividing."""
-    return block_size.bit_length() - 1
 
 
 class Integrator:
@@ -126,19 +65,24 @@ class Integrator:
         self.config = config
         self.label_band_vox = label_band_vox
         self.eager = EagerIntegrator(block_map, config, label_band_vox)
-        self._acc = _Accumulators(block_map.compute_device)
+        self._acc = Accumulators(block_map.compute_device)
         self._kernels = None
         self._warned_fallback = False
         self._row_changed = torch.zeros(0, dtype=torch.int32, device=block_map.compute_device)  # per frame block
         self._threads = config.kernel_threads or (os.cpu_count() or 1)
         if config.kernels == "warp":
             cap = block_map.config.max_blocks * block_map.config.voxels_per_block * 3
-            if cap > _INDEX_MAX:
+            if cap > INDEX_MAX:
                 raise ValueError(f"max_blocks {block_map.config.max_blocks} is too large for the kernels "
-                                 f"(at most {_INDEX_MAX // (3 * block_map.config.voxels_per_block)} blocks "
+                                 f"(at most {INDEX_MAX // (3 * block_map.config.voxels_per_block)} blocks "
                                  f"of {block_map.config.block_size}^3 voxels)")
             self._kernels = kr.kernels_module()
             self._projective = kr.projective_kernels_module()
+        self._buffers = WorkBuffers(block_map.compute_device)
+        # on the CPU the splat runs binned by block (`splat_kernels`); False keeps the CUDA layout
+        # (per-row accumulators, then the apply pass) there too, as the tests do
+        self.binned_splat = block_map.compute_device.type == "cpu" and self._kernels is not None
+        self._bin_splat = BinnedSplat(self._threads, self._buffers) if self.binned_splat else None
 
     def warm_up(self) -> None:
         """Load (or compile, the first time on a machine) the kernels for the compute device."""
@@ -160,10 +104,12 @@ class Integrator:
         offsets = fusion.offsets_vox.to(dev, torch.float32).contiguous()
         # the kernels make every sample `centres[ray] + offsets[s] * dirs[ray]` themselves (the
         # float32 operations of `geometry.sample_points_vox`): no (rays x samples x 3) tensor
-        samples = _Samples.of(rays, offsets, mcfg.voxel_size_m)
+        samples = FrameSamples.of(rays, offsets, mcfg.voxel_size_m)
         t1 = time.perf_counter()
 
-        blocks = self._mark_blocks(samples, apron=not fusion.projective)
+        binned = (not fusion.projective and self.config.splat_weight != "projective"
+                  and self._use_binned(rays.n, fusion.n_integrate))
+        blocks, table_counts = self._mark_blocks(samples, not fusion.projective, fusion.n_integrate if binned else 0)
         if blocks is None:
             if not self._warned_fallback:
                 _LOG.warning("a frame's blocks span more than %d table entries: integrating it eagerly "
@@ -172,12 +118,14 @@ class Integrator:
             return self.eager.integrate(given, fusion)
         alloc = self.map.allocate(blocks.coords, rays.origin_W)
         ok = alloc.slots >= 0
+        if table_counts is not None:  # the bins' sizes by row; a refused block drops samples: recount
+            table_counts = table_counts[:, blocks.lin] if bool(ok.all()) else None
         blocks.lin, blocks.coords = blocks.lin[ok], blocks.coords[ok]
         blocks.slots = alloc.slots[ok].to(torch.int32)
         if not fusion.projective:  # the samples find their blocks' rows here; projective kernels walk the rows
             blocks.table.fill_(-1)
             blocks.table[blocks.lin] = torch.arange(blocks.n_rows, dtype=torch.int32, device=dev)
-        store = _Store.open(self.map, blocks.slots)
+        store = FrameStore.open(self.map, blocks.slots)
         if self._row_changed.shape[0] < blocks.n_rows or self._row_changed.device != dev:
             self._row_changed = torch.zeros(max(blocks.n_rows, 2 * self._row_changed.shape[0]), dtype=torch.int32,
                                             device=dev)
@@ -190,8 +138,10 @@ class Integrator:
                 self._integrate_projective(frame, blocks, store)
             else:
                 inputs = None
+                bins = (self._bin_splat.bins(samples, fusion.n_integrate, self._table_args(blocks), blocks.n_rows,
+                                             table_counts) if binned else None)
                 if fusion.needs_extraction:
-                    inputs = self._extract(frame, rays, samples, blocks, store)
+                    inputs = self._extract(frame, rays, samples, blocks, store, bins)
                 t3 = time.perf_counter()
                 cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
                 obs = fusion.observations(rays.n, inputs, cos).to(dev, torch.float32).contiguous()
@@ -199,10 +149,11 @@ class Integrator:
                 if self.config.splat_weight == "projective":
                     self._integrate_profiles(frame, rays, offsets[:fusion.n_integrate], obs, blocks, store)
                 else:
-                    self._splat_and_apply(frame, rays, samples, fusion.n_integrate, obs, blocks,
-                                          store)
+                    self._splat_and_apply(frame, rays, samples, fusion.n_integrate, obs, blocks, store, bins)
         except BaseException:
             self._acc.discard()
+            if self._bin_splat is not None:
+                self._bin_splat.discard()
             if store.lines is not None:  # as in place: what the kernels wrote stays (and reaches the host)
                 self.map.cache.mark_dirty(store.lines)
             raise
@@ -243,10 +194,12 @@ class Integrator:
                   dev, self._threads)
         return Rays(pixel_index=pixel_index, points_W=points, dirs_W=dirs, origin_W=T[:3, 3].to(dev, torch.float32))
 
-    def _mark_blocks(self, samples: "_Samples", apron: bool) -> FrameBlocks | None:
+    def _mark_blocks(self, samples: FrameSamples, apron: bool, n_count: int = 0
+                     ) -> tuple[FrameBlocks | None, torch.Tensor | None]:
         """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
         for projective fusion), in packed-key order (the table index runs x, y, z like the packed
-        key), or None when the box exceeds the table limit."""
+        key), or None when the box exceeds the table limit; with `n_count` > 0 also the binned
+        splat's (runs, table entries) counts of the first `n_count` samples of every ray."""
         b = self.map.config.block_size
         centres, dirs, offsets = samples.centres, samples.dirs, samples.offsets
         dev = centres.device
@@ -258,38 +211,55 @@ class Integrator:
         dims = tuple(int(v) for v in (hi_t - lo_t + 1).tolist())
         n_table = dims[0] * dims[1] * dims[2]
         if n_table > DENSE_TABLE_MAX:
-            return None
-        table = torch.zeros(n_table, dtype=torch.int32, device=dev)
+            return None, None
+        table = self._buffers.get("table", n_table, torch.int32).zero_()
         n, t = samples.n_rays, samples.n_samples
         wp = kr.warp_module()
-        kr.launch(self._kernels.mark_blocks, n * t, kr.items_per_thread(dev, t),
-                  [*samples.args(), int(apron), b, _shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table], dev,
-                  self._threads)
+        args = [*samples.args(), int(apron), b, block_shift(b), wp.vec3i(*lo), wp.vec3i(*dims), table]
+        counts = None
+        if n_count > 0:
+            runs = self._bin_splat.runs(n)
+            counts = self._buffers.get("table_counts", runs * n_table, torch.int32).zero_()
+            kr.launch_runs(self._kernels.mark_blocks, [n * r // runs * t for r in range(runs + 1)], t,
+                           [*args, n_count, n_table, counts])
+            counts = counts.view(runs, n_table)
+        else:
+            kr.launch(self._kernels.mark_blocks, n * t, kr.items_per_thread(dev, t),
+                      [0, *args, 0, 0, table], dev, self._threads)
         lin = torch.nonzero(table, as_tuple=True)[0]
         lo_d = torch.tensor(lo, dtype=torch.int64, device=dev)
         coords = torch.stack([lin // (dims[1] * dims[2]), (lin // dims[2]) % dims[1], lin % dims[2]], dim=1) + lo_d
-        return FrameBlocks(lo, dims, table, lin, coords, torch.zeros(0, dtype=torch.int32, device=dev))
+        return FrameBlocks(lo, dims, table, lin, coords, torch.zeros(0, dtype=torch.int32, device=dev)), counts
 
     def _table_args(self, blocks: FrameBlocks) -> list:
         wp = kr.warp_module()
         b = self.map.config.block_size
-        return [b, _shift(b), wp.vec3i(*blocks.lo), wp.vec3i(*blocks.dims), blocks.table]
+        return [b, block_shift(b), wp.vec3i(*blocks.lo), wp.vec3i(*blocks.dims), blocks.table]
 
-    def _extract(self, frame: Frame, rays: Rays, samples: "_Samples", blocks: FrameBlocks,
-                 store: "_Store") -> FusionInputs:
+    def _extract(self, frame: Frame, rays: Rays, samples: FrameSamples, blocks: FrameBlocks, store: FrameStore,
+                 bins: Bins | None) -> FusionInputs:
+        """The samples' trilinear values and weights; with `bins` it also files the samples into
+        the binned splat's bins (in the marking's runs of rays)."""
         k = self._kernels
         dev = samples.centres.device
         n, t = samples.n_rays, samples.n_samples
-        values = torch.empty(n * t, device=dev)
-        weights = torch.empty(n * t, device=dev)
-        per = kr.items_per_thread(dev, t)
-        kr.launch(k.extract_samples, n * t, per,
-                  [*samples.args(), *self._table_args(blocks), store.row_slot, store.values, store.weights,
-                   self.map.config.truncation_m, values, weights], dev, self._threads)
-        return image_inputs(frame, rays, values.reshape(n, t), weights.reshape(n, t), self.map.config.truncation_m)
+        hw = frame.height * frame.width  # the kernel writes the network's images in place
+        values = torch.full((hw, t), self.map.config.truncation_m, device=dev)
+        weights = torch.zeros((hw, t), device=dev)
+        common = [*samples.args(), *self._table_args(blocks), store.row_slot, store.values, store.weights,
+                  self.map.config.truncation_m, rays.pixel_index.to(torch.int32), values.view(-1), weights.view(-1)]
+        if bins is not None:
+            kr.launch_runs(k.extract_samples, [n * r // bins.runs * t for r in range(bins.runs + 1)], t,
+                           [*common, bins.n_int, bins.t_bits, blocks.n_rows, bins.cursors.view(-1), bins.entries])
+            bins.filled = True
+        else:
+            none = torch.zeros(1, dtype=torch.int32, device=dev)
+            kr.launch(k.extract_samples, n * t, kr.items_per_thread(dev, t), [0, *common, 0, 0, 0, none, none], dev,
+                      self._threads)
+        return inputs_from_images(frame, rays, values, weights)
 
-    def _splat_and_apply(self, frame: Frame, rays: Rays, samples: "_Samples", n_int: int, obs: torch.Tensor,
-                         blocks: FrameBlocks, store: "_Store") -> None:
+    def _splat_and_apply(self, frame: Frame, rays: Rays, samples: FrameSamples, n_int: int, obs: torch.Tensor,
+                         blocks: FrameBlocks, store: FrameStore, bins: Bins | None = None) -> None:
         k = self._kernels
         dev = samples.centres.device
         n, offsets = samples.n_rays, samples.offsets
@@ -306,6 +276,16 @@ class Integrator:
         scale = (splat_scales(frame, rays, self.map.config.voxel_size_m) if density
                  else torch.zeros(1, device=dev))
         nv = self.map.config.voxels_per_block
+        cfg = self.config
+        label_args = [self.map.config.max_weight, int(cfg.label_update == "vote"), cfg.label_score_max]
+        if self._use_binned(n, n_int):
+            table_args = self._table_args(blocks)
+            if bins is None:
+                bins = self._bin_splat.bins(samples, n_int, table_args, blocks.n_rows, None)
+            self._bin_splat.splat(samples, table_args, blocks, bins,
+                                  [obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, int(density),
+                                   scale], store, label_args, self._dirty_args())
+            return
         acc = self._acc.get(blocks.n_rows * nv, has_color, has_labels)
         per = kr.items_per_thread(dev, n_int)
         # corners of different rays collide: the threads split the blocks, not the rays
@@ -315,15 +295,18 @@ class Integrator:
                                *acc], dev,
                               self._threads)
         per = kr.items_per_thread(dev, nv)
-        cfg = self.config
         kr.launch(k.apply_accumulators, blocks.n_rows * nv, per,
                   [self.map.config.block_size, store.row_slot, store.values, store.weights,
-                   store.colors, store.labels, store.scores, self.map.config.max_weight,
-                   int(cfg.label_update == "vote"), cfg.label_score_max, int(has_color), int(has_labels), *acc,
+                   store.colors, store.labels, store.scores, *label_args, int(has_color), int(has_labels), *acc,
                    *self._dirty_args()], dev, self._threads)
 
+    def _use_binned(self, n_rays: int, n_int: int) -> bool:
+        """Whether this frame's splat runs binned: on the CPU (`binned_splat`), unless its bin
+        entries would overflow int32."""
+        return self.binned_splat and self._bin_splat is not None and entries_fit(n_rays, n_int)
+
     def _integrate_profiles(self, frame: Frame, rays: Rays, offsets: torch.Tensor, obs: torch.Tensor,
-                            blocks: FrameBlocks, store: "_Store") -> None:
+                            blocks: FrameBlocks, store: FrameStore) -> None:
         mcfg, dev = self.map.config, self.map.compute_device
         wp = kr.warp_module()
         n, n_obs = obs.shape
@@ -337,7 +320,7 @@ class Integrator:
                                 wp.from_torch(rays.dirs_W.contiguous(), dtype=wp.vec3), obs.reshape(-1), n_obs, first,
                                 step, mcfg.voxel_size_m, self.label_band_vox])
 
-    def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: "_Store") -> None:
+    def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: FrameStore) -> None:
         mcfg, cfg = self.map.config, self.config
         cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
         self._launch_per_voxel(self._projective.integrate_projective, frame, blocks, store, cam,
@@ -345,7 +328,7 @@ class Integrator:
                                 cfg.max_depth_m, mcfg.voxel_size_m, mcfg.truncation_m,
                                 self.label_band_vox * mcfg.voxel_size_m])
 
-    def _launch_per_voxel(self, kernel, frame: Frame, blocks: FrameBlocks, store: "_Store",  # noqa: ANN001
+    def _launch_per_voxel(self, kernel, frame: Frame, blocks: FrameBlocks, store: FrameStore,  # noqa: ANN001
                           cam: ProjectiveCamera, middle: list) -> None:
         """Launch a per-voxel kernel of `projective_kernels` over the frame's blocks: the block and
         camera arguments both kernels take first, the kernel's own `middle` ones, then the storage,
@@ -360,7 +343,7 @@ class Integrator:
         nv = mcfg.voxels_per_block
         coords = blocks.coords.to(torch.int32).contiguous()
         kr.launch(kernel, blocks.n_rows * nv, kr.items_per_thread(dev, nv),
-                  [mcfg.block_size, _shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
+                  [mcfg.block_size, block_shift(mcfg.block_size), store.row_slot, wp.from_torch(coords, dtype=wp.vec3i),
                    wp.vec3i(*cam.origin_vox), wp.vec3(*cam.origin_frac_m), wp.mat33(*[c for r in cam.R_C_W for c in r]),
                    cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, frame.width, frame.height, *middle, mcfg.max_weight,
                    store.values, store.weights, int(has_color), rgb, store.colors, int(has_labels), key,
@@ -372,79 +355,3 @@ class Integrator:
         return [self.map.dirty_min_weight, self.map.dirty_near_m, self._row_changed]
 
 
-@dataclass
-class _Samples:
-    """A frame's ray samples as the kernels make them: sample `s` of ray `r` is
-    `centres[r] + offsets[s] * dirs[r]` in voxel units (`geometry.sample_points_vox`)."""
-
-    centres: torch.Tensor  # (N, 3) float32 measured points / voxel size
-    dirs: torch.Tensor  # (N, 3) float32 unit directions
-    offsets: torch.Tensor  # (T,) float32 offsets along the ray, voxels
-
-    @staticmethod
-    def of(rays: Rays, offsets: torch.Tensor, voxel_size_m: float) -> "_Samples":
-        return _Samples((rays.points_W / voxel_size_m).contiguous(), rays.dirs_W.contiguous(), offsets)
-
-    @property
-    def n_rays(self) -> int:
-        return int(self.centres.shape[0])
-
-    @property
-    def n_samples(self) -> int:
-        return int(self.offsets.shape[0])
-
-    @functools.cached_property
-    def _views(self) -> list:
-        wp = kr.warp_module()
-        return [wp.from_torch(self.centres, dtype=wp.vec3), wp.from_torch(self.dirs, dtype=wp.vec3)]
-
-    def args(self) -> list:
-        """The kernels' arguments (centres, dirs, offsets, T); the Warp views are made once."""
-        return [*self._views, self.offsets, self.n_samples]
-
-
-@dataclass
-class _Store:
-    """The flat voxel arrays the kernels address by `row_slot[row] * B**3 + local`: the map's own
-    storage when it lives on the compute device, the device cache's lines (`DeviceBlockCache`)
-    when the map has one and the frame fits it, else device copies of the frame's blocks."""
-
-    row_slot: torch.Tensor
-    values: torch.Tensor
-    weights: torch.Tensor
-    colors: torch.Tensor
-    labels: torch.Tensor
-    scores: torch.Tensor
-    slots: torch.Tensor | None  # storage slots of copied rows (None: in place or cached)
-    lines: torch.Tensor | None = None  # cache lines of the rows (None: not cached)
-
-    @staticmethod
-    def open(block_map: BlockMap, slots: torch.Tensor) -> "_Store":
-        m = block_map
-        cache = m.cache
-        if cache is not None:
-            lines = cache.acquire(m.host_fields(), slots)
-            if lines is not None:
-                return _Store(lines, **{name: cache.lines[name].view(-1) for name in FIELDS}, slots=None, lines=lines)
-        if m.storage_device == m.compute_device and cache is None:
-            return _Store(slots, **{name: getattr(m, name).view(-1) for name in FIELDS}, slots=None)
-        dev = m.compute_device
-        idx = slots.to(torch.int64).to(m.storage_device)
-        rows = torch.arange(slots.shape[0], dtype=torch.int32, device=dev)
-        copies = {name: getattr(m, name).index_select(0, idx).to(dev, non_blocking=True).reshape(-1) for name in FIELDS}
-        return _Store(rows, **copies, slots=idx)
-
-    def close(self, block_map: BlockMap) -> None:
-        """Mark cached rows dirty, or write copied rows back to the map's storage."""
-        m = block_map
-        if self.lines is not None:
-            m.cache.mark_dirty(self.lines)
-            return
-        if self.slots is None:
-            return
-        idx = self.slots
-        for name in FIELDS:
-            dst = getattr(m, name)
-            dst.index_copy_(0, idx, getattr(self, name).reshape((-1,) + tuple(dst.shape[1:])).to(m.storage_device))
-        if m.cache is not None:  # a frame too large for the cache: its lines of these blocks are stale
-            m.cache.drop(idx)

@@ -105,9 +105,18 @@ def projective_kernels_module():  # noqa: ANN201
     return projective_kernels
 
 
+def splat_kernels_module():  # noqa: ANN201
+    """`jointfusion_ros.core.splat_kernels` (the CPU splat binned by block), imported after the
+    runtime is initialised."""
+    warp_module()
+    from jointfusion_ros.core import splat_kernels
+
+    return splat_kernels
+
+
 def kernel_modules() -> tuple:
     """Every Warp module of the map core (each compiles on its own)."""
-    return kernels_module(), projective_kernels_module()
+    return kernels_module(), projective_kernels_module(), splat_kernels_module()
 
 
 def warm_up(device: torch.device) -> None:
@@ -194,3 +203,19 @@ def launch_partitioned(kernel, n_items: int, per_thread: int, inputs: list, devi
         wp.launch(kernel, dim=n_groups, inputs=[0, n_items, per_thread, part, parts, *args], device="cpu")
 
     _side_by_side(kernel, run, parts)
+
+
+def launch_runs(kernel, bounds: list[int], per_thread: int, inputs: list) -> None:  # noqa: ANN001
+    """CPU only: launch `kernel(first_item, end_item, per_thread, run, *inputs)` once per run
+    `r`, over items `bounds[r]` to `bounds[r + 1]` (multiples of `per_thread`), the runs side by
+    side; for kernels that keep per-run state (counts, cursors, scratch) indexed by `run`."""
+    wp = warp_module()
+    args = [wp.from_torch(a) if isinstance(a, torch.Tensor) else a for a in inputs]
+
+    def run(r: int) -> None:
+        lo, hi = bounds[r], bounds[r + 1]
+        if hi > lo:
+            wp.launch(kernel, dim=(hi - lo + per_thread - 1) // per_thread, inputs=[lo, hi, per_thread, r, *args],
+                      device="cpu")
+
+    _side_by_side(kernel, run, len(bounds) - 1)

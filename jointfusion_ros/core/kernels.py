@@ -14,7 +14,9 @@ slot `s` at `s * B**3 + (i * B + j) * B + k`. A frame's blocks are found through
 table over the frame's block bounding box (`table[(x * dy + y) * dz + z]` = the block's row in the
 frame, -1 for none); `row_slot[row]` is the block's storage slot. Per-frame accumulators are
 indexed by row, `row * B**3 + local`, and the apply pass zeroes what it consumed, so they are
-never cleared as a whole.
+never cleared as a whole. That splat (`splat_samples`, `apply_accumulators`) is CUDA's; on the
+CPU the splat runs binned by block (`splat_kernels`), with its bins counted by `mark_blocks`
+and filled by `extract_samples`.
 
 The arithmetic follows the eager reference (`jointfusion_ros.core.eager`) operation for
 operation, in the same summation order on the CPU (one thread per ray, rays in order), so CPU
@@ -48,18 +50,18 @@ def table_row(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, bx:
 
 
 @wp.func
+def axis_weight(f: float, c: int) -> float:
+    """Trilinear weight along one axis of the cell's corner c (0: the lower, 1: the upper) for
+    the fractional position f: 1 - f or f."""
+    if c == 1:
+        return f
+    return 1.0 - f
+
+
+@wp.func
 def corner_weight(c: int, fx: float, fy: float, fz: float) -> float:
     """Trilinear weight of corner c = (dx, dy, dz) bits (dz fastest): (wx * wy) * wz."""
-    wx = 1.0 - fx
-    if (c >> 2) & 1 == 1:
-        wx = fx
-    wy = 1.0 - fy
-    if (c >> 1) & 1 == 1:
-        wy = fy
-    wz = 1.0 - fz
-    if c & 1 == 1:
-        wz = fz
-    return (wx * wy) * wz
+    return (axis_weight(fx, (c >> 2) & 1) * axis_weight(fy, (c >> 1) & 1)) * axis_weight(fz, c & 1)
 
 
 @wp.func
@@ -114,14 +116,58 @@ def corner_index(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, 
     return wp.vec2i(table_row(table, lo, dims, bx, by, bz), (lx * block_size + ly) * block_size + lz)
 
 
+@wp.func
+def bin_rows(q: int, row0: int, b0: wp.vec3i, ex: int, ey: int, ez: int, table: wp.array(dtype=wp.int32),
+             lo: wp.vec3i, dims: wp.vec3i, fill: int, n_rows: int, run: int, counts: wp.array(dtype=wp.int32),
+             bins: wp.array(dtype=wp.int32)):
+    """The binned splat's counting sort (`splat_kernels`) for sample q, whose lowest corner lies
+    in row `row0` (block `b0`) and on the block's last voxel layer along the axes with `e*` 1:
+    count (`fill` 0) or file (`fill` 1: `counts` then holds run `run`'s cursors) q in the bin of
+    every row holding one of its corners."""
+    for dx in range(ex + 1):
+        for dy in range(ey + 1):
+            for dz in range(ez + 1):
+                row = row0
+                if dx + dy + dz > 0:
+                    row = table_row(table, lo, dims, b0[0] + dx, b0[1] + dy, b0[2] + dz)
+                if row >= 0:
+                    c = run * n_rows + row
+                    if fill == 1:
+                        bins[counts[c]] = q
+                    counts[c] = counts[c] + 1
+
+
+@wp.func
+def last_layer(local: int, block_size: int) -> int:
+    """1 where local coordinate `local` is on the block's last voxel layer (a cell's +1 corner is in
+    the neighbour block), else 0."""
+    if local == block_size - 1:
+        return 1
+    return 0
+
+
+@wp.func
+def mark(table: wp.array(dtype=wp.int32), idx: int):
+    """Set `table[idx]` to 1, writing only where it is not yet: consecutive samples mark the same
+    few entries, and threads side by side that write a shared cache line stall each other."""
+    if table[idx] == 0:
+        table[idx] = 1
+
+
 @wp.kernel
-def mark_blocks(first_item: int, n_items: int, per_thread: int, centres: wp.array(dtype=wp.vec3),
+def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centres: wp.array(dtype=wp.vec3),
                 dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32), n_samples: int, apron: int,
-                block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32)):
+                block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
+                n_count: int, n_table: int, counts: wp.array(dtype=wp.int32)):
     """Mark (1) every block that holds a trilinear corner of a sample point, or with `apron` 0
     the block of the sample's own voxel. Sample `q` is `centres[r] + offsets[s] * dirs[r]` for
     ray `r = q / n_samples`, `s = q % n_samples` (voxel units; the same float32 operations as
-    `geometry.sample_points_vox`, so the same points, without building them)."""
+    `geometry.sample_points_vox`, so the same points, without building them).
+
+    With `n_count` > 0 (the CPU's binned splat, `splat_kernels`; one launch per `run` over
+    contiguous rays) it also counts the first `n_count` samples of every ray into
+    `counts[run * n_table + entry]` for every block holding one of their corners: the bin sizes,
+    keyed by table entry until the blocks have rows."""
     tid = wp.tid()
     q0 = first_item + tid * per_thread
     ray = q0 / n_samples  # one division per thread; the loop steps to the next ray
@@ -136,28 +182,43 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, centres: wp.arra
             s += 1
             v0 = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
             b0 = block_of(v0, shift)
-            edge = v0 - b0 * block_size + wp.vec3i(1, 1, 1)  # == block_size on the last layer
+            ex = int(0)
+            ey = int(0)
+            ez = int(0)
+            if apron == 1:
+                ex = last_layer(v0[0] - b0[0] * block_size, block_size)
+                ey = last_layer(v0[1] - b0[1] * block_size, block_size)
+                ez = last_layer(v0[2] - b0[2] * block_size, block_size)
             r = b0 - lo
-            table[(r[0] * dims[1] + r[1]) * dims[2] + r[2]] = 1
-            if apron == 1 and (edge[0] == block_size or edge[1] == block_size or edge[2] == block_size):
-                for c in range(1, 8):
-                    dx = (c >> 2) & 1
-                    dy = (c >> 1) & 1
-                    dz = c & 1
-                    if (dx == 0 or edge[0] == block_size) and (dy == 0 or edge[1] == block_size) and (
-                            dz == 0 or edge[2] == block_size):
-                        table[((r[0] + dx) * dims[1] + r[1] + dy) * dims[2] + r[2] + dz] = 1
+            e0 = (r[0] * dims[1] + r[1]) * dims[2] + r[2]
+            counted = n_count > 0 and s <= n_count  # s is already the next sample's index
+            for dx in range(ex + 1):
+                for dy in range(ey + 1):
+                    for dz in range(ez + 1):
+                        e = e0 + (dx * dims[1] + dy) * dims[2] + dz
+                        mark(table, e)
+                        if counted:
+                            c = run * n_table + e
+                            counts[c] = counts[c] + 1
 
 
 @wp.kernel
-def extract_samples(first_item: int, n_items: int, per_thread: int, centres: wp.array(dtype=wp.vec3),
+def extract_samples(first_item: int, n_items: int, per_thread: int, run: int, centres: wp.array(dtype=wp.vec3),
                     dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32), n_samples: int,
                     block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i, table: wp.array(dtype=wp.int32),
                     row_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=Any),
                     weights: wp.array(dtype=wp.float32), truncation_m: float,
-                    out_values: wp.array(dtype=wp.float32), out_weights: wp.array(dtype=wp.float32)):
+                    out_pixel: wp.array(dtype=wp.int32), out_values: wp.array(dtype=wp.float32),
+                    out_weights: wp.array(dtype=wp.float32), n_int: int, t_bits: int, n_rows: int, cursors: wp.array(dtype=wp.int32),
+                    bins: wp.array(dtype=wp.int32)):
     """Trilinear TSDF value and weight at every sample (`centres[r] + offsets[s] * dirs[r]`, as
-    in `mark_blocks`); unobserved corners read (+trunc, 0)."""
+    in `mark_blocks`), written to the network's (H * W, T) images at `out_pixel[r] * T + s`;
+    unobserved corners read (+trunc, 0).
+
+    With `n_rows` > 0 (the CPU's binned splat, one launch per `run` over the rays of the
+    marking's runs) it also files the first `n_int` samples of every ray into their rows' bins
+    (`bin_rows`, with run `run`'s cursors; entries `(ray << t_bits) | s`), as `splat_kernels.
+    bin_samples` would, without redoing the geometry."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
     q0 = first_item + tid * per_thread
@@ -179,10 +240,26 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, centres: wp.
             w = float(0.0)
             inner = l0[0] < block_size - 1 and l0[1] < block_size - 1 and l0[2] < block_size - 1
             row0 = table_row(table, lo, dims, b0[0], b0[1], b0[2])
+            if n_rows > 0 and s <= n_int and row0 >= 0:  # s is already the next sample's index
+                bin_rows((ray << t_bits) | (s - 1), row0, b0, last_layer(l0[0], block_size),
+                         last_layer(l0[1], block_size), last_layer(l0[2], block_size), table, lo, dims, 1, n_rows,
+                         run, cursors, bins)
             n_corners = 8
             if row0 < 0:  # the lowest corner's block was refused (memory budget): unobserved
                 n_corners = 0
                 v = truncation_m
+            if inner and row0 >= 0:  # all 8 corners in one block: one slot, the weights per axis
+                n_corners = 0
+                base = int(row_slot[row0]) * nv + corner_local(l0, block_size, 0)
+                for cx in range(2):
+                    wx = axis_weight(fx, cx)
+                    for cy in range(2):
+                        wxy = wx * axis_weight(fy, cy)
+                        for cz in range(2):
+                            cw = wxy * axis_weight(fz, cz)  # corner_weight's (wx * wy) * wz, in its corner order
+                            idx = base + (cx * block_size + cy) * block_size + cz
+                            v = v + cw * float(values[idx])
+                            w = w + cw * weights[idx]
             for c in range(n_corners):
                 ri = wp.vec2i(row0, corner_local(l0, block_size, c))
                 if not inner:  # some corners lie in a neighbour block
@@ -196,8 +273,9 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, centres: wp.
                     wt = weights[idx]
                 v = v + cw * val
                 w = w + cw * wt
-            out_values[q] = v
-            out_weights[q] = w
+            o = out_pixel[ray] * n_samples + s - 1  # s is already the next sample's index
+            out_values[o] = v
+            out_weights[o] = w
 
 
 @wp.kernel
@@ -245,11 +323,16 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
             n_corners = 8
             if row0 < 0:  # the lowest corner's block was refused (memory budget): the sample is dropped
                 n_corners = 0
+            own0 = row0 >= 0 and row0 % n_parts == part
+            if inner and not own0:  # all 8 corners lie in another part's block
+                n_corners = 0
             for c in range(n_corners):
                 ri = wp.vec2i(row0, corner_local(l0, block_size, c))
+                own = own0
                 if not inner:  # some corners lie in a neighbour block
                     ri = corner_index(table, lo, dims, block_size, b0, l0, c)
-                if ri[0] >= 0 and ri[0] % n_parts == part:
+                    own = ri[0] >= 0 and ri[0] % n_parts == part
+                if own:
                     a = ri[0] * nv + ri[1]
                     cw = corner_weight(c, fx, fy, fz)
                     sw = cw * ray_w
@@ -320,6 +403,30 @@ def mesh_relevant(w_old: float, w_new: float, v_old: float, v_new: float, other_
     return 0
 
 
+@wp.func
+def apply_voxel(idx: int, acc: wp.vec2, ac: wp.vec4, key: wp.int64, values: wp.array(dtype=Any),
+                weights: wp.array(dtype=wp.float32), colors: wp.array(dtype=wp.uint8), labels: wp.array(dtype=wp.int16),
+                scores: wp.array(dtype=Any), max_weight: float, vote: int, score_max: float, has_color: int,
+                has_labels: int, min_weight: float, near_m: float) -> int:
+    """One voxel's running averages (weight, weight x observation `acc`; weight x RGB and weight
+    `ac`) and label rule (best key `key`, -1 for none) at storage index `idx`; 1 where the update
+    matters for the mesh (`mesh_relevant`)."""
+    w_old = weights[idx]
+    v_old = float(values[idx])
+    other = int(0)
+    if has_color == 1 and ac[3] > 0.0:
+        den = w_old + ac[3]
+        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
+        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
+        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
+    w_new = w_old + acc[0]
+    values[idx] = values.dtype((w_old * v_old + acc[1]) / w_new)
+    weights[idx] = wp.min(w_new, max_weight)
+    if has_labels == 1 and key >= wp.int64(0):
+        other += store_label(labels, scores, idx, key, vote, score_max)
+    return mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight, near_m)
+
+
 @wp.kernel
 def apply_accumulators(first_item: int, n_items: int, per_thread: int, block_size: int, row_slot: wp.array(dtype=wp.int32),
                        values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
@@ -339,31 +446,21 @@ def apply_accumulators(first_item: int, n_items: int, per_thread: int, block_siz
         a = first + k
         if a < n_items:
             acc = acc_w[a]
-            aw = acc[0]
-            if aw > 0.0:
-                idx = base + a
-                w_old = weights[idx]
-                v_old = float(values[idx])
-                other = int(0)
+            if acc[0] > 0.0:
+                ac = wp.vec4(0.0)
                 if has_color == 1:
                     ac = acc_c[a]
-                    if ac[3] > 0.0:
-                        den = w_old + ac[3]
-                        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
-                        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
-                        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
-                        acc_c[a] = wp.vec4(0.0)
-                w_new = w_old + aw
-                values[idx] = values.dtype((w_old * v_old + acc[1]) / w_new)
-                weights[idx] = wp.min(w_new, max_weight)
-                acc_w[a] = wp.vec2(0.0)
+                key = wp.int64(-1)
                 if has_labels == 1:
                     key = acc_key[a]
-                    if key >= wp.int64(0):
-                        other += store_label(labels, scores, idx, key, vote, score_max)
-                        acc_key[a] = wp.int64(-1)
-                if mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight, near_m) == 1:
+                if apply_voxel(base + a, acc, ac, key, values, weights, colors, labels, scores, max_weight, vote,
+                               score_max, has_color, has_labels, min_weight, near_m) == 1:
                     row_changed[row] = 1
+                acc_w[a] = wp.vec2(0.0)
+                if ac[3] > 0.0:
+                    acc_c[a] = wp.vec4(0.0)
+                if key >= wp.int64(0):
+                    acc_key[a] = wp.int64(-1)
 
 
 # Explicit overloads for both storage dtypes, so that ahead-of-time compilation (CUDA code

@@ -146,11 +146,34 @@ def test_one_item_per_thread_the_cuda_layout_gives_the_same_map_on_the_cpu(path,
         whole.integrate(f)
     monkeypatch.setattr(kernel_runtime, "items_per_thread", lambda device, per_ray: 1)
     single = _mapper("warp", **kw)
+    single.integrator.binned_splat = False  # the splat of CUDA's layout: per-row accumulators, then apply
     for f in frames:
         single.integrate(f)
     _assert_same_maps(whole, single)
     dirty = [m.map.take_changed_blocks()[0] for m in (whole, single)]
     assert dirty[0].shape[0] > 10 and torch.equal(dirty[0], dirty[1])
+
+
+@pytest.mark.parametrize("path,splat_weight", [("learned", "unit"), ("learned", "density"), ("ray_splat", "unit")])
+def test_the_binned_cpu_splat_writes_what_the_accumulator_splat_writes(path, splat_weight):
+    """The CPU splat binned by block (`splat_kernels`, the default there; filed by extraction on
+    the learned path, by its own pass on the ray-splat classic one) and the per-row accumulator
+    splat that CUDA runs write the same bits, colour, labels and changed blocks included, with
+    1, 2 and 3 runs side by side."""
+    frames = _frames()
+    maps = []
+    kw = {"learned": True} if path == "learned" else {"mode": "ray_splat"}
+    for threads, binned in ((2, False), (1, True), (2, True), (3, True)):
+        m = _mapper("warp", splat_weight=splat_weight, threads=threads, **kw)
+        assert m.integrator.binned_splat  # the default on the CPU
+        m.integrator.binned_splat = binned
+        for f in frames:
+            m.integrate(f)
+        maps.append(m)
+    dirty = [m.map.take_changed_blocks()[0] for m in maps]
+    for m, d in zip(maps[1:], dirty[1:]):
+        _assert_same_maps(maps[0], m)
+        assert dirty[0].shape[0] > 10 and torch.equal(dirty[0], d)
 
 
 def test_support_filter_and_ray_kernels_equal_their_torch_twins():

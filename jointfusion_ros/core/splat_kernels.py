@@ -1,0 +1,150 @@
+"""The CPU splat, binned by block: the ray-splat observation fused block by block, with the apply
+pass in the same loop.
+
+On CUDA, `kernels.splat_samples` + `kernels.apply_accumulators` scatter a frame's 8 corners per
+sample into per-row accumulators (B**3 voxels per row, millions a frame) with atomics. On the
+CPU that layout is slow: the accumulators do not stay in cache, and each of the side-by-side
+launches must walk every sample to write only its own rows. Here the samples are sorted into
+per-row bins first (a stable counting sort: `kernels.mark_blocks` counts the entries per block
+while it marks, a prefix sum gives every run its cursors, `kernels.extract_samples` files the
+entries while it reads; without extraction, or when the memory budget refused a block, the two
+passes of `bin_samples` do it). Then `splat_blocks` walks the rows: it splats the row's entries
+into a scratch block of the launch (B**3 voxels, in cache), applies it to the row's storage and
+leaves it clear. Side-by-side launches take disjoint row ranges, so no work is done twice and
+no write collides.
+
+Each row's bin lists its entries in sample order (every counting and filing run covers a
+contiguous, ascending range of rays, and run r's entries follow run r - 1's), so every voxel
+sums its samples in ray order: the same bits as `splat_samples` in one launch, and as the eager
+reference. Conventions as in `jointfusion_ros.core.kernels`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from jointfusion_ros.core.eager import LABEL_TOUCH_MIN_WEIGHT
+from jointfusion_ros.core.kernels import apply_voxel, axis_weight, bin_rows, last_layer, sample_cell, table_row
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def sample_point(centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32),
+                 i: int, t: int) -> wp.vec3:
+    """Sample t of ray i in voxel units (the float32 operations of `splat_samples`)."""
+    return centres[i] + offsets[t] * dirs[i]
+
+
+@wp.kernel
+def bin_samples(first_item: int, n_items: int, per_thread: int, run: int, fill: int,
+                centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32),
+                n_window: int, n_int: int, block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i,
+                table: wp.array(dtype=wp.int32), t_bits: int, n_rows: int, counts: wp.array(dtype=wp.int32),
+                bins: wp.array(dtype=wp.int32)):
+    """Pass `fill` (0: count, 1: file) of the counting sort over samples `first_item` on, the
+    first `n_int` of every ray (`counts` is (runs, rows); one launch per run). The bins hold
+    sample t of ray i as `(i << t_bits) | t`, which the splat unpacks without a division."""
+    tid = wp.tid()
+    first = first_item + tid * per_thread
+    i = first / n_int
+    t = first - i * n_int - 1
+    for k in range(per_thread):
+        q = first + k
+        t = t + 1
+        if t == n_int:
+            t = 0
+            i = i + 1
+        if q < n_items:
+            b0, l0, f = sample_cell(sample_point(centres, dirs, offsets, i, t), block_size, shift)
+            row0 = table_row(table, lo, dims, b0[0], b0[1], b0[2])
+            if row0 >= 0:  # a sample whose lowest corner's block was refused is dropped, as in `splat_samples`
+                bin_rows((i << t_bits) | t, row0, b0, last_layer(l0[0], block_size), last_layer(l0[1], block_size),
+                         last_layer(l0[2], block_size), table, lo, dims, fill, n_rows, run, counts, bins)
+
+
+@wp.kernel
+def splat_blocks(first_item: int, n_items: int, per_thread: int, run: int,
+                 bin_start: wp.array(dtype=wp.int32), bins: wp.array(dtype=wp.int32),
+                 row_lo: wp.array(dtype=wp.vec3i), centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32),
+                 n_window: int, n_int: int, block_size: int, shift: int, lo: wp.vec3i, dims: wp.vec3i,
+                 table: wp.array(dtype=wp.int32), t_bits: int, obs: wp.array(dtype=wp.float32),
+                 band: wp.array(dtype=wp.int32),
+                 has_color: int, rgb: wp.array(dtype=wp.float32), has_labels: int,
+                 label_key: wp.array(dtype=wp.int64), has_scale: int, ray_scale: wp.array(dtype=wp.float32),
+                 acc_w: wp.array(dtype=wp.vec2), acc_c: wp.array(dtype=wp.vec4), acc_key: wp.array(dtype=wp.int64),
+                 row_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=Any),
+                 weights: wp.array(dtype=wp.float32), colors: wp.array(dtype=wp.uint8),
+                 labels: wp.array(dtype=wp.int16), scores: wp.array(dtype=Any), max_weight: float, vote: int,
+                 score_max: float, min_weight: float, near_m: float, row_changed: wp.array(dtype=wp.int32)):
+    """Splat and apply rows `first_item` on: the row's binned samples to its voxels (the
+    arithmetic of `splat_samples`), then `apply_voxel` on each voxel they reached. `acc_*` are
+    the run's scratch block (B**3 voxels from `run * B**3`), clear on entry and left clear."""
+    tid = wp.tid()
+    nv = block_size * block_size * block_size
+    s0 = run * nv
+    first = first_item + tid * per_thread
+    for k in range(per_thread):
+        row = first + k
+        if row < n_items:
+            for e in range(bin_start[row], bin_start[row + 1]):
+                packed = bins[e]
+                i = packed >> t_bits
+                t = packed & ((1 << t_bits) - 1)
+                p = sample_point(centres, dirs, offsets, i, t)
+                o = obs[i * n_int + t]
+                in_band = band[t]
+                ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
+                if has_scale == 1:
+                    ray_w = ray_scale[i]
+                base_f = wp.vec3(wp.floor(p[0]), wp.floor(p[1]), wp.floor(p[2]))
+                v0 = wp.vec3i(int(base_f[0]), int(base_f[1]), int(base_f[2])) - row_lo[row]
+                f = p - base_f
+                # per axis: which of the cell's two corners (0: v0, 1: v0 + 1) lie in this block
+                # (local 0 ... B - 1), and their trilinear weights as `corner_weight` makes them
+                for cx in range(2):
+                    lx = v0[0] + cx
+                    if lx >= 0 and lx < block_size:
+                        wx = axis_weight(f[0], cx)
+                        for cy in range(2):
+                            ly = v0[1] + cy
+                            if ly >= 0 and ly < block_size:
+                                wxy = wx * axis_weight(f[1], cy)
+                                for cz in range(2):
+                                    lz = v0[2] + cz
+                                    if lz >= 0 and lz < block_size:
+                                        a = s0 + (lx * block_size + ly) * block_size + lz
+                                        cw = wxy * axis_weight(f[2], cz)  # corner_weight's (wx * wy) * wz
+                                        sw = cw * ray_w
+                                        if sw > 0.0:  # a zero weight adds nothing (and leaves no key behind)
+                                            acc_w[a] = acc_w[a] + wp.vec2(sw, sw * o)
+                                            if in_band == 1:
+                                                if has_color == 1:
+                                                    acc_c[a] = acc_c[a] + wp.vec4(sw * rgb[i * 3], sw * rgb[i * 3 + 1],
+                                                                                  sw * rgb[i * 3 + 2], sw)
+                                                if has_labels == 1 and cw > LABEL_TOUCH_MIN_WEIGHT:
+                                                    acc_key[a] = wp.max(acc_key[a], label_key[i])
+            base = int(row_slot[row]) * nv
+            for v in range(nv):
+                a = s0 + v
+                acc = acc_w[a]
+                if acc[0] > 0.0:
+                    ac = wp.vec4(0.0)
+                    if has_color == 1:
+                        ac = acc_c[a]
+                        acc_c[a] = wp.vec4(0.0)
+                    key = wp.int64(-1)
+                    if has_labels == 1:
+                        key = acc_key[a]
+                        acc_key[a] = wp.int64(-1)
+                    if apply_voxel(base + v, acc, ac, key, values, weights, colors, labels, scores, max_weight, vote,
+                                   score_max, has_color, has_labels, min_weight, near_m) == 1:
+                        row_changed[row] = 1
+                    acc_w[a] = wp.vec2(0.0)
+
+
+for _dtype in (wp.float16, wp.float32):  # both storage dtypes, for ahead-of-time compilation
+    _arr = wp.array(dtype=_dtype)
+    wp.overload(splat_blocks, {"values": _arr, "scores": _arr})
