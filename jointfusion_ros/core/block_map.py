@@ -252,7 +252,7 @@ class BlockMap:
         idx = slots.to(self.storage_device)
         self._values.index_fill_(0, idx, self.config.truncation_m)
         for t in (self._weights, self._labels, self._scores, self._colors):
-            t.index_fill_(0, idx, 0)
+            _zero_rows(t, idx)
 
     def _insert_keys(self, keys: torch.Tensor, slots: torch.Tensor) -> None:
         """Merge new keys (absent from the table) into the sorted table: O(n) instead of a sort."""
@@ -430,3 +430,13 @@ class VoxelData:
     weights: torch.Tensor
     labels: torch.Tensor
     scores: torch.Tensor
+
+
+def _zero_rows(t: torch.Tensor, idx: torch.Tensor) -> None:
+    """Zero the slots `idx` of a (slots, ...) field, through an int64 view of its rows where their
+    bytes allow it (torch fills uint8 rows one byte at a time: 1.2 against 0.16 ms for 1500
+    colour blocks)."""
+    rows = t.view(t.shape[0], -1)
+    if rows.shape[1] * rows.element_size() % 8 == 0:
+        rows = rows.view(torch.int64)
+    rows.index_fill_(0, idx, 0)

@@ -290,3 +290,25 @@ def test_reset_and_a_mesh_config_change_between_copy_and_publish_keep_the_mesh_s
             assert not update.updated and update.removed and m.mesh.chunks() == {}
         else:
             assert update.updated  # re-meshed with the new threshold
+
+
+def test_a_reused_slot_starts_empty():
+    """A freed slot handed to a new block holds +truncation and zero weight, colour, label and
+    score again, whatever its old block left there."""
+    from jointfusion_ros.core import MapConfig
+    from jointfusion_ros.core.block_map import BlockMap
+
+    m = BlockMap(MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=8))
+    camera = torch.zeros(3)
+    first = m.allocate(torch.stack(torch.meshgrid(*[torch.arange(n) for n in (16, 8, 8)], indexing="ij"),
+                                   dim=-1).reshape(-1, 3), camera).slots
+    assert m._free.numel() == 0  # the next blocks can only take freed slots
+    for name in ("values", "weights", "labels", "scores", "colors"):
+        getattr(m, name)[first] = 7
+    m.remove(first[:10])
+    again = m.allocate(torch.tensor([[100, 0, k] for k in range(10)]), camera).slots
+    assert sorted(again.tolist()) == sorted(first[:10].tolist())
+    assert torch.all(m.values[again] == torch.tensor(0.08, dtype=m.values.dtype))
+    for name in ("weights", "labels", "scores", "colors"):
+        assert torch.all(getattr(m, name)[again] == 0), name
+    assert torch.all(m.colors[first[10:]] == 7)  # the others are untouched
