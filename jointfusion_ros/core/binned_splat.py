@@ -32,6 +32,12 @@ def entries_fit(n_rays: int, n_int: int) -> bool:
     return (n_rays << t_bits(n_int)) <= INDEX_MAX
 
 
+def ray_bounds(n_rays: int, runs: int, per_ray: int) -> list[int]:
+    """The first work items of `runs` launches over contiguous rays of `per_ray` items each: the
+    one split of the rays that the marking, extraction and the filing passes share."""
+    return [n_rays * r // runs * per_ray for r in range(runs + 1)]
+
+
 @dataclass
 class Bins:
     """A frame's bins: runs over contiguous rays, the first `n_int` samples of each ray, entries
@@ -53,7 +59,7 @@ class Bins:
 
     def ray_bounds(self, n_rays: int) -> list[int]:
         """The runs' first samples (of `n_int` per ray), the marking's runs of rays."""
-        return [n_rays * r // self.runs * self.n_int for r in range(self.runs + 1)]
+        return ray_bounds(n_rays, self.runs, self.n_int)
 
 
 class BinnedSplat:
@@ -82,21 +88,19 @@ class BinnedSplat:
              counts: torch.Tensor | None) -> Bins:
         """The bins of the frame's first `n_int` samples per ray, from the (runs, rows) int32
         `counts` of the marking, or counted here (`counts` None)."""
-        runs = self.runs(samples.n_rays)
-        bins = Bins(runs, n_int, t_bits(n_int), torch.zeros(0, dtype=torch.int64),
-                    torch.zeros(0, dtype=torch.int32), torch.zeros(0, dtype=torch.int32))
+        runs, bits = self.runs(samples.n_rays), t_bits(n_int)
         if counts is None:
             counts = self._buffers.get("counts", runs * n_rows, torch.int32).zero_().view(runs, n_rows)
-            kr.launch_runs(self._kernels.bin_samples, bins.ray_bounds(samples.n_rays), n_int,
-                           [0, *self._geometry(samples, table_args, n_rows, bins), counts.view(-1), counts.view(-1)])
-        bins.start = torch.zeros(n_rows + 1, dtype=torch.int64)
-        torch.cumsum(counts.sum(0), 0, out=bins.start[1:])
-        n_entries = int(bins.start[-1])
+            kr.launch_runs(self._kernels.bin_samples, ray_bounds(samples.n_rays, runs, n_int), n_int,
+                           [0, *self._geometry(samples, n_int, table_args, bits, n_rows), counts.view(-1),
+                            counts.view(-1)])
+        start = torch.zeros(n_rows + 1, dtype=torch.int64)
+        torch.cumsum(counts.sum(0), 0, out=start[1:])
+        n_entries = int(start[-1])
         if n_entries > INDEX_MAX:
             raise ValueError(f"a frame's splat has {n_entries} (sample, block) pairs, more than the kernels index")
-        bins.cursors = (bins.start[:-1] + counts.cumsum(0) - counts).to(torch.int32)  # run r files after runs < r
-        bins.entries = self._buffers.get("bins", max(1, n_entries), torch.int32)
-        return bins
+        cursors = (start[:-1] + counts.cumsum(0) - counts).to(torch.int32)  # run r files after runs < r
+        return Bins(runs, n_int, bits, start, cursors, self._buffers.get("bins", max(1, n_entries), torch.int32))
 
     def splat(self, samples: FrameSamples, table_args: list, blocks: FrameBlocks, bins: Bins, splat_args: list,
               store: FrameStore, label_args: list, dirty_args: list) -> None:
@@ -114,8 +118,8 @@ class BinnedSplat:
         wp = kr.warp_module()
         if not bins.filled:
             kr.launch_runs(self._kernels.bin_samples, bins.ray_bounds(samples.n_rays), bins.n_int,
-                           [1, *self._geometry(samples, table_args, rows, bins), bins.cursors.view(-1),
-                            bins.entries])
+                           [1, *self._geometry(samples, bins.n_int, table_args, bins.t_bits, rows),
+                            bins.cursors.view(-1), bins.entries])
             bins.filled = True
         work = bins.start + ROW_WORK * torch.arange(rows + 1, dtype=torch.int64)
         cuts = torch.searchsorted(work, torch.arange(1, bins.runs, dtype=torch.int64) * int(work[-1]) // bins.runs)
@@ -129,5 +133,6 @@ class BinnedSplat:
                         *label_args, *dirty_args])
 
     @staticmethod
-    def _geometry(samples: FrameSamples, table_args: list, n_rows: int, bins: Bins) -> list:
-        return [*samples.args(), bins.n_int, *table_args, bins.t_bits, n_rows]
+    def _geometry(samples: FrameSamples, n_int: int, table_args: list, bits: int, n_rows: int) -> list:
+        """`bin_samples`' arguments from the samples to the row count."""
+        return [*samples.args(), n_int, *table_args, bits, n_rows]

@@ -31,7 +31,7 @@ import time
 import torch
 
 from jointfusion_ros.core import kernel_runtime as kr
-from jointfusion_ros.core.binned_splat import INDEX_MAX, BinnedSplat, Bins, entries_fit
+from jointfusion_ros.core.binned_splat import INDEX_MAX, BinnedSplat, Bins, entries_fit, ray_bounds
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
 from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, inputs_from_images,
@@ -220,7 +220,7 @@ class Integrator:
         if n_count > 0:
             runs = self._bin_splat.runs(n)
             counts = self._buffers.get("table_counts", runs * n_table, torch.int32).zero_()
-            kr.launch_runs(self._kernels.mark_blocks, [n * r // runs * t for r in range(runs + 1)], t,
+            kr.launch_runs(self._kernels.mark_blocks, ray_bounds(n, runs, t), t,
                            [*args, n_count, n_table, counts])
             counts = counts.view(runs, n_table)
         else:
@@ -249,7 +249,7 @@ class Integrator:
         common = [*samples.args(), *self._table_args(blocks), store.row_slot, store.values, store.weights,
                   self.map.config.truncation_m, rays.pixel_index.to(torch.int32), values.view(-1), weights.view(-1)]
         if bins is not None:
-            kr.launch_runs(k.extract_samples, [n * r // bins.runs * t for r in range(bins.runs + 1)], t,
+            kr.launch_runs(k.extract_samples, ray_bounds(n, bins.runs, t), t,
                            [*common, bins.n_int, bins.t_bits, blocks.n_rows, bins.cursors.view(-1), bins.entries])
             bins.filled = True
         else:
@@ -259,7 +259,9 @@ class Integrator:
         return inputs_from_images(frame, rays, values, weights)
 
     def _splat_and_apply(self, frame: Frame, rays: Rays, samples: FrameSamples, n_int: int, obs: torch.Tensor,
-                         blocks: FrameBlocks, store: FrameStore, bins: Bins | None = None) -> None:
+                         blocks: FrameBlocks, store: FrameStore, bins: Bins | None) -> None:
+        """The ray-splat integration of `obs` (N, n_int): binned by block where `bins` are given
+        (the CPU), else through the per-row accumulators (CUDA's layout)."""
         k = self._kernels
         dev = samples.centres.device
         n, offsets = samples.n_rays, samples.offsets
@@ -278,11 +280,8 @@ class Integrator:
         nv = self.map.config.voxels_per_block
         cfg = self.config
         label_args = [self.map.config.max_weight, int(cfg.label_update == "vote"), cfg.label_score_max]
-        if self._use_binned(n, n_int):
-            table_args = self._table_args(blocks)
-            if bins is None:
-                bins = self._bin_splat.bins(samples, n_int, table_args, blocks.n_rows, None)
-            self._bin_splat.splat(samples, table_args, blocks, bins,
+        if bins is not None:  # the CPU's binned splat (`integrate` made the bins)
+            self._bin_splat.splat(samples, self._table_args(blocks), blocks, bins,
                                   [obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, int(density),
                                    scale], store, label_args, self._dirty_args())
             return

@@ -50,6 +50,14 @@ def table_row(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, bx:
 
 
 @wp.func
+def sample_point(centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32),
+                 ray: int, s: int) -> wp.vec3:
+    """Sample s of a ray in voxel units: `centres[ray] + offsets[s] * dirs[ray]` (the float32
+    operations of `geometry.sample_points_vox`)."""
+    return centres[ray] + offsets[s] * dirs[ray]
+
+
+@wp.func
 def axis_weight(f: float, c: int) -> float:
     """Trilinear weight along one axis of the cell's corner c (0: the lower, 1: the upper) for
     the fractional position f: 1 - f or f."""
@@ -178,7 +186,7 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centre
             ray += 1
             s = 0
         if q < n_items:
-            p = centres[ray] + offsets[s] * dirs[ray]
+            p = sample_point(centres, dirs, offsets, ray, s)
             s += 1
             v0 = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
             b0 = block_of(v0, shift)
@@ -230,7 +238,7 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, run: int, ce
             ray += 1
             s = 0
         if q < n_items:
-            p = centres[ray] + offsets[s] * dirs[ray]
+            p = sample_point(centres, dirs, offsets, ray, s)
             s += 1
             b0, l0, f = sample_cell(p, block_size, shift)
             fx = f[0]
@@ -308,7 +316,7 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
             t = 0
             i = i + 1
         if q < n_items:
-            p = centres[i] + offsets[t] * dirs[i]
+            p = sample_point(centres, dirs, offsets, i, t)
             o = obs[q]
             in_band = band[t]
             ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits

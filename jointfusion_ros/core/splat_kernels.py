@@ -26,16 +26,10 @@ from typing import Any
 import warp as wp
 
 from jointfusion_ros.core.eager import LABEL_TOUCH_MIN_WEIGHT
-from jointfusion_ros.core.kernels import apply_voxel, axis_weight, bin_rows, last_layer, sample_cell, table_row
+from jointfusion_ros.core.kernels import (apply_voxel, axis_weight, bin_rows, last_layer, sample_cell, sample_point,
+                                          table_row)
 
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.func
-def sample_point(centres: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.float32),
-                 i: int, t: int) -> wp.vec3:
-    """Sample t of ray i in voxel units (the float32 operations of `splat_samples`)."""
-    return centres[i] + offsets[t] * dirs[i]
 
 
 @wp.kernel
@@ -99,9 +93,8 @@ def splat_blocks(first_item: int, n_items: int, per_thread: int, run: int,
                 ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
                 if has_scale == 1:
                     ray_w = ray_scale[i]
-                base_f = wp.vec3(wp.floor(p[0]), wp.floor(p[1]), wp.floor(p[2]))
-                v0 = wp.vec3i(int(base_f[0]), int(base_f[1]), int(base_f[2])) - row_lo[row]
-                f = p - base_f
+                b0, l0, f = sample_cell(p, block_size, shift)
+                v0 = l0 + b0 * block_size - row_lo[row]  # the cell's lowest corner in this row's block
                 # per axis: which of the cell's two corners (0: v0, 1: v0 + 1) lie in this block
                 # (local 0 ... B - 1), and their trilinear weights as `corner_weight` makes them
                 for cx in range(2):
