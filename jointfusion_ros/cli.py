@@ -454,8 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     acc.add_argument("--sweep", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0],
                      help="outlier thresholds of the sweep")
     acc.add_argument("--samples", type=int, default=100000, help="surface samples per mesh (default: 100000)")
-    acc.add_argument("--fps-sizes", type=int, nargs="+", default=[128, 256], help="sizes timed for fps")
-    acc.add_argument("--fps-frames", type=int, default=6, help="timed frames per size (default: 6)")
+    acc.add_argument("--fps-sizes", type=int, nargs="*", default=[128, 256], help="sizes timed for fps (none: no timing)")
+    acc.add_argument("--fps-frames", type=int, default=6, help="timed frames per size (default: 6; 0: no timing)")
     acc.add_argument("--device", default="cpu", help="compute device (default: cpu)")
     acc.add_argument("--max-depth", type=float, default=5.0, help="depth range of the mapper in metres (default: 5)")
     acc.add_argument("--jobs", type=int, default=1,

@@ -34,13 +34,15 @@ from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.binned_splat import INDEX_MAX, BinnedSplat, Bins, entries_fit, ray_bounds
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import IntegratorConfig
-from jointfusion_ros.core.eager import (EagerIntegrator, ProjectiveCamera, floor_div, fusion_input, inputs_from_images,
-                                        integration_result, label_keys, profile_centres, profile_window, splat_scales)
+from jointfusion_ros.core.eager import EagerIntegrator, floor_div
 from jointfusion_ros.core.frame import Frame, IntegrationResult, StageTimings
 from jointfusion_ros.core.frame_work import (Accumulators, FrameBlocks, FrameSamples, FrameStore, WorkBuffers,
                                              block_shift)
 from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64, valid_pixel_index
+from jointfusion_ros.core.integration_parts import (ProjectiveCamera, fusion_input, inputs_from_images,
+                                                    integration_result, label_keys, profile_centres, profile_window,
+                                                    splat_scales)
 
 _LOG = logging.getLogger(__name__)
 
@@ -165,7 +167,7 @@ class Integrator:
 
     # ------------------------------------------------------------------ stages
     def _fusion_input(self, frame: Frame, fusion: Fusion) -> Frame:
-        """`eager.fusion_input`, with the support filter of projective fusion as a kernel."""
+        """`integration_parts.fusion_input`, with the support filter of projective fusion as a kernel."""
         min_support = self.config.classic_min_support
         if not fusion.projective or min_support == 0:
             return fusion_input(frame, fusion, self.config)

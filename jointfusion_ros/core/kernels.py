@@ -31,11 +31,11 @@ from typing import Any
 
 import warp as wp
 
-from jointfusion_ros.core.eager import LABEL_TOUCH_MIN_WEIGHT, SCORE_SCALE
+from jointfusion_ros.core.integration_parts import LABEL_TOUCH_MIN_WEIGHT, SCORE_SCALE
 
 wp.set_module_options({"enable_backward": False})
 
-# Label keys (`eager.label_keys`): round(confidence * SCORE_SCALE) * 65536 + (65535 - label).
+# Label keys (`integration_parts.label_keys`): round(confidence * SCORE_SCALE) * 65536 + (65535 - label).
 
 
 @wp.func

@@ -25,7 +25,7 @@ from typing import Any
 
 import warp as wp
 
-from jointfusion_ros.core.eager import LABEL_TOUCH_MIN_WEIGHT
+from jointfusion_ros.core.integration_parts import LABEL_TOUCH_MIN_WEIGHT
 from jointfusion_ros.core.kernels import (apply_voxel, axis_weight, bin_rows, last_layer, sample_cell, sample_point,
                                           table_row)
 

@@ -370,15 +370,16 @@ def _mean_per_class(tables: list[list[float | None]]) -> list[float | None] | No
 
 def markdown_table(rows: list[dict]) -> str:
     sizes = sorted({int(k) for r in rows for k in r["fps"]})
-    head = "| method | params | P@1cm | R@1cm | F@1cm | F@2cm | thin R@1cm | R@1cm room | 3D mIoU | " + \
-        " | ".join(f"fps {s}²" for s in sizes) + " |"
-    lines = [head, "|" + "---|" * (9 + len(sizes))]
+    head = ["method", "params", "P@1cm", "R@1cm", "F@1cm", "F@2cm", "thin R@1cm", "R@1cm room", "3D mIoU"]
+    head += [f"fps {s}²" for s in sizes]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         miou = "-" if r["miou"] is None else f"{r['miou']:.1f}"
-        fps = " | ".join(f"{r['fps'].get(str(s), float('nan')):.2f}" for s in sizes)
-        lines.append(f"| {r['method']} | {r['parameters'] / 1000:.0f}k | {r['precision_1cm']:.1f} | "
-                     f"{r['recall_1cm']:.1f} | {r['fscore_1cm']:.1f} | {r['fscore_2cm']:.1f} | "
-                     f"{r['thin_recall_1cm']:.1f} | {r['recall_room_1cm']:.1f} | {miou} | {fps} |")
+        cells = [r["method"], f"{r['parameters'] / 1000:.0f}k"]
+        cells += [f"{r[k]:.1f}" for k in ("precision_1cm", "recall_1cm", "fscore_1cm", "fscore_2cm", "thin_recall_1cm",
+                                          "recall_room_1cm")]
+        cells += [miou] + [f"{r['fps'].get(str(s), float('nan')):.2f}" for s in sizes]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

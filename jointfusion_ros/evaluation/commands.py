@@ -118,8 +118,10 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
     if fps_path.is_file():  # an interrupted run: keep its timings
         fps.update({k: {int(s): v for s, v in d.items()} for k, d in json.loads(fps_path.read_text()).items()})
+    if args.fps_frames < 0:
+        raise CliError(f"--fps-frames must be >= 0 (0: no timing), got {args.fps_frames}")
     warmup = 2
-    for size in args.fps_sizes:
+    for size in args.fps_sizes if args.fps_frames > 0 else []:
         if all(size in fps[m.label] for m in methods):
             continue
         frames = ab.render_frames(100, args.fps_frames + warmup, size, "harsh").frames  # rendered once per size

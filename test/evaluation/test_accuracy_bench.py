@@ -129,16 +129,22 @@ def test_bench_accuracy_compares_the_classic_baselines(tmp_path):
 
 def test_bench_accuracy_scores_family_b_test_scenes(tmp_path):
     """`--family b`: the second generator's test scenes, mapped and scored like family A's, with
-    their results kept apart from family A's in the resumable scene files."""
+    their results kept apart from family A's in the resumable scene files; `--fps-frames 0` times
+    nothing, and the table then has no fps columns (a negative count is a one-line error)."""
     a, b = render_frames(100, 2, 32, "clean"), render_frames(100, 2, 32, "clean", family="b")
     assert b.scene.family == "b" and not np.array_equal(a.clean_depths[0], b.clean_depths[0])
     out = tmp_path / "bench"
     cmd = [sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--out", str(out), "--seeds", "100",
            "--frames", "5", "--size", "64", "--voxel-size", "0.02", "--min-weight", "1", "--samples", "5000",
-           "--fps-sizes", "32", "--fps-frames", "1", "--sweep", "1", "--methods", "tsdf+gt", "--family", "b"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+           "--fps-sizes", "32", "--sweep", "1", "--methods", "tsdf+gt", "--family", "b", "--fps-frames"]
+    r = subprocess.run(cmd + ["-1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "--fps-frames must be >= 0" in r.stderr and r.stderr.strip().count("\n") == 0
+    r = subprocess.run(cmd + ["0"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     assert (out / "scenes" / "scene_b100.json").is_file() and not (out / "scenes" / "scene_100.json").exists()
     row = json.loads((out / "accuracy.json").read_text())["summary"][0]
     assert 0 < row["fscore_2cm"] <= 100 and row["miou"] > 15  # ground-truth labels fused into its geometry
+    assert row["fps"] == {}
+    head, rule, first = (out / "accuracy.md").read_text().splitlines()[:3]
+    assert head.endswith("| 3D mIoU |") and head.count("|") == rule.count("|") == first.count("|") == 10
     assert "family b" in r.stdout
