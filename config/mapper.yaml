@@ -31,7 +31,7 @@ mapper:
     seg_flip: true  # semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of 2D mIoU here; about 2x its time) [ro]
     label_update: "max"  # voxel label rule: max (most confident label, published) | vote (confidence-weighted running vote) [ro]
     label_score_max: 100.0  # cap of the vote rule's score, so that old labels can be outvoted [ro]
-    splat_weight: "unit"  # ray-splat integration (learned fusion, classic_mode ray_splat): unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 per observed voxel) | projective (no splat: each voxel takes its pixel's ray observation at its place along the ray, weight 1) [ro]
+    splat_weight: "frame"  # ray-splat integration (learned fusion, classic_mode ray_splat): frame (unit weights scaled by one factor per frame, (z_med / (f voxel))^2 of its median depth, so min_weight counts frames for any camera) | unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 per observed voxel) | projective (no splat: each voxel takes its pixel's ray observation at its place along the ray, weight 1) [ro]
     label_map: "scannet20"  # label map name (config/labels/NAME.yaml) or path [ro]
     min_weight: 2.0  # outlier filter: voxels with less accumulated weight are not meshed
     color_mode: "label"  # mesh and point colours: label (palette) | rgb (fused colour)

@@ -17,7 +17,7 @@ COLOR_MODES = ("label", "rgb")
 CLASSIC_MODES = ("projective", "ray_splat")
 KERNEL_BACKENDS = ("warp", "eager")
 NETWORK_PRECISIONS = ("float32", "bfloat16", "auto")
-SPLAT_WEIGHTS = ("unit", "density", "projective")
+SPLAT_WEIGHTS = ("unit", "frame", "density", "projective")
 SPLAT_SCALE_MAX = 16.0  # cap of the "density" splat weight scale (rays 4x sparser than voxels)
 
 
@@ -145,12 +145,18 @@ class IntegratorConfig:
             ends on the weighted majority whenever one label holds more than half the weight).
         splat_weight: ray-splat integration (learned fusion and `classic_mode: ray_splat`):
             "unit" (every sample splats total weight 1 to its 8 corners, the paper's rule: a voxel
-            gains about (f * voxel / z)**2 per frame, so near observations count more) or
+            gains about (f * voxel / z)**2 per frame, so near observations count more),
+            "frame" (the default: unit weights, every ray of a frame scaled by the one factor
+            (z_med / (f * voxel))**2, z_med the median depth of its rays, at most
+            `SPLAT_SCALE_MAX`: a frame adds about 1 to a voxel at its median depth, near
+            observations still count more than far ones, and `min_weight` counts about as many
+            frames for every camera and voxel size) or
             "density" (each ray's weights scaled by (z / (f * voxel))**2, at most
             `SPLAT_SCALE_MAX`, so that a frame adds about 1 to every voxel it observes, as
-            projective fusion does, whatever the range). Measured (README): "density" lifts the
-            shipped v1 by 7.7 points of F@1cm at 24 frames (recall) and loses 2.4 at 60 and 7.5 at
-            150 (precision), so "unit" stays the default. "projective": no splat; every voxel of
+            projective fusion does, whatever the range). Measured (README, shipped v1, ToF-like
+            noise, 256x256, 1 cm): against "unit", "frame" gains 8.1 points of F@1cm at 24 frames
+            and 1.6 at 60 and loses about 1.5 at 150; "density" gains 7.7 at 24 and loses 2.4 at 60
+            and 7.5 at 150 (precision). "projective": no splat; every voxel of
             the frame's blocks is projected to its nearest pixel and takes that pixel's ray
             observation interpolated at its position along the ray, where it lies inside the
             observation window, weight 1 per frame (as projective classic fusion; no scatter
@@ -175,7 +181,7 @@ class IntegratorConfig:
     ray_chunk: int = 32768
     label_update: str = "max"
     label_score_max: float = 100.0
-    splat_weight: str = "unit"
+    splat_weight: str = "frame"
 
     def __post_init__(self) -> None:
         _floats_as_float(self)

@@ -216,7 +216,8 @@ class EagerIntegrator:
             if cfg.splat_weight == "projective":
                 self._integrate_profiles(frame, rays, offsets[:n_int], obs, layout, ws)
             else:
-                scale = splat_scales(frame, rays, mcfg.voxel_size_m) if cfg.splat_weight == "density" else None
+                scaled = cfg.splat_weight in ("density", "frame")
+                scale = splat_scales(frame, rays, mcfg.voxel_size_m, cfg.splat_weight) if scaled else None
                 self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws, scale)
         t5 = time.perf_counter()
         return integration_result(frame, rays.n, layout.n_rows, alloc_new, alloc_evicted, self.map.n_blocks,

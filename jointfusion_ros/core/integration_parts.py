@@ -137,13 +137,19 @@ def inputs_from_images(frame: Frame, rays: Rays, img_values: torch.Tensor, img_w
     )
 
 
-def splat_scales(frame: Frame, rays: Rays, voxel_size_m: float) -> torch.Tensor:
-    """(N,) float32 per-ray splat weight scales of `splat_weight: "density"`: (z / (f * voxel))**2
-    with f = sqrt(fx * fy), at most `SPLAT_SCALE_MAX` (z = the ray's depth)."""
+def splat_scales(frame: Frame, rays: Rays, voxel_size_m: float, splat_weight: str = "density") -> torch.Tensor:
+    """(N,) float32 per-ray splat weight scales (`IntegratorConfig.splat_weight`), with f =
+    sqrt(fx * fy) and z the ray's depth, at most `SPLAT_SCALE_MAX`: "density" (z / (f * voxel))**2
+    per ray; "frame" the one scale (z_med / (f * voxel))**2 of the rays' median depth z_med."""
+    if splat_weight not in ("density", "frame"):
+        raise ValueError(f"splat_scales: splat_weight 'density' or 'frame', got {splat_weight!r}")
     dev = rays.points_W.device
     z = frame.depth_m.to(dev, torch.float32).reshape(-1)[rays.pixel_index]
     K = frame.K.to(torch.float64)
     f_vox = float(torch.sqrt(K[0, 0] * K[1, 1])) * voxel_size_m
+    if splat_weight == "frame":
+        scale = min((float(z.median()) / f_vox) ** 2, SPLAT_SCALE_MAX) if z.numel() else 1.0
+        return torch.full((rays.n,), scale, dtype=torch.float32, device=dev)
     return ((z / f_vox) ** 2).clamp_max(SPLAT_SCALE_MAX).contiguous()
 
 

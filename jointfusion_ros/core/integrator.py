@@ -276,8 +276,8 @@ class Integrator:
                           frame.confidence.to(dev).reshape(-1)[rays.pixel_index])
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
-        density = self.config.splat_weight == "density"
-        scale = (splat_scales(frame, rays, self.map.config.voxel_size_m) if density
+        density = self.config.splat_weight in ("density", "frame")  # scaled splat weights
+        scale = (splat_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight) if density
                  else torch.zeros(1, device=dev))
         nv = self.map.config.voxels_per_block
         cfg = self.config

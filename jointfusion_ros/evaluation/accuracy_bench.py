@@ -56,12 +56,12 @@ class Method:
     semantics: str = "none"  # none | gt | net
     checkpoint: str | None = None
     label_update: str = "max"  # IntegratorConfig.label_update
-    splat_weight: str = "unit"  # IntegratorConfig.splat_weight
+    splat_weight: str = IntegratorConfig.splat_weight
 
     @staticmethod
     def parse(text: str) -> "Method":
-        """`NAME[+gt|+net][/max|/vote][:unit|:density|:projective][@WEIGHTS]` (the suffix is
-        `IntegratorConfig.splat_weight`), e.g. `tsdf+net/vote`, `v1+net:projective` or
+        """`NAME[+gt|+net][/max|/vote][:unit|:frame|:density|:projective][@WEIGHTS]` (the suffix
+        is `IntegratorConfig.splat_weight`, its default where absent), e.g. `tsdf+net/vote`, `v1+net:projective` or
         `v1@runs/v1/fusion_v1.safetensors`."""
         name, _, ckpt = text.partition("@")
         name, _, splat = name.partition(":")
@@ -69,8 +69,8 @@ class Method:
         fusion, _, sem = name.partition("+")
         if (fusion not in METHOD_NAMES or sem not in ("", "gt", "net") or rule not in ("", *LABEL_UPDATES)
                 or splat not in ("", *SPLAT_WEIGHTS)):
-            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][:unit|:density|:projective][@WEIGHTS], NAME one "
-                             f"of {', '.join(METHOD_NAMES)}")
+            raise ValueError(f"bad method {text!r}: use NAME[+gt|+net][/max|/vote][:{'|:'.join(SPLAT_WEIGHTS)}][@WEIGHTS], "
+                             f"NAME one of {', '.join(METHOD_NAMES)}")
         if fusion == "open3d" and (sem or rule or ckpt or splat):
             raise ValueError(f"bad method {text!r}: open3d (the peer) fuses geometry only: no semantics, rule, splat "
                              "weights or network weights")
@@ -78,14 +78,16 @@ class Method:
             raise ValueError(f"bad method {text!r}: classic fusion has no weights")
         if fusion == "tsdf" and splat:
             raise ValueError(f"bad method {text!r}: projective classic fusion does not splat")
-        return Method(fusion, sem or "none", ckpt or None, rule or "max", splat or "unit")
+        return Method(fusion, sem or "none", ckpt or None, rule or "max", splat or IntegratorConfig.splat_weight)
 
     @property
     def label(self) -> str:
         s = {"splat": "tsdf ray_splat", "open3d": "open3d VoxelBlockGrid"}.get(self.fusion, self.fusion)
         s += {"none": "", "gt": " + GT semantics", "net": " + predicted semantics"}[self.semantics]
         s += f" ({self.label_update} rule)" if self.label_update != "max" else ""
-        s += {"unit": "", "density": " (density splat weights)", "projective": " (per-voxel integration)"}[self.splat_weight]
+        if self.splat_weight != IntegratorConfig.splat_weight:
+            s += {"unit": " (unit splat weights)", "frame": " (frame splat weights)", "density": " (density splat weights)",
+                  "projective": " (per-voxel integration)"}[self.splat_weight]
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
 

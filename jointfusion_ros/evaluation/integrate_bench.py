@@ -109,7 +109,8 @@ def _mapper(mode: str, kernels: str, s: IntegrateBenchSettings) -> Mapper:
                                         storage=s.storage),
                           integrator=IntegratorConfig(classic_mode=classic, classic_min_support=support, kernels=kernels,
                                                       max_depth_m=s.max_depth_m,
-                                                      splat_weight="projective" if mode == "extract+per_voxel" else "unit"),
+                                                      splat_weight="projective" if mode == "extract+per_voxel"
+                                                      else IntegratorConfig.splat_weight),
                           mesh=MeshConfig(min_weight=s.min_weight))
     fusion = None
     if mode.startswith("extract+"):

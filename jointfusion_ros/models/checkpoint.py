@@ -86,6 +86,9 @@ def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
 
 
 _WARNED: set[tuple[str, str, str | None]] = set()
+# "frame" is "unit" rescaled by one factor per frame: a net trained with either reads the other's
+# weights at the same relative scale within every frame (measured with the shipped nets: README)
+_SAME_SPLAT_WEIGHTS = {"unit": "unit", "frame": "unit"}
 
 
 def trained_splat_weight(info: dict) -> str:
@@ -107,7 +110,8 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
         voxel_size_m: the map's voxel size; a residual network's classic base follows it (its
             learned corrections were trained at the voxel size in its config; a warning says so).
         splat_weight: the map's `splat_weight`; a warning says so where the network was trained
-            with the other (the weights it reads then grow at another rate than in training).
+            with another (the weights it reads then grow at another rate than in training);
+            "unit" and "frame" count as one (one factor per frame).
 
     Raises:
         CheckpointError: missing or corrupt file, or a network that does not fit.
@@ -115,7 +119,8 @@ def load_fusion_net(source: str | Path, device: str | torch.device = "cpu", vari
     path = shipped_weights(str(source)) if str(source) in VARIANTS else Path(source)
     config, info = read_metadata(path)
     mismatch = (str(path), trained_splat_weight(info), splat_weight)
-    if splat_weight is not None and mismatch[1] != splat_weight and mismatch not in _WARNED:
+    same = _SAME_SPLAT_WEIGHTS.get(mismatch[1], mismatch[1]) == _SAME_SPLAT_WEIGHTS.get(splat_weight, splat_weight)
+    if splat_weight is not None and not same and mismatch not in _WARNED:
         _WARNED.add(mismatch)  # once per file and setting in a process
         logging.getLogger("jointfusion").warning(
             "%s was trained with splat_weight %s; the map uses %s", path.name, mismatch[1], splat_weight)

@@ -71,8 +71,9 @@ class NodeParams:
     label_update: str = _param("max", "voxel label rule: max (most confident label, published) | vote "
           "(confidence-weighted running vote)", True)
     label_score_max: float = _param(100.0, "cap of the vote rule's score, so that old labels can be outvoted", True)
-    splat_weight: str = _param("unit", "ray-splat integration (learned fusion, classic_mode ray_splat): unit (each "
-          "sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 "
+    splat_weight: str = _param("frame", "ray-splat integration (learned fusion, classic_mode ray_splat): frame (unit "
+          "weights scaled by one factor per frame, (z_med / (f voxel))^2 of its median depth, so min_weight counts "
+          "frames for any camera) | unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 "
           "per observed voxel) | projective (no splat: each voxel takes its pixel's ray observation at its place "
           "along the ray, weight 1)", True)
     label_map: str = _param("scannet20", "label map name (config/labels/NAME.yaml) or path", True)

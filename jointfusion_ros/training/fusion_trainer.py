@@ -60,7 +60,9 @@ class FusionTrainConfig:
     seed: int = 0
     checkpoint_every: int = 200
     kernels: str = "warp"  # IntegratorConfig.kernels of the training map ("eager": the PyTorch reference)
-    splat_weight: str = "unit"  # IntegratorConfig.splat_weight of the training map (the mapper's default)
+    # IntegratorConfig.splat_weight of the training map: the shipped nets' unit weights (the
+    # mapper's default "frame" rescales them by one factor per frame, which they read as well)
+    splat_weight: str = "unit"
 
     def to_json(self) -> str:
         d = asdict(self)

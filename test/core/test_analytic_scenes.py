@@ -80,12 +80,13 @@ def test_tsdf_and_mesh_match_the_true_surface(label_map, name, mode, distance):
             # normal-corrected distance and frontal views stay within a quarter voxel
             assert np.percentile(err, 95) <= 0.25, f"95th percentile TSDF error {np.percentile(err, 95):.3f} voxel"
         assert np.median(err) <= 0.25
-        assert np.percentile(d, 99) <= 0.5, f"99% of mesh vertices within {np.percentile(d, 99):.3f} voxel"
         if name == "box":
-            # marching cubes rounds a sharp 90-degree edge by up to ~0.8 voxel; the faces stay within 0.5
+            # marching cubes rounds a sharp 90-degree edge by up to ~0.8 voxel (a percent of the
+            # vertices, more where weights pass the outlier threshold sooner); the faces stay within 0.5
             assert d.max() <= 1.0
             assert d[_off_edges(mesh.vertices.astype(np.float64), 1)].max() <= 0.5
         else:
+            assert np.percentile(d, 99) <= 0.5, f"99% of mesh vertices within {np.percentile(d, 99):.3f} voxel"
             assert d.max() <= 0.6
     if name != "plane":
         assert boundary_edges(mesh.faces) == 0

@@ -83,8 +83,8 @@ def test_fast_integration_matches_the_reference_implementation(label_update):
     vs, trunc = 0.02, 0.08
     cfg = MapperConfig(map=MapConfig(voxel_size_m=vs, truncation_m=trunc, block_size=4, storage_dtype="float32"),
                        integrator=IntegratorConfig(label_update=label_update, label_score_max=1.5,
-                                                   classic_mode="ray_splat"))
-    mapper = Mapper(cfg, label_map=LM)
+                                                   classic_mode="ray_splat", splat_weight="unit"))
+    mapper = Mapper(cfg, label_map=LM)  # the reference splats unit weights (frame ones: test_kernels)
     for frame in frames:
         mapper.integrate(frame)
     fusion = mapper.fusion
@@ -198,7 +198,10 @@ def test_fusion_resolution_runs_the_learned_path_on_a_downsampled_frame():
     # the same plane: voxels observed at the lower resolution hold about the same values (the
     # ray-splat's average depends a little on the ray density)
     vox = maps[32][0].map.all_voxels()
-    seen = vox.coords[vox.weights > 0.5]
+    # the voxels with unit weights above 0.5: the frame splat weights scale the low-resolution
+    # frame by (z_med / (f voxel))**2 (a frontal plane at 1.5 m, f half the full image's)
+    scale = (1.5 / (K[0, 0] / 2 * 0.02)) ** 2
+    seen = vox.coords[vox.weights > 0.5 * scale]
     full = maps[0][0].map.read_voxels(seen)
     low = maps[32][0].map.read_voxels(seen)
     near = full.values.abs() < 0.03

@@ -102,6 +102,30 @@ def test_density_splat_weights_are_bit_identical_and_count_observations(path):
     assert float(w_unit.median()) < 0.5 * float(w_dens.median())
 
 
+@pytest.mark.parametrize("path", ["ray_splat", "learned"])
+def test_frame_splat_weights_rescale_each_frame_by_one_factor(path):
+    """`splat_weight: "frame"`: the kernels equal the eager reference; after one frame every
+    voxel holds its unit-weight weight times the one factor (z_med / (f * voxel))**2 of the
+    frame's median depth, so near voxels still outweigh far ones, as with unit weights."""
+    frames = _frames()
+    kw = {"mode": "ray_splat", "learned": False} if path == "ray_splat" else {"learned": True}
+    eager, warp = _run_both(frames, splat_weight="frame", **kw)
+    _assert_same_maps(eager, warp)
+    unit, per_frame = _mapper("warp", **kw), _mapper("warp", splat_weight="frame", **kw)
+    unit.integrate(frames[0])
+    per_frame.integrate(frames[0])
+    w_unit, w_frame = unit.map.all_voxels().weights, per_frame.map.all_voxels().weights
+    seen = w_unit > 0
+    assert int(seen.sum()) > 1000 and torch.equal(seen, w_frame > 0)
+    ratio = w_frame[seen] / w_unit[seen]
+    depth = torch.as_tensor(frames[0].depth_m)
+    K = torch.as_tensor(frames[0].K, dtype=torch.float64)
+    expected = (float(depth[depth > 0].median()) / (float(torch.sqrt(K[0, 0] * K[1, 1])) * 0.02)) ** 2
+    assert abs(expected - 1.0) > 0.2  # the test frame's scale is not 1
+    assert float(ratio.max() / ratio.min()) < 1 + 1e-5 and float(ratio.median()) == pytest.approx(expected, rel=0.02)
+    assert float(w_unit[seen].max()) > 2 * float(w_unit[seen].median())  # near voxels weigh more, in both
+
+
 @pytest.mark.parametrize("dtype,block_size", [("float32", 8), ("float16", 4)])
 def test_kernels_match_for_float32_storage_and_small_blocks(dtype, block_size):
     for path in ("projective", "learned"):
@@ -154,7 +178,8 @@ def test_one_item_per_thread_the_cuda_layout_gives_the_same_map_on_the_cpu(path,
     assert dirty[0].shape[0] > 10 and torch.equal(dirty[0], dirty[1])
 
 
-@pytest.mark.parametrize("path,splat_weight", [("learned", "unit"), ("learned", "density"), ("ray_splat", "unit")])
+@pytest.mark.parametrize("path,splat_weight", [("learned", "unit"), ("learned", "density"), ("learned", "frame"),
+                                               ("ray_splat", "unit")])
 def test_the_binned_cpu_splat_writes_what_the_accumulator_splat_writes(path, splat_weight):
     """The CPU splat binned by block (`splat_kernels`, the default there; filed by extraction on
     the learned path, by its own pass on the ray-splat classic one) and the per-row accumulator

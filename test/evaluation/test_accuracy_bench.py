@@ -23,7 +23,8 @@ def test_method_strings():
     assert Method.parse("open3d").label == "open3d VoxelBlockGrid"
     assert Method.parse("v1+net:density@/w.safetensors") == Method("v1", "net", "/w.safetensors", "max", "density")
     assert Method.parse("v1+net:density").label == "v1 + predicted semantics (density splat weights)"
-    assert Method.parse("splat:unit") == Method("splat")
+    assert Method.parse("splat:frame") == Method("splat")  # the default splat weights
+    assert Method.parse("v1+net:unit").label == "v1 + predicted semantics (unit splat weights)"
     for bad in ("v4", "tsdf+net/median", "tsdf+pred", "open3d+gt", "open3d/vote", "splat@w.safetensors",
                 "tsdf:density", "open3d:unit", "v1:dense"):
         with pytest.raises(ValueError, match="bad method"):

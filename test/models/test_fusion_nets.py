@@ -213,7 +213,8 @@ def test_network_precision_setting():
 
 def test_a_splat_weight_other_than_the_training_one_is_named_once(caplog):
     """The shipped nets were trained with unit splat weights; a map with density weights gets one
-    warning per file, and a run config from before the setting reads as unit."""
+    warning per file (frame weights, unit ones rescaled per frame, none), and a run config from
+    before the setting reads as unit."""
     import logging
 
     from jointfusion_ros.models.checkpoint import trained_splat_weight
@@ -225,6 +226,7 @@ def test_a_splat_weight_other_than_the_training_one_is_named_once(caplog):
     assert "splat_weight" not in old and FusionTrainConfig.from_json(old).splat_weight == "unit"
     with caplog.at_level(logging.WARNING, logger="jointfusion"):
         load_fusion_net("v1", splat_weight="unit")
+        load_fusion_net("v1", splat_weight="frame")
         assert "splat_weight" not in caplog.text
         load_fusion_net("v1", splat_weight="density")
         load_fusion_net("v1", splat_weight="density")
