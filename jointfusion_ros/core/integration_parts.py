@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from jointfusion_ros.core.config import SPLAT_SCALE_MAX, IntegratorConfig
@@ -148,9 +149,18 @@ def splat_scales(frame: Frame, rays: Rays, voxel_size_m: float, splat_weight: st
     K = frame.K.to(torch.float64)
     f_vox = float(torch.sqrt(K[0, 0] * K[1, 1])) * voxel_size_m
     if splat_weight == "frame":
-        scale = min((float(z.median()) / f_vox) ** 2, SPLAT_SCALE_MAX) if z.numel() else 1.0
+        scale = min((lower_median(z) / f_vox) ** 2, SPLAT_SCALE_MAX) if z.numel() else 1.0
         return torch.full((rays.n,), scale, dtype=torch.float32, device=dev)
     return ((z / f_vox) ** 2).clamp_max(SPLAT_SCALE_MAX).contiguous()
+
+
+def lower_median(x: torch.Tensor) -> float:
+    """`float(x.median())` of a (N,) tensor, N >= 1: the element at sorted position (N - 1) // 2;
+    on the CPU through numpy's selection (0.2 against 1.9 ms for 77k values)."""
+    if x.device.type != "cpu":
+        return float(x.median())
+    k = (x.numel() - 1) // 2
+    return float(np.partition(x.detach().numpy(), k)[k])
 
 
 def label_keys(labels: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:

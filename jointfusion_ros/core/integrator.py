@@ -276,9 +276,12 @@ class Integrator:
                           frame.confidence.to(dev).reshape(-1)[rays.pixel_index])
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
-        density = self.config.splat_weight in ("density", "frame")  # scaled splat weights
-        scale = (splat_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight) if density
-                 else torch.zeros(1, device=dev))
+        # the kernels' has_scale: 1 one scale per ray, 2 one for the frame (`ray_scale[0]`)
+        density = {"density": 1, "frame": 2}.get(self.config.splat_weight, 0)
+        scale = torch.zeros(1, device=dev)
+        if density:
+            scale = splat_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight)
+            scale = scale[:1].contiguous() if density == 2 else scale
         nv = self.map.config.voxels_per_block
         cfg = self.config
         label_args = [self.map.config.max_weight, int(cfg.label_update == "vote"), cfg.label_score_max]

@@ -298,8 +298,8 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
     """Splat the first `n_int` samples of every ray (of `n_window`; sample `t` of ray `i` at
     `centres[i] + offsets[t] * dirs[i]`, as in `mark_blocks`) to their 8 corners: weight,
     weight x observation, and in the label band colour and the best label key. With `has_scale`
-    a ray's corner weights are scaled by `ray_scale[ray]` (`splat_weight: "density"`; the label
-    band test uses the unscaled weight).
+    1 a ray's corner weights are scaled by `ray_scale[ray]` (`splat_weight: "density"`), with 2
+    every ray's by `ray_scale[0]` (`"frame"`); the label band test uses the unscaled weight.
 
     Only corners in blocks whose table row is `part` modulo `n_parts` are written: `n_parts`
     launches over all samples then share the work without colliding, and every voxel still sums
@@ -322,6 +322,8 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
             ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
             if has_scale == 1:
                 ray_w = ray_scale[i]
+            elif has_scale == 2:
+                ray_w = ray_scale[0]
             b0, l0, f = sample_cell(p, block_size, shift)
             fx = f[0]
             fy = f[1]

@@ -93,6 +93,8 @@ def splat_blocks(first_item: int, n_items: int, per_thread: int, run: int,
                 ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
                 if has_scale == 1:
                     ray_w = ray_scale[i]
+                elif has_scale == 2:  # one scale for the frame
+                    ray_w = ray_scale[0]
                 b0, l0, f = sample_cell(p, block_size, shift)
                 v0 = l0 + b0 * block_size - row_lo[row]  # the cell's lowest corner in this row's block
                 # per axis: which of the cell's two corners (0: v0, 1: v0 + 1) lie in this block

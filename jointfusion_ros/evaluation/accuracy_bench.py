@@ -299,36 +299,43 @@ def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings,
     """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1.
 
     With `scene_dir`, each scene's results are written to `scene_<seed>.json` (family B:
-    `scene_b<seed>.json`) as soon as it is done, and scenes already there are read instead of
-    mapped again (an interrupted benchmark continues where it stopped).
+    `scene_b<seed>.json`) as soon as it is done, and the methods a scene's file already holds are
+    read instead of mapped again: an interrupted benchmark continues where it stopped, and a
+    rerun with more methods maps only the new ones (the file keeps every method's results).
     """
-    done: list[SceneResult] = []
-    todo = []
     prefix = "scene_" if settings.family == "a" else f"scene_{settings.family}"
+    cached: dict[int, list[SceneResult]] = {}
+    todo: list[tuple[int, list[Method]]] = []
     for seed in seeds:
         path = None if scene_dir is None else scene_dir / f"{prefix}{seed}.json"
-        if path is not None and path.is_file():
-            done += [SceneResult(**r) for r in json.loads(path.read_text())]
-        else:
-            todo.append(seed)
+        cached[seed] = ([SceneResult(**r) for r in json.loads(path.read_text())]
+                        if path is not None and path.is_file() else [])
+        have = {r.method for r in cached[seed]}
+        missing = [m for m in methods if m.label not in have]
+        if missing:
+            todo.append((seed, missing))
 
     def keep(rs: list[SceneResult]) -> None:
-        done.extend(rs)
-        if scene_dir is not None and rs:
+        if not rs:
+            return
+        seed = rs[0].seed
+        cached[seed] = cached[seed] + rs
+        if scene_dir is not None:
             scene_dir.mkdir(parents=True, exist_ok=True)
-            (scene_dir / f"{prefix}{rs[0].seed}.json").write_text(json.dumps([dataclasses.asdict(r) for r in rs]))
+            (scene_dir / f"{prefix}{seed}.json").write_text(json.dumps([dataclasses.asdict(r) for r in cached[seed]]))
 
     if jobs <= 1:
-        for seed in todo:
-            keep(run_scene(seed, methods, settings, progress))
+        for seed, missing in todo:
+            keep(run_scene(seed, missing, settings, progress))
     else:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(jobs) as pool:
-            for rs in pool.imap_unordered(_run_scene_job, [(seed, methods, settings) for seed in todo], chunksize=1):
+            for rs in pool.imap_unordered(_run_scene_job, [(seed, missing, settings) for seed, missing in todo],
+                                          chunksize=1):
                 keep(rs)
-    order = {s: i for i, s in enumerate(seeds)}
-    return sorted(done, key=lambda r: order.get(r.seed, 0))
+    rank = {m.label: i for i, m in enumerate(methods)}
+    return [r for seed in seeds for r in sorted((r for r in cached[seed] if r.method in rank), key=lambda r: rank[r.method])]
 
 
 def summarise(results: list[SceneResult], methods: list[Method], params: dict[str, int],

@@ -126,6 +126,16 @@ def test_frame_splat_weights_rescale_each_frame_by_one_factor(path):
     assert float(w_unit[seen].max()) > 2 * float(w_unit[seen].median())  # near voxels weigh more, in both
 
 
+def test_the_frame_scale_takes_torchs_lower_median():
+    from jointfusion_ros.core.integration_parts import lower_median
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 76800, 76801):
+        x = torch.from_numpy(rng.uniform(0.3, 5.0, n).astype(np.float32))
+        x[: n // 3] = x[0]  # ties
+        assert lower_median(x) == float(x.median())
+
+
 @pytest.mark.parametrize("dtype,block_size", [("float32", 8), ("float16", 4)])
 def test_kernels_match_for_float32_storage_and_small_blocks(dtype, block_size):
     for path in ("projective", "learned"):

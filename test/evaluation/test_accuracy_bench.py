@@ -8,7 +8,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from jointfusion_ros.evaluation.accuracy_bench import Method, render_frames
+from jointfusion_ros.evaluation.accuracy_bench import BenchSettings, Method, render_frames
 
 
 def test_method_strings():
@@ -149,3 +149,28 @@ def test_bench_accuracy_scores_family_b_test_scenes(tmp_path):
     head, rule, first = (out / "accuracy.md").read_text().splitlines()[:3]
     assert head.endswith("| 3D mIoU |") and head.count("|") == rule.count("|") == first.count("|") == 10
     assert "family b" in r.stdout
+
+
+def test_a_rerun_with_more_methods_maps_only_the_new_ones(tmp_path, monkeypatch):
+    """The resumable scene files: a scene's cached methods are read back, the missing ones mapped
+    and added to the file (before, a scene file without a requested method gave it no results)."""
+    from jointfusion_ros.evaluation import accuracy_bench as ab
+
+    st = BenchSettings(n_frames=3, size=32, noise="clean", voxel_size_m=0.04, min_weight=1.0, sweep=(1.0,),
+                       samples=2000)
+    mapped = []
+    real = ab.run_scene
+
+    def run_scene(seed, methods, settings, progress=None):
+        mapped.append([m.label for m in methods])
+        return real(seed, methods, settings, progress)
+
+    monkeypatch.setattr(ab, "run_scene", run_scene)
+    tsdf, splat = Method.parse("tsdf"), Method.parse("splat")
+    first = ab.run_scenes([100], [tsdf], st, scene_dir=tmp_path)
+    both = ab.run_scenes([100], [splat, tsdf], st, scene_dir=tmp_path)
+    again = ab.run_scenes([100], [tsdf, splat], st, scene_dir=tmp_path)
+    assert mapped == [["tsdf"], ["tsdf ray_splat"]]  # the third run read everything
+    assert [r.method for r in both] == ["tsdf ray_splat", "tsdf"] and both[1] == first[0]
+    assert [r.method for r in again] == ["tsdf", "tsdf ray_splat"] and all(0 < r.fscore[0] <= 100 for r in again)
+    assert len(json.loads((tmp_path / "scene_100.json").read_text())) == 2
