@@ -276,18 +276,17 @@ class Integrator:
                           frame.confidence.to(dev).reshape(-1)[rays.pixel_index])
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
-        # the kernels' has_scale: 1 one scale per ray, 2 one for the frame (`ray_scale[0]`)
-        density = {"density": 1, "frame": 2}.get(self.config.splat_weight, 0)
+        has_scale = {"density": 1, "frame": 2}.get(self.config.splat_weight, 0)  # `kernels.ray_weight`
         scale = torch.zeros(1, device=dev)
-        if density:
+        if has_scale:
             scale = splat_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight)
-            scale = scale[:1].contiguous() if density == 2 else scale
+            scale = scale[:1].contiguous() if has_scale == 2 else scale
         nv = self.map.config.voxels_per_block
         cfg = self.config
         label_args = [self.map.config.max_weight, int(cfg.label_update == "vote"), cfg.label_score_max]
         if bins is not None:  # the CPU's binned splat (`integrate` made the bins)
             self._bin_splat.splat(samples, self._table_args(blocks), blocks, bins,
-                                  [obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, int(density),
+                                  [obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, has_scale,
                                    scale], store, label_args, self._dirty_args())
             return
         acc = self._acc.get(blocks.n_rows * nv, has_color, has_labels)
@@ -295,7 +294,7 @@ class Integrator:
         # corners of different rays collide: the threads split the blocks, not the rays
         kr.launch_partitioned(k.splat_samples, n * n_int, per,
                               [*samples.args(), n_int, *self._table_args(blocks),
-                               obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, int(density), scale,
+                               obs.reshape(-1), band, int(has_color), rgb, int(has_labels), key, has_scale, scale,
                                *acc], dev,
                               self._threads)
         per = kr.items_per_thread(dev, nv)

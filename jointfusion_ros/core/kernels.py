@@ -146,6 +146,18 @@ def bin_rows(q: int, row0: int, b0: wp.vec3i, ex: int, ey: int, ez: int, table: 
 
 
 @wp.func
+def ray_weight(has_scale: int, ray_scale: wp.array(dtype=wp.float32), ray: int) -> float:
+    """The factor of ray `ray`'s splat weights: 1 (`has_scale` 0, unit weights keep their bits as
+    x * 1.0 == x), `ray_scale[ray]` (1, one per ray: "density") or `ray_scale[0]` (2, one for the
+    frame: "frame")."""
+    if has_scale == 1:
+        return ray_scale[ray]
+    if has_scale == 2:
+        return ray_scale[0]
+    return 1.0
+
+
+@wp.func
 def last_layer(local: int, block_size: int) -> int:
     """1 where local coordinate `local` is on the block's last voxel layer (a cell's +1 corner is in
     the neighbour block), else 0."""
@@ -319,11 +331,7 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
             p = sample_point(centres, dirs, offsets, i, t)
             o = obs[q]
             in_band = band[t]
-            ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
-            if has_scale == 1:
-                ray_w = ray_scale[i]
-            elif has_scale == 2:
-                ray_w = ray_scale[0]
+            ray_w = ray_weight(has_scale, ray_scale, i)
             b0, l0, f = sample_cell(p, block_size, shift)
             fx = f[0]
             fy = f[1]

@@ -26,8 +26,8 @@ from typing import Any
 import warp as wp
 
 from jointfusion_ros.core.integration_parts import LABEL_TOUCH_MIN_WEIGHT
-from jointfusion_ros.core.kernels import (apply_voxel, axis_weight, bin_rows, last_layer, sample_cell, sample_point,
-                                          table_row)
+from jointfusion_ros.core.kernels import (apply_voxel, axis_weight, bin_rows, last_layer, ray_weight, sample_cell,
+                                          sample_point, table_row)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -90,11 +90,7 @@ def splat_blocks(first_item: int, n_items: int, per_thread: int, run: int,
                 p = sample_point(centres, dirs, offsets, i, t)
                 o = obs[i * n_int + t]
                 in_band = band[t]
-                ray_w = float(1.0)  # x * 1.0 == x: unit weights keep their bits
-                if has_scale == 1:
-                    ray_w = ray_scale[i]
-                elif has_scale == 2:  # one scale for the frame
-                    ray_w = ray_scale[0]
+                ray_w = ray_weight(has_scale, ray_scale, i)
                 b0, l0, f = sample_cell(p, block_size, shift)
                 v0 = l0 + b0 * block_size - row_lo[row]  # the cell's lowest corner in this row's block
                 # per axis: which of the cell's two corners (0: v0, 1: v0 + 1) lie in this block
