@@ -185,8 +185,12 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
     assert "frames integrated" in log and (tmp_path / "o" / "map.npz").is_file()  # saved on SIGTERM
     assert "with tsdf (fusion auto)" in log  # the default on a CPU: projective classic fusion
     assert "mesh marker messages published" in log and "median stage ms: label" in log
+    # the final count, not the diagnostics' one: frames still in the synchroniser or in the
+    # worker's hands when the diagnostics were read are integrated before the node stops
+    final = re.search(r"\[mapper\] (\d+) frames integrated", log)
+    assert final and integrated <= int(final.group(1)) < 24, log
     latency = re.search(r"\[mapper\] median latency ms: ([0-9.]+) \(last (\d+) frames\)", log)
-    assert latency and float(latency.group(1)) > 0 and 0 < int(latency.group(2)) <= integrated + 2, log
+    assert latency and float(latency.group(1)) > 0 and 0 < int(latency.group(2)) <= int(final.group(1)), log
     # a saved map is loaded at start, and mapping goes on from it
     with np.load(tmp_path / "o" / "map.npz") as saved:
         blocks = saved["block_coords"].shape[0]
