@@ -33,7 +33,7 @@ from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import Rays, incidence_cosines, rays_from_depth, sample_points_vox
 from jointfusion_ros.core.integration_parts import (LABEL_TOUCH_MIN_WEIGHT, ProjectiveCamera, apply_label_rule,
                                                     fusion_input, image_inputs, integration_result, label_keys,
-                                                    profile_centres, profile_window, splat_scales)
+                                                    profile_centres, profile_window, ray_scales)
 
 _DENSE_TABLE_MAX = 1 << 24
 # Apron directions (dx, dy, dz) != 0 with entries in {0, 1}.
@@ -210,14 +210,14 @@ class EagerIntegrator:
                 inputs = self._extract(frame, rays, points, layout, ws)
             t3 = time.perf_counter()
             cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
-            obs = fusion.observations(rays.n, inputs, cos).to(dev)
+            observed = fusion.observe(rays.n, inputs, cos)
+            obs = observed.values.to(dev)
             t4 = time.perf_counter()
             n_int = fusion.n_integrate
-            if cfg.splat_weight == "projective":
+            if cfg.splat_weight == "projective":  # weight 1 per voxel: confidences unused
                 self._integrate_profiles(frame, rays, offsets[:n_int], obs, layout, ws)
             else:
-                scaled = cfg.splat_weight in ("density", "frame")
-                scale = splat_scales(frame, rays, mcfg.voxel_size_m, cfg.splat_weight) if scaled else None
+                scale = ray_scales(frame, rays, mcfg.voxel_size_m, cfg.splat_weight, observed.ray_weights)
                 self._integrate(frame, rays, points[:, :n_int], offsets[:n_int], obs, layout, ws, scale)
         t5 = time.perf_counter()
         return integration_result(frame, rays.n, layout.n_rows, alloc_new, alloc_evicted, self.map.n_blocks,

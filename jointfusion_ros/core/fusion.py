@@ -38,6 +38,20 @@ class FusionInputs:
     confidence: torch.Tensor | None = None
 
 
+@dataclass(frozen=True)
+class Observations:
+    """What a fusion strategy makes of one frame's rays.
+
+    Attributes:
+        values: (N, n_integrate) float32 TSDF observations in metres, in ray order.
+        ray_weights: (N,) float32 factors of each ray's splat weights (a learned confidence), or
+            None: every ray weight 1.
+    """
+
+    values: torch.Tensor
+    ray_weights: torch.Tensor | None = None
+
+
 class Fusion(Protocol):
     """What the integrator needs from a fusion strategy."""
 
@@ -62,8 +76,8 @@ class Fusion(Protocol):
         """Whether the frame is fused voxel-projectively (then `offsets_vox` only bounds the
         band of blocks that are updated, and `observations` is not called)."""
 
-    def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
-        """(n_rays, n_integrate) TSDF observations in metres, in ray order of `inputs.valid`."""
+    def observe(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> Observations:
+        """The frame's `Observations`, in ray order of `inputs.valid`."""
 
 
 class ClassicFusion:
@@ -133,7 +147,11 @@ class ClassicFusion:
     def projective(self) -> bool:
         return self.mode == "projective"
 
+    def observe(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> Observations:
+        return Observations(self.observations(n_rays, inputs, cos_incidence))
+
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
+        """(n_rays, n_integrate) observations in metres."""
         if self.distance == "ray":
             return self._obs[None, :].expand(n_rays, -1)
         if cos_incidence is None:
@@ -197,6 +215,10 @@ class NetworkFusion:
         return self._fast_net
 
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
+        """(n_rays, n_integrate) observations in metres (`observe` without the confidences)."""
+        return self.observe(n_rays, inputs, cos_incidence).values
+
+    def observe(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> Observations:
         if inputs is None:
             raise ValueError("network fusion needs extracted inputs")
         cuda = inputs.depth_m.is_cuda
@@ -205,14 +227,19 @@ class NetworkFusion:
         autocast = (torch.autocast("cuda" if cuda else "cpu", dtype=torch.bfloat16)
                     if self.precision == torch.bfloat16 else contextlib.nullcontext())
         with torch.no_grad(), autocast:
-            out = net(inputs)
+            # a net with a confidence head (`FusionNet.forward_confidence`) also weighs its rays
+            out, conf = net.forward_confidence(inputs) if hasattr(net, "forward_confidence") else (net(inputs), None)
         expected = tuple(inputs.values.shape)
         if tuple(out.shape) != expected:
             raise ValueError(f"fusion network returned shape {tuple(out.shape)}, expected {expected}")
+        if conf is not None and tuple(conf.shape) != expected[:2]:
+            raise ValueError(f"fusion network returned confidences of shape {tuple(conf.shape)}, "
+                             f"expected {expected[:2]}")
         obs = out[inputs.valid][:, : self._n_tail]
         if obs.shape[0] != n_rays:
             raise ValueError("fusion network output does not match the number of rays")
-        return obs.to(torch.float32)
+        weights = None if conf is None else conf[inputs.valid].to(torch.float32).contiguous()
+        return Observations(obs.to(torch.float32), weights)
 
 
 class ProjectiveSdfNet(torch.nn.Module):

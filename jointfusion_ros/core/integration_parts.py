@@ -154,6 +154,20 @@ def splat_scales(frame: Frame, rays: Rays, voxel_size_m: float, splat_weight: st
     return ((z / f_vox) ** 2).clamp_max(SPLAT_SCALE_MAX).contiguous()
 
 
+def ray_scales(frame: Frame, rays: Rays, voxel_size_m: float, splat_weight: str,
+               ray_weights: torch.Tensor | None) -> torch.Tensor | None:
+    """(N,) float32 factors of each ray's splat weights: `splat_scales` ("density", "frame")
+    times the fusion's per-ray `ray_weights` (a learned confidence); None where both are 1
+    ("unit" splat weights and no confidences)."""
+    scale = splat_scales(frame, rays, voxel_size_m, splat_weight) if splat_weight in ("density", "frame") else None
+    if ray_weights is None:
+        return scale
+    if ray_weights.shape != (rays.n,):
+        raise ValueError(f"ray_weights must have shape ({rays.n},), got {tuple(ray_weights.shape)}")
+    w = ray_weights.to(rays.points_W.device, torch.float32)
+    return w.contiguous() if scale is None else (scale * w).contiguous()
+
+
 def lower_median(x: torch.Tensor) -> float:
     """`float(x.median())` of a (N,) tensor, N >= 1: the element at sorted position (N - 1) // 2;
     on the CPU through numpy's selection (0.2 against 1.9 ms for 77k values)."""

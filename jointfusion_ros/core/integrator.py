@@ -42,7 +42,7 @@ from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64, valid_pixel_index
 from jointfusion_ros.core.integration_parts import (ProjectiveCamera, fusion_input, inputs_from_images,
                                                     integration_result, label_keys, profile_centres, profile_window,
-                                                    splat_scales)
+                                                    ray_scales, splat_scales)
 
 _LOG = logging.getLogger(__name__)
 
@@ -146,12 +146,14 @@ class Integrator:
                     inputs = self._extract(frame, rays, samples, blocks, store, bins)
                 t3 = time.perf_counter()
                 cos = incidence_cosines(frame.depth_m, frame.K, rays) if fusion.needs_incidence else None
-                obs = fusion.observations(rays.n, inputs, cos).to(dev, torch.float32).contiguous()
+                observed = fusion.observe(rays.n, inputs, cos)
+                obs = observed.values.to(dev, torch.float32).contiguous()
                 t4 = time.perf_counter()
-                if self.config.splat_weight == "projective":
+                if self.config.splat_weight == "projective":  # weight 1 per voxel: confidences unused
                     self._integrate_profiles(frame, rays, offsets[:fusion.n_integrate], obs, blocks, store)
                 else:
-                    self._splat_and_apply(frame, rays, samples, fusion.n_integrate, obs, blocks, store, bins)
+                    self._splat_and_apply(frame, rays, samples, fusion.n_integrate, obs, blocks, store, bins,
+                                          observed.ray_weights)
         except BaseException:
             self._acc.discard()
             if self._bin_splat is not None:
@@ -261,9 +263,11 @@ class Integrator:
         return inputs_from_images(frame, rays, values, weights)
 
     def _splat_and_apply(self, frame: Frame, rays: Rays, samples: FrameSamples, n_int: int, obs: torch.Tensor,
-                         blocks: FrameBlocks, store: FrameStore, bins: Bins | None) -> None:
-        """The ray-splat integration of `obs` (N, n_int): binned by block where `bins` are given
-        (the CPU), else through the per-row accumulators (CUDA's layout)."""
+                         blocks: FrameBlocks, store: FrameStore, bins: Bins | None,
+                         ray_weights: torch.Tensor | None = None) -> None:
+        """The ray-splat integration of `obs` (N, n_int), each ray's weights times its
+        `ray_weights` where given: binned by block where `bins` are given (the CPU), else through
+        the per-row accumulators (CUDA's layout)."""
         k = self._kernels
         dev = samples.centres.device
         n, offsets = samples.n_rays, samples.offsets
@@ -278,7 +282,10 @@ class Integrator:
         band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
         has_scale = {"density": 1, "frame": 2}.get(self.config.splat_weight, 0)  # `kernels.ray_weight`
         scale = torch.zeros(1, device=dev)
-        if has_scale:
+        if ray_weights is not None:  # one factor per ray
+            scale, has_scale = ray_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight,
+                                          ray_weights), 1
+        elif has_scale:
             scale = splat_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight)
             scale = scale[:1].contiguous() if has_scale == 2 else scale
         nv = self.map.config.voxels_per_block

@@ -12,6 +12,13 @@ along the ray and, optionally, the semantic frame - to T new TSDF observations p
 - semantics: "scalar" is the published `(1 + id) / n_ids`, "embedding" a learned 4-vector per
   class, "onehot" one channel per class, "none" no semantic input.
 
+Optional per-ray confidence (`FusionNetConfig.confidence`): one more decoder channel, `c =
+2 * sigmoid(z_c)` in (0, 2), which scales the ray's splat weights (a predicted confidence instead of
+the paper's weight 1, the role RoutedFusion's routing network's uncertainty plays). Its stage
+starts at zero, so an untrained head gives every ray c = 1 exactly; training sees it through the
+fused value `(W V + c o) / (W + c)`, so a ray whose observation would pull a good map away from the
+truth learns a small c.
+
 Output: `truncation * tanh(z)`. With `residual` (the default) the logits are added to those of the
 classic projective observation, `z = atanh(clamp(-offset * voxel_size, +-truncation) / truncation)
 + decoder(x)`, and the decoder's last stage starts at zero: an untrained network is classic
@@ -52,6 +59,10 @@ class FusionNetConfig:
         weight_half: weight normalisation `w / (w + weight_half)`.
         depth_scale_m: depth normalisation.
         dropout: Dropout2d probability in the encoder blocks (off in eval mode).
+        residual: add the logits to those of the classic observation (see the module docstring).
+        voxel_size_m: the voxel size the residual base is computed for.
+        confidence: also predict a per-ray confidence that scales the ray's splat weights (see
+            the module docstring); files written before the setting have none.
     """
 
     variant: str = "v2"
@@ -65,6 +76,7 @@ class FusionNetConfig:
     dropout: float = 0.2
     residual: bool = True
     voxel_size_m: float = 0.01
+    confidence: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -106,21 +118,27 @@ class FusionNet(nn.Module):
         base_logits = torch.atanh(base.clamp(-0.999, 0.999)) if config.residual else torch.zeros(t)
         self.register_buffer("base_logits", base_logits.reshape(1, t, 1, 1), persistent=False)
         zero = config.residual
+        n_conf = int(config.confidence)
         if config.variant == "v1":
             self.encoder = DenseEncoder(1 + 2 * t + cs, 4, growth, drop)
             body_out = self.encoder.c_out
-            self.decoder = PointwiseDecoder(body_out, (64, 32), t, zero)
+            self.decoder = PointwiseDecoder(body_out, (64, 32), t + n_conf, zero)
         elif config.variant == "v2":
             self.encoder = DenseEncoder(1 + 2 * t + cs, 5, growth, drop)
             self.vortex = nn.Sequential(VortexPooling(self.encoder.c_out, 64, 48), VortexPooling(64, 64, 48))
-            self.decoder = PointwiseDecoder(64, (64, 32), t, zero)
+            self.decoder = PointwiseDecoder(64, (64, 32), t + n_conf, zero)
         else:
             self.encoder = DenseEncoder(1 + 2 * t, 4, growth, drop)  # depth head
             self.sem_encoder = DenseEncoder(cs + 2 * t, 4, growth, drop)
             self.vortex_depth = VortexPooling(self.encoder.c_out, 64, 48)
             self.vortex_sem = VortexPooling(self.sem_encoder.c_out, 64, 48)
             self.vortex_joint = VortexPooling(128, 64, 48)
-            self.decoder = PointwiseDecoder(64, (64, 32), t, zero)
+            self.decoder = PointwiseDecoder(64, (64, 32), t + n_conf, zero)
+        if config.confidence:  # the confidence stage starts at zero: c = 1 for every ray
+            last = self.decoder.body[-1]
+            with torch.no_grad():
+                last.weight[t:].zero_()
+                last.bias[t:].zero_()
 
     # ------------------------------------------------------------------ inputs
     def encode(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
@@ -167,6 +185,12 @@ class FusionNet(nn.Module):
 
     def forward_channels(self, depth: torch.Tensor, maps: torch.Tensor, sem: torch.Tensor | None) -> torch.Tensor:
         """Normalised channels (from `encode`) -> (B, T, H, W) observations in metres."""
+        return self.forward_channels_confidence(depth, maps, sem)[0]
+
+    def forward_channels_confidence(self, depth: torch.Tensor, maps: torch.Tensor, sem: torch.Tensor | None
+                                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Normalised channels -> (B, T, H, W) observations in metres and (B, H, W) per-ray
+        confidences in (0, 2) (None without `FusionNetConfig.confidence`)."""
         v = self.config.variant
         if v == "v3":
             s_in = maps if sem is None else torch.cat([sem, maps], dim=1)
@@ -179,7 +203,9 @@ class FusionNet(nn.Module):
             if v == "v2":
                 feats = self.vortex(feats)
             logits = self.decoder(feats)
-        return self.config.truncation_m * torch.tanh(self.base_logits + logits)
+        t = self.config.n_samples
+        obs = self.config.truncation_m * torch.tanh(self.base_logits + logits[:, :t])
+        return obs, (2.0 * torch.sigmoid(logits[:, t]) if self.config.confidence else None)
 
     def forward_batch(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
                       labels: torch.Tensor | None = None) -> torch.Tensor:
@@ -188,10 +214,16 @@ class FusionNet(nn.Module):
 
     def forward(self, inputs: FusionInputs) -> torch.Tensor:
         """One frame's `FusionInputs` -> (H, W, T) observations in metres."""
+        return self.forward_confidence(inputs)[0]
+
+    def forward_confidence(self, inputs: FusionInputs) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One frame's `FusionInputs` -> (H, W, T) observations in metres and (H, W) per-ray
+        confidences (None without `FusionNetConfig.confidence`)."""
         labels = None if inputs.labels is None else inputs.labels[None].to(torch.int64)
-        out = self.forward_batch(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
-                                 inputs.weights.permute(2, 0, 1)[None], labels)
-        return out[0].permute(1, 2, 0)
+        channels = self.encode(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
+                               inputs.weights.permute(2, 0, 1)[None], labels)
+        out, conf = self.forward_channels_confidence(*channels)
+        return out[0].permute(1, 2, 0), (None if conf is None else conf[0])
 
 
 def count_parameters(net: nn.Module) -> int:

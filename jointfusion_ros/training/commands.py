@@ -62,8 +62,14 @@ def add_train_fusion(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--kernels", default="warp", choices=["warp", "eager"],
                    help="map kernels of the training map: warp (default) or eager (the PyTorch reference)")
     p.add_argument("--splat-weight", default=d.splat_weight, choices=list(SPLAT_WEIGHTS),
-                   help="splat weights of the training map: unit (default, the mapper's: each sample splats weight "
-                        "1) or density (a frame adds about 1 per observed voxel); use the net with the same setting")
+                   help="splat weights of the training map: unit (default, the shipped nets': each sample splats "
+                        "weight 1; the mapper's default, frame, rescales them by one factor per frame), frame, "
+                        "density (a frame adds about 1 per observed voxel) or projective (per voxel)")
+    p.add_argument("--confidence", action="store_true",
+                   help="the net also predicts a per-ray confidence in (0, 2) that scales the ray's splat weights "
+                        "(trained through the fused value (W V + c o) / (W + c) and its own error likelihood)")
+    p.add_argument("--confidence-weight", type=float, default=d.confidence_weight,
+                   help="weight of the confidence head's own objective in the loss (0: the fused value alone)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_fusion)
@@ -74,14 +80,17 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.steps < 1 or args.accumulate < 1:
         raise ValueError("--steps and --accumulate must be positive")
+    if args.confidence_weight < 0:
+        raise ValueError("--confidence-weight must not be negative")
     config = replace(
         FusionTrainConfig(),
         net=FusionNetConfig(variant=args.variant, semantics=args.semantics, residual=not args.no_residual,
-                            n_samples=args.samples, n_tail=args.tail),
+                            n_samples=args.samples, n_tail=args.tail, confidence=args.confidence),
         seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
         noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
         lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
         checkpoint_every=args.checkpoint_every, kernels=args.kernels, splat_weight=args.splat_weight,
+        confidence_weight=args.confidence_weight,
     )
     summary = train_fusion(config, args.out, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
                            progress=not args.quiet)

@@ -5,7 +5,9 @@ the integrator extracts T values and weights along every ray, the network predic
 observations, and the map takes them (detached). The loss compares the locally fused values
 `(W V + o) / (W + 1)` along each valid ray with the exact TSDF at the same points, in units of
 the truncation: `L1 + l2_weight * L2`. The published cosine term acts on `sign()` and has no
-gradient; it is dropped (see the README's training notes).
+gradient; it is dropped (see the README's training notes). A net with a confidence head fuses
+`(W V + c o) / (W + c)` instead and adds `confidence_weight` times its own objective
+(`confidence_loss`).
 
 Gradients are accumulated over `accumulate` frames; under `torchrun` the network is wrapped in
 DistributedDataParallel (gloo on CPU, NCCL on CUDA) and every rank streams its own scenes.
@@ -26,7 +28,7 @@ import torch
 from torch import nn
 
 from jointfusion_ros.core.config import IntegratorConfig, MapConfig, MapperConfig
-from jointfusion_ros.core.fusion import FusionInputs, NetworkFusion
+from jointfusion_ros.core.fusion import FusionInputs, NetworkFusion, Observations
 from jointfusion_ros.core.geometry import rays_from_depth
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.models.checkpoint import save_fusion_net
@@ -63,6 +65,10 @@ class FusionTrainConfig:
     # IntegratorConfig.splat_weight of the training map: the shipped nets' unit weights (the
     # mapper's default "frame" rescales them by one factor per frame, which they read as well)
     splat_weight: str = "unit"
+    # the confidence head's own objective (`confidence_loss`): its weight in the loss and the
+    # error (truncation units) that earns confidence 1
+    confidence_weight: float = 0.1
+    confidence_error: float = 0.1
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -87,8 +93,8 @@ class _BatchForward(nn.Module):
         self.net = net
 
     def forward(self, depth: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
-                labels: torch.Tensor | None) -> torch.Tensor:
-        return self.net.forward_batch(depth, values, weights, labels)
+                labels: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        return self.net.forward_channels_confidence(*self.net.encode(depth, values, weights, labels))
 
 
 class _TrainingFusion(NetworkFusion):
@@ -98,34 +104,60 @@ class _TrainingFusion(NetworkFusion):
         super().__init__(forward, n_samples, n_tail)
         self.last_inputs: FusionInputs | None = None
         self.last_output: torch.Tensor | None = None
+        self.last_confidence: torch.Tensor | None = None
 
-    def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
+    def observe(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> Observations:
         if inputs is None:
             raise ValueError("network fusion needs extracted inputs")
         labels = None if inputs.labels is None else inputs.labels[None].to(torch.int64)
-        out = self.net(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
-                       inputs.weights.permute(2, 0, 1)[None], labels)[0].permute(1, 2, 0)  # (H, W, T)
-        self.last_inputs, self.last_output = inputs, out
-        return out.detach()[inputs.valid][:, : self.n_integrate].to(torch.float32)
+        out, conf = self.net(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
+                             inputs.weights.permute(2, 0, 1)[None], labels)
+        out = out[0].permute(1, 2, 0)  # (H, W, T)
+        conf = None if conf is None else conf[0]  # (H, W)
+        self.last_inputs, self.last_output, self.last_confidence = inputs, out, conf
+        weights = None if conf is None else conf.detach()[inputs.valid].to(torch.float32).contiguous()
+        return Observations(out.detach()[inputs.valid][:, : self.n_integrate].to(torch.float32), weights)
 
 
 def fused_value_loss(inputs: FusionInputs, output: torch.Tensor, target: torch.Tensor, truncation_m: float,
-                     l2_weight: float) -> tuple[torch.Tensor, float, float]:
+                     l2_weight: float, confidence: torch.Tensor | None = None) -> tuple[torch.Tensor, float, float]:
     """`L1 + l2_weight * L2` of the locally fused values against the target TSDF.
 
     Args:
         inputs: the frame's extracted values and weights, (H, W, T) each.
         output: (H, W, T) network observations (metres).
         target: (N, T) exact TSDF at the valid rays' samples, ray order of `inputs.valid`.
+        confidence: (H, W) per-ray confidences c, or None (c = 1): the fused value is
+            `(W V + c o) / (W + c)`.
 
     Returns:
         The loss, and its L1 and L2 parts as floats.
     """
     v, w = inputs.values[inputs.valid], inputs.weights[inputs.valid]
-    fused = (w * v + output[inputs.valid]) / (w + 1.0)
+    c = 1.0 if confidence is None else confidence[inputs.valid][:, None]
+    fused = (w * v + c * output[inputs.valid]) / (w + c)
     err = (fused - target) / truncation_m
     l1, l2 = err.abs().mean(), (err * err).mean()
     return l1 + l2_weight * l2, float(l1.detach()), float(l2.detach())
+
+
+def confidence_loss(inputs: FusionInputs, output: torch.Tensor, target: torch.Tensor, truncation_m: float,
+                    confidence: torch.Tensor, typical_error: float) -> torch.Tensor:
+    """A direct objective for the per-ray confidence c: the Laplace negative log-likelihood
+    `c e / e0 - log c` of the ray's mean observation error e (truncation units, the observation
+    detached), smallest at `c = e0 / e`: a ray as accurate as `typical_error` (e0) gets 1, a ray
+    ten times worse 0.1. The fused-value loss alone gives c a gradient only where the map already
+    holds weight, and weakly (see the README's training notes).
+
+    Args:
+        inputs: the frame's inputs (for `valid`).
+        output: (H, W, T) network observations (metres).
+        target: (N, T) exact TSDF at the valid rays' samples.
+        confidence: (H, W) per-ray confidences.
+    """
+    err = ((output.detach()[inputs.valid] - target) / truncation_m).abs().mean(dim=1)  # (N,)
+    c = confidence[inputs.valid]
+    return (c * err / typical_error - torch.log(c)).mean()
 
 
 def classic_l1(inputs: FusionInputs, offsets_vox: torch.Tensor, voxel_size_m: float, target: torch.Tensor,
@@ -268,12 +300,16 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
                                      fusion.offsets_vox, config.voxel_size_m, config.net.truncation_m,
                                      icfg).to(device)
                 loss, l1, l2 = fused_value_loss(fusion.last_inputs, fusion.last_output, target,
-                                                config.net.truncation_m, config.l2_weight)
+                                                config.net.truncation_m, config.l2_weight, fusion.last_confidence)
+                if fusion.last_confidence is not None and config.confidence_weight > 0:
+                    loss = loss + config.confidence_weight * confidence_loss(
+                        fusion.last_inputs, fusion.last_output, target, config.net.truncation_m,
+                        fusion.last_confidence, config.confidence_error)
                 (loss / config.accumulate).backward()
                 loss_val, n_rays = float(loss.detach()), int(target.shape[0])
                 base = classic_l1(fusion.last_inputs, fusion.offsets_vox, config.voxel_size_m, target,
                                   config.net.truncation_m)
-                fusion.last_inputs = fusion.last_output = None
+                fusion.last_inputs = fusion.last_output = fusion.last_confidence = None
             step += 1
             if not micro:
                 torch.nn.utils.clip_grad_norm_(params, config.clip_norm)

@@ -37,8 +37,22 @@ def _frames(n=3, width=40, height=30, seed=0):
     return frames
 
 
+class _ConfidentSdfNet(ProjectiveSdfNet):
+    """The stand-in network with a confidence head: per-ray confidences in [0.25, 1.75) that
+    vary from pixel to pixel (`const`: one value for every ray)."""
+
+    def __init__(self, n_samples, voxel_size_m, truncation_m, const=None):
+        super().__init__(n_samples, voxel_size_m, truncation_m)
+        self.const = const
+
+    def forward_confidence(self, inputs):
+        d = inputs.depth_m
+        conf = torch.full_like(d, self.const) if self.const is not None else 0.25 + 1.5 * torch.frac(d * 37.0)
+        return self(inputs), conf
+
+
 def _mapper(kernels, mode="projective", learned=False, label_update="max", dtype="float16", max_blocks=400_000,
-            threads=2, block_size=8, voxel=0.02, splat_weight="unit"):
+            threads=2, block_size=8, voxel=0.02, splat_weight="unit", confident=False, const=None):
     cfg = MapperConfig(map=MapConfig(voxel_size_m=voxel, truncation_m=4 * voxel, block_size=block_size,
                                      storage_dtype=dtype, max_blocks=max_blocks),
                        integrator=IntegratorConfig(kernels=kernels, classic_mode=mode, label_update=label_update,
@@ -46,7 +60,8 @@ def _mapper(kernels, mode="projective", learned=False, label_update="max", dtype
                                                    splat_weight=splat_weight))
     fusion = None
     if learned:
-        fusion = NetworkFusion(ProjectiveSdfNet(9, voxel, 4 * voxel), 9, 7)
+        net = _ConfidentSdfNet(9, voxel, 4 * voxel, const) if confident else ProjectiveSdfNet(9, voxel, 4 * voxel)
+        fusion = NetworkFusion(net, 9, 7)
     return Mapper(cfg, LM, fusion=fusion)
 
 
@@ -124,6 +139,30 @@ def test_frame_splat_weights_rescale_each_frame_by_one_factor(path):
     assert abs(expected - 1.0) > 0.2  # the test frame's scale is not 1
     assert float(ratio.max() / ratio.min()) < 1 + 1e-5 and float(ratio.median()) == pytest.approx(expected, rel=0.02)
     assert float(w_unit[seen].max()) > 2 * float(w_unit[seen].median())  # near voxels weigh more, in both
+
+
+@pytest.mark.parametrize("splat_weight", ["unit", "frame", "density"])
+def test_a_learned_confidence_scales_each_rays_weights_bit_identically(splat_weight):
+    """A fusion network with a confidence head: the kernels equal the eager reference with
+    per-ray confidences (binned and accumulator splat alike); one confidence c for every ray
+    gives c times the weights and the same values."""
+    frames = _frames()
+    eager, warp = _run_both(frames, learned=True, confident=True, splat_weight=splat_weight)
+    _assert_same_maps(eager, warp)
+    accumulated = _mapper("warp", learned=True, confident=True, splat_weight=splat_weight)
+    accumulated.integrator.binned_splat = False
+    for f in frames:
+        accumulated.integrate(f)
+    _assert_same_maps(warp, accumulated)
+    plain = _mapper("warp", learned=True, splat_weight=splat_weight)
+    half = _mapper("warp", learned=True, confident=True, const=0.5, splat_weight=splat_weight)
+    plain.integrate(frames[0])
+    half.integrate(frames[0])
+    a, b = plain.map.all_voxels(), half.map.all_voxels()
+    seen = a.weights > 0
+    assert int(seen.sum()) > 1000 and torch.equal(seen, b.weights > 0)
+    assert torch.allclose(b.weights[seen], 0.5 * a.weights[seen], rtol=2e-3)  # float16 storage
+    assert torch.allclose(b.values[seen], a.values[seen], atol=2e-3 * 0.08)
 
 
 def test_the_frame_scale_takes_torchs_lower_median():

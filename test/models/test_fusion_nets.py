@@ -124,6 +124,35 @@ def test_an_untrained_residual_net_is_classic_fusion(variant):
         assert not torch.allclose(published(x), ProjectiveSdfNet(9, 0.01, 0.1)(x), atol=1e-3)
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_an_untrained_confidence_head_gives_every_ray_one_and_travels_with_the_weights(variant, tmp_path):
+    """`confidence=True`: the observations of the same net without the head, confidences exactly
+    1 until trained; the head is stored with the weights, and files without it have none."""
+    from jointfusion_ros.core.fusion import NetworkFusion
+
+    x = _inputs(20, 20)
+    torch.manual_seed(0)
+    plain = FusionNet(FusionNetConfig(variant=variant, semantics="scalar")).eval()
+    torch.manual_seed(0)
+    net = FusionNet(FusionNetConfig(variant=variant, semantics="scalar", confidence=True)).eval()
+    with torch.no_grad():
+        obs, conf = net.forward_confidence(x)
+        assert torch.equal(obs, plain(x)) and torch.equal(conf, torch.ones(20, 20))
+        assert plain.forward_confidence(x)[1] is None
+    observed = NetworkFusion(net, 9, 7).observe(int(x.valid.sum()), x, None)
+    assert observed.ray_weights is not None and observed.ray_weights.shape == (int(x.valid.sum()),)
+    assert NetworkFusion(plain, 9, 7).observe(int(x.valid.sum()), x, None).ray_weights is None
+    with torch.no_grad():
+        net.decoder.body[-1].bias[-1] = 0.7  # a trained head, in effect
+    path = tmp_path / "conf.safetensors"
+    save_fusion_net(path, net)
+    loaded = load_fusion_net(path, variant=variant)
+    assert loaded.config.confidence
+    with torch.no_grad():
+        conf = loaded.forward_confidence(x)[1]
+    assert torch.allclose(conf, torch.full((20, 20), 2 * float(torch.sigmoid(torch.tensor(0.7)))))
+
+
 def test_the_sample_window_travels_with_the_weights(tmp_path):
     """A net trained on the 21 / 15 window (classic fusion's band at 1 cm) is used with it; untrained,
     it maps exactly as classic fusion does."""

@@ -13,7 +13,7 @@ import torch
 from jointfusion_ros.core.fusion import FusionInputs
 from jointfusion_ros.models.checkpoint import load_fusion_net
 from jointfusion_ros.training.commands import parse_seeds
-from jointfusion_ros.training.fusion_trainer import fused_value_loss
+from jointfusion_ros.training.fusion_trainer import confidence_loss, fused_value_loss
 from jointfusion_ros.training.scene_stream import SceneStream
 
 TINY = ["--variant", "v1", "--size", "32", "--frames-per-scene", "6", "--accumulate", "2", "--quiet",
@@ -105,6 +105,70 @@ def test_training_with_per_voxel_integration_records_it_with_the_weights(tmp_pat
     assert len(rows) == 6 and all(np.isfinite(float(x["loss"])) for x in rows)
     _, info = read_metadata(out / "fusion_v1.safetensors")
     assert trained_splat_weight(info) == "projective"
+
+
+def test_the_confidence_weighs_the_observation_in_the_loss_and_gets_a_gradient():
+    """`(W V + c o) / (W + c)`: c = 1 is the plain loss; a small c keeps a good map's value
+    against a bad observation (lower loss), and the loss reaches c."""
+    valid = torch.ones((1, 2), dtype=torch.bool)
+    target = torch.tensor([[0.05, 0.0, -0.05]] * 2)
+    inputs = FusionInputs(torch.ones(1, 2), valid, target.reshape(1, 2, 3).clone(), torch.ones((1, 2, 3)))
+    bad = (target + 0.08).reshape(1, 2, 3)  # the map is right, the observation 8 cm off
+    plain = fused_value_loss(inputs, bad, target, 0.1, 10.0)[0]
+    ones = fused_value_loss(inputs, bad, target, 0.1, 10.0, torch.ones(1, 2))[0]
+    assert float(ones) == pytest.approx(float(plain), rel=1e-6)
+    c = torch.full((1, 2), 0.2, requires_grad=True)
+    low = fused_value_loss(inputs, bad, target, 0.1, 10.0, c)[0]
+    assert float(low.detach()) < 0.3 * float(plain)
+    low.backward()
+    assert c.grad is not None and bool((c.grad > 0).all())  # less confidence, less loss
+    # the head's own objective is smallest at c = typical error / the ray's error
+    err = torch.tensor([0.05, 0.4])  # truncation units, one per ray
+    out = (target + err[:, None] * 0.1).reshape(1, 2, 3)
+    grid = torch.linspace(0.05, 2.0, 400)
+    per_ray = []
+    for ray in range(2):
+        losses = torch.stack([confidence_loss(inputs, out, target, 0.1,
+                                              torch.tensor([[g if r == ray else 1.0 for r in range(2)]]), 0.1)
+                              for g in grid])
+        per_ray.append(float(grid[losses.argmin()]))
+    assert per_ray[0] == pytest.approx(2.0, abs=0.01)  # capped: twice as accurate as typical
+    assert per_ray[1] == pytest.approx(0.25, abs=0.01)  # four times worse: a quarter
+
+
+def test_a_short_run_with_a_confidence_head_learns_it_and_the_mapper_reads_it(tmp_path):
+    """`--confidence`: the checkpoint keeps the head, and the confidences the mapper's fusion
+    hands to the integration moved away from 1 and stay in (0, 2)."""
+    from jointfusion_ros.core import IntegratorConfig, MapConfig, Mapper, MapperConfig
+    from jointfusion_ros.core.fusion import NetworkFusion
+    from jointfusion_ros.resources import load_label_map
+
+    out = tmp_path / "run"
+    r = _cli("train-fusion", "--out", str(out), "--steps", "16", "--lr", "3e-3", "--confidence", *TINY)
+    assert r.returncode == 0, r.stderr
+    net = load_fusion_net(out / "fusion_v1.safetensors", variant="v1")
+    assert net.config.confidence
+    stream = SceneStream((3,), 4, 48, ("harsh",), rng_seed=1)
+    frame = stream.next().frame
+    cfg = MapperConfig(map=MapConfig(voxel_size_m=0.01, truncation_m=0.1),
+                       integrator=IntegratorConfig(fusion="v1", splat_weight="unit"))
+    fusion = NetworkFusion(net, net.config.n_samples, net.config.n_tail)
+    mapper = Mapper(cfg, load_label_map(), fusion=fusion)
+    mapper.integrate(frame)
+    mapper.integrate(stream.next().frame)
+    seen = {}
+    original = fusion.observe
+
+    def spy(*a):
+        seen["obs"] = original(*a)
+        return seen["obs"]
+
+    fusion.observe = spy
+    mapper.integrate(stream.next().frame)
+    conf = seen["obs"].ray_weights
+    assert conf is not None and conf.numel() > 100
+    assert 0 < float(conf.min()) and float(conf.max()) < 2
+    assert float((conf - 1).abs().max()) > 1e-3  # trained away from the initial 1
 
 
 def test_two_process_ddp_keeps_replicas_identical(tmp_path):
