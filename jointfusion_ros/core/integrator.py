@@ -42,7 +42,7 @@ from jointfusion_ros.core.fusion import Fusion, FusionInputs
 from jointfusion_ros.core.geometry import SUPPORT_MAX_REL_DIFF, Rays, incidence_cosines, intrinsics64, valid_pixel_index
 from jointfusion_ros.core.integration_parts import (ProjectiveCamera, fusion_input, inputs_from_images,
                                                     integration_result, label_keys, profile_centres, profile_window,
-                                                    ray_scales, splat_scales)
+                                                    ray_scales)
 
 _LOG = logging.getLogger(__name__)
 
@@ -280,14 +280,10 @@ class Integrator:
                           frame.confidence.to(dev).reshape(-1)[rays.pixel_index])
                if has_labels else torch.zeros(1, dtype=torch.int64, device=dev))
         band = (offsets[:n_int].abs() <= self.label_band_vox).to(torch.int32)
-        has_scale = {"density": 1, "frame": 2}.get(self.config.splat_weight, 0)  # `kernels.ray_weight`
-        scale = torch.zeros(1, device=dev)
-        if ray_weights is not None:  # one factor per ray
-            scale, has_scale = ray_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight,
-                                          ray_weights), 1
-        elif has_scale:
-            scale = splat_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight)
-            scale = scale[:1].contiguous() if has_scale == 2 else scale
+        # `kernels.ray_weight`: 0 unit, 1 one factor per ray (density, or any confidences), 2 one per frame
+        has_scale = 1 if ray_weights is not None else {"density": 1, "frame": 2}.get(self.config.splat_weight, 0)
+        scale = ray_scales(frame, rays, self.map.config.voxel_size_m, self.config.splat_weight, ray_weights)
+        scale = torch.zeros(1, device=dev) if scale is None else scale[:1].contiguous() if has_scale == 2 else scale
         nv = self.map.config.voxels_per_block
         cfg = self.config
         label_args = [self.map.config.max_weight, int(cfg.label_update == "vote"), cfg.label_score_max]

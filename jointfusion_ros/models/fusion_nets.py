@@ -183,13 +183,9 @@ class FusionNet(nn.Module):
             return x.contiguous(memory_format=torch.channels_last)
         return x
 
-    def forward_channels(self, depth: torch.Tensor, maps: torch.Tensor, sem: torch.Tensor | None) -> torch.Tensor:
-        """Normalised channels (from `encode`) -> (B, T, H, W) observations in metres."""
-        return self.forward_channels_confidence(depth, maps, sem)[0]
-
     def forward_channels_confidence(self, depth: torch.Tensor, maps: torch.Tensor, sem: torch.Tensor | None
                                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Normalised channels -> (B, T, H, W) observations in metres and (B, H, W) per-ray
+        """Normalised channels (from `encode`) -> (B, T, H, W) observations in metres and (B, H, W) per-ray
         confidences in (0, 2) (None without `FusionNetConfig.confidence`)."""
         v = self.config.variant
         if v == "v3":
@@ -210,7 +206,12 @@ class FusionNet(nn.Module):
     def forward_batch(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
                       labels: torch.Tensor | None = None) -> torch.Tensor:
         """Batched forward: (B, H, W), (B, T, H, W) x2, (B, H, W) -> (B, T, H, W) metres."""
-        return self.forward_channels(*self.encode(depth_m, values, weights, labels))
+        return self.forward_batch_confidence(depth_m, values, weights, labels)[0]
+
+    def forward_batch_confidence(self, depth_m: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
+                                 labels: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`forward_batch` and the (B, H, W) per-ray confidences (None without a confidence head)."""
+        return self.forward_channels_confidence(*self.encode(depth_m, values, weights, labels))
 
     def forward(self, inputs: FusionInputs) -> torch.Tensor:
         """One frame's `FusionInputs` -> (H, W, T) observations in metres."""
@@ -220,9 +221,8 @@ class FusionNet(nn.Module):
         """One frame's `FusionInputs` -> (H, W, T) observations in metres and (H, W) per-ray
         confidences (None without `FusionNetConfig.confidence`)."""
         labels = None if inputs.labels is None else inputs.labels[None].to(torch.int64)
-        channels = self.encode(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
-                               inputs.weights.permute(2, 0, 1)[None], labels)
-        out, conf = self.forward_channels_confidence(*channels)
+        out, conf = self.forward_batch_confidence(inputs.depth_m[None], inputs.values.permute(2, 0, 1)[None],
+                                                  inputs.weights.permute(2, 0, 1)[None], labels)
         return out[0].permute(1, 2, 0), (None if conf is None else conf[0])
 
 

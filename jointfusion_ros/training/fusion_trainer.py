@@ -94,7 +94,7 @@ class _BatchForward(nn.Module):
 
     def forward(self, depth: torch.Tensor, values: torch.Tensor, weights: torch.Tensor,
                 labels: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        return self.net.forward_channels_confidence(*self.net.encode(depth, values, weights, labels))
+        return self.net.forward_batch_confidence(depth, values, weights, labels)
 
 
 class _TrainingFusion(NetworkFusion):
