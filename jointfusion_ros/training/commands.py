@@ -10,6 +10,7 @@ from dataclasses import replace
 import torch
 
 from jointfusion_ros.core.config import SPLAT_WEIGHTS
+from jointfusion_ros.data.families import FAMILIES
 from jointfusion_ros.models.fusion_nets import SEMANTIC_ENCODINGS, VARIANTS, FusionNetConfig
 from jointfusion_ros.training.fusion_trainer import FusionTrainConfig, train_fusion
 
@@ -45,6 +46,8 @@ def add_train_fusion(sub: argparse._SubParsersAction) -> None:
                         "the paper integrates 7 of 9)")
     p.add_argument("--steps", type=int, default=d.steps, help=f"frames to train on (default: {d.steps})")
     p.add_argument("--seeds", default="0-99", help="training scene seeds, below 100 (default: 0-99)")
+    p.add_argument("--families", nargs="+", default=list(d.families), choices=FAMILIES,
+                   help="scene families to train on, one drawn per scene (default: a)")
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene, help="trajectory length")
     p.add_argument("--size", type=int, default=d.size, help=f"image width and height (default: {d.size})")
     p.add_argument("--noise", nargs="+", default=list(d.noise_presets), help="noise presets drawn per scene")
@@ -86,8 +89,9 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
         FusionTrainConfig(),
         net=FusionNetConfig(variant=args.variant, semantics=args.semantics, residual=not args.no_residual,
                             n_samples=args.samples, n_tail=args.tail, confidence=args.confidence),
-        seeds=parse_seeds(args.seeds), frames_per_scene=args.frames_per_scene, size=args.size,
-        noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate, optimizer=args.optimizer,
+        seeds=parse_seeds(args.seeds), families=tuple(args.families), frames_per_scene=args.frames_per_scene,
+        size=args.size, noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate,
+        optimizer=args.optimizer,
         lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
         checkpoint_every=args.checkpoint_every, kernels=args.kernels, splat_weight=args.splat_weight,
         confidence_weight=args.confidence_weight,

@@ -45,6 +45,7 @@ class FusionTrainConfig:
 
     net: FusionNetConfig = field(default_factory=FusionNetConfig)
     seeds: tuple[int, ...] = tuple(range(100))
+    families: tuple[str, ...] = ("a",)  # scene generators of the training scenes (`data.families`)
     frames_per_scene: int = 100
     size: int = 128
     noise_presets: tuple[str, ...] = ("harsh", "harsh", "tof", "kinect", "routedfusion")
@@ -80,6 +81,7 @@ class FusionTrainConfig:
         if "n_tail" in d:  # older runs kept the window here
             d["net"].setdefault("n_tail", d.pop("n_tail"))
         d.setdefault("splat_weight", "unit")  # runs before the setting splatted unit weights
+        d["families"] = tuple(d.get("families", ("a",)))  # runs before the setting trained on family A
         d["net"] = FusionNetConfig(**d["net"])
         d["seeds"], d["noise_presets"] = tuple(d["seeds"]), tuple(d["noise_presets"])
         return FusionTrainConfig(**d)
@@ -262,7 +264,8 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     mapper = Mapper(MapperConfig(map=mcfg, integrator=icfg), load_label_map(), fusion=fusion)
     # the data stream depends on (seed, rank, step): a resumed run continues with fresh scenes
     stream = SceneStream(config.seeds, config.frames_per_scene, config.size, config.noise_presets,
-                         rng_seed=int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]), semantics=config.net.semantics != "none")
+                         rng_seed=int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]),
+                         semantics=config.net.semantics != "none", families=config.families)
     reset_rng = np.random.default_rng([config.seed, rank, step, 7])
     log_path = out / "log.csv"
     new_log = not (resume and log_path.is_file() and step > 0)

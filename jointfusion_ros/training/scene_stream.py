@@ -15,8 +15,9 @@ import numpy as np
 
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.data.analytic import pinhole
+from jointfusion_ros.data.families import FAMILIES, generate_family_scene
 from jointfusion_ros.data.noise import noise_preset
-from jointfusion_ros.data.scenes import IndoorScene, generate_scene
+from jointfusion_ros.data.scenes import IndoorScene
 
 TEST_SEEDS_START = 100
 
@@ -42,19 +43,24 @@ class SceneStream:
         rng_seed: seeds the draw of scenes and the noise (different per data-parallel rank).
         hfov_deg: horizontal field of view.
         semantics: whether frames carry the ground-truth label image.
+        families: the scene generators (`data.families`) to draw from, each scene's family at
+            random with equal chance (the seeds are shared: seed 5 of "a" and of "b" are two scenes).
     """
 
     def __init__(self, seeds: tuple[int, ...], frames_per_scene: int, size: int, noise_presets: tuple[str, ...],
                  rng_seed: int, hfov_deg: float = 90.0, semantics: bool = False,
-                 allow_test_seeds: bool = False) -> None:
+                 allow_test_seeds: bool = False, families: tuple[str, ...] = ("a",)) -> None:
         if not seeds:
             raise ValueError("no training seeds")
+        if not families or any(f not in FAMILIES for f in families):
+            raise ValueError(f"scene families must be among {', '.join(FAMILIES)}, got {list(families)}")
         if not allow_test_seeds and any(s >= TEST_SEEDS_START for s in seeds):
             raise ValueError(f"training seeds must be below {TEST_SEEDS_START} (seeds {TEST_SEEDS_START}+ are the "
                              f"test scenes)")
         for name in noise_presets:
             noise_preset(name)  # raises on an unknown name
         self.seeds = tuple(seeds)
+        self.families = tuple(families)
         self.frames_per_scene = frames_per_scene
         self.size = size
         self.noise_presets = tuple(noise_presets)
@@ -68,7 +74,11 @@ class SceneStream:
 
     def _next_scene(self) -> None:
         seed = int(self.rng.choice(self.seeds))
-        self.scene = generate_scene(seed, n_frames=self.frames_per_scene)
+        if len(self.families) == 1:  # (one family draws as before: the same scenes for the same rng_seed)
+            self.scene = generate_family_scene(self.families[0], seed, n_frames=self.frames_per_scene)
+        else:
+            family = str(self.rng.choice(self.families))
+            self.scene = generate_family_scene(family, seed, n_frames=self.frames_per_scene)
         self.noise = noise_preset(str(self.rng.choice(self.noise_presets)))
         self.index = 0
         self.n_scenes += 1

@@ -55,6 +55,32 @@ def test_stream_is_seeded_keeps_test_seeds_out_and_parses_ranges():
     assert parse_seeds("0-3,7") == (0, 1, 2, 3, 7)
 
 
+def test_stream_draws_scenes_from_the_chosen_families():
+    """`families`: family B's scenes (its generator's poses and geometry), both families mixed,
+    and one clear error for an unknown family; a run's config without the field reads as A."""
+    import dataclasses
+
+    from jointfusion_ros.data.scene_family_b import generate_scene_b
+    from jointfusion_ros.data.scenes import generate_scene
+    from jointfusion_ros.training.fusion_trainer import FusionTrainConfig
+
+    b_only = SceneStream((4,), 3, 24, ("tof",), rng_seed=0, families=("b",))
+    item = b_only.next()
+    assert np.allclose(item.frame.T_W_C.numpy(), generate_scene_b(4, n_frames=3).poses[0])
+    a_only = SceneStream((4,), 3, 24, ("tof",), rng_seed=0)
+    assert np.allclose(a_only.next().frame.T_W_C.numpy(), generate_scene(4, n_frames=3).poses[0])
+    mixed = SceneStream((4,), 1, 24, ("tof",), rng_seed=0, families=("a", "b"))
+    first_poses = {tuple(np.round(mixed.next().frame.T_W_C.numpy()[:3, 3], 6)) for _ in range(12)}
+    assert len(first_poses) == 2  # seed 4 of each family: two different scenes
+    with pytest.raises(ValueError, match="scene families"):
+        SceneStream((1,), 3, 24, ("tof",), rng_seed=0, families=("c",))
+    config = dataclasses.replace(FusionTrainConfig(), families=("a", "b"))
+    assert FusionTrainConfig.from_json(config.to_json()) == config
+    old = json.loads(config.to_json())
+    del old["families"]
+    assert FusionTrainConfig.from_json(json.dumps(old)).families == ("a",)
+
+
 def test_stream_applies_the_material_noise_with_the_rendered_labels_even_without_semantic_input():
     stream = SceneStream((1,), 20, 96, ("material",), rng_seed=3)
     biases = []
@@ -99,12 +125,14 @@ def test_training_with_per_voxel_integration_records_it_with_the_weights(tmp_pat
     from jointfusion_ros.models.checkpoint import read_metadata, trained_splat_weight
 
     out = tmp_path / "run"
-    r = _cli("train-fusion", "--out", str(out), "--steps", "6", "--splat-weight", "projective", *TINY)
+    r = _cli("train-fusion", "--out", str(out), "--steps", "6", "--splat-weight", "projective", "--families", "a", "b",
+             *TINY)
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader((out / "log.csv").open()))
     assert len(rows) == 6 and all(np.isfinite(float(x["loss"])) for x in rows)
     _, info = read_metadata(out / "fusion_v1.safetensors")
     assert trained_splat_weight(info) == "projective"
+    assert json.dumps(info).count('"families": ["a", "b"]') == 1  # (--families: both generators' scenes)
 
 
 def test_the_confidence_weighs_the_observation_in_the_loss_and_gets_a_gradient():
