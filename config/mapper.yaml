@@ -29,6 +29,7 @@ mapper:
     semantics: "net"  # net (own segmenter, needs color_topic) | topic (label and confidence images from topics) | none [ro]
     seg_checkpoint: ""  # segmentation weights for semantics net; empty = the shipped light net [ro]
     seg_flip: true  # semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of 2D mIoU here; about 2x its time) [ro]
+    seg_scales: [1.0]  # semantics net: focal lengths to segment at, as multiples of the weights' training focal length (1 to 4 values, each in [0.25, 4]); their class probabilities are averaged [ro]
     label_update: "max"  # voxel label rule: max (most confident label, published) | vote (confidence-weighted running vote) [ro]
     label_score_max: 100.0  # cap of the vote rule's score, so that old labels can be outvoted [ro]
     splat_weight: "frame"  # ray-splat integration (learned fusion, classic_mode ray_splat): frame (unit weights scaled by one factor per frame, (z_med / (f voxel))^2 of its median depth, so min_weight counts frames for any camera) | unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 per observed voxel) | projective (no splat: each voxel takes its pixel's ray observation at its place along the ray, weight 1) [ro]

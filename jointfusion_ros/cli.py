@@ -20,6 +20,7 @@ from jointfusion_ros.core.mapper import MapFileError
 from jointfusion_ros.core.reproducible import reproducible
 from jointfusion_ros.data import analytic
 from jointfusion_ros.data.families import FAMILIES
+from jointfusion_ros.models.segmenter import DEFAULT_SCALES as SEG_SCALES
 from jointfusion_ros.outputs import check_output_dir, stage_table, write_outputs
 from jointfusion_ros.resources import load_label_map
 
@@ -201,7 +202,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                             label_vote_radius=args.label_vote),
         )
         pipeline = build_pipeline(config, args.label_map, args.checkpoint, args.semantics, args.seg_checkpoint,
-                                  args.seg_flip)
+                                  args.seg_flip, seg_scales=tuple(args.seg_scales))
         # float32: bit-identical maps from run to run (native kernels); bfloat16 needs oneDNN
         exact = reproducible() if args.network_precision == "float32" else contextlib.nullcontext()
         with exact:
@@ -331,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "(confidence-weighted running vote)")
     rep.add_argument("--no-seg-flip", dest="seg_flip", action="store_false",
                      help="segment each image once (default: also the mirrored image, averaged)")
+    rep.add_argument("--seg-scales", type=float, nargs="+", default=list(SEG_SCALES),
+                     help="the segmenter's focal lengths, as multiples of its training focal length; their class "
+                          f"probabilities are averaged (default: {' '.join(f'{s:g}' for s in SEG_SCALES)})")
     rep.add_argument("--color-mode", default="label", choices=["label", "rgb"], help="mesh colours (default: label)")
     rep.add_argument("--label-map", default="scannet20", help="label map name or path (default: scannet20)")
     rep.add_argument("--device", default="cpu", help="compute device (default: cpu)")
@@ -443,6 +447,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="segmentation weights for +net methods: light (shipped) or a .safetensors path")
     acc.add_argument("--no-seg-flip", dest="seg_flip", action="store_false",
                      help="+net methods segment each image once (default: also mirrored, averaged)")
+    acc.add_argument("--seg-scales", type=float, nargs="+", default=list(SEG_SCALES),
+                     help="+net methods: the segmenter's focal lengths, as multiples of its training focal "
+                          f"length, averaged (default: {' '.join(f'{s:g}' for s in SEG_SCALES)})")
     acc.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104], help="test scene seeds")
     acc.add_argument("--family", default="a", choices=FAMILIES,
                      help="scene generator: a (the first), b (the second, written independently; default: a)")
@@ -472,6 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5)")
     seg.add_argument("--flip", default="on", choices=["on", "off", "both"],
                      help="mirrored-image averaging: on (the default of the node and replay), off, or both rows")
+    seg.add_argument("--scales", nargs="+", default=["1"],
+                     help="focal-length scale sets, one row each: comma-separated multiples of the training focal "
+                          "length whose probabilities are averaged, e.g. 1 1,1.5 (default: 1)")
     seg.add_argument("--device", default="cpu", help="compute device (default: cpu)")
     seg.add_argument("--out", default=None, help="write the rows as JSON here")
     seg.set_defaults(func=evaluation_commands.cmd_bench_seg)

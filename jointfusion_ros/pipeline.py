@@ -55,25 +55,29 @@ class MappingPipeline:
             return self.mapper.integrate(frame)
 
 
-def build_segmenter(seg_checkpoint: str | None = None, device: str = "cpu", flip: bool = True) -> object:
-    """The segmenter of `semantics: net` (shipped light weights unless `seg_checkpoint`).
+def build_segmenter(seg_checkpoint: str | None = None, device: str = "cpu", flip: bool = True,
+                    scales: tuple[float, ...] = (1.0,)) -> object:
+    """The segmenter of `semantics: net` (shipped light weights unless `seg_checkpoint`), at the
+    focal-length `scales` (`Segmenter`).
 
     Raises:
         CheckpointError: missing or bad weights.
     """
     from jointfusion_ros.models.segmenter import Segmenter
 
-    return Segmenter(source=seg_checkpoint or "light", device=device, flip=flip)
+    return Segmenter(source=seg_checkpoint or "light", device=device, flip=flip, scales=scales)
 
 
 def build_pipeline(config: MapperConfig, label_map: str | LabelMap = "scannet20", checkpoint: str | None = None,
                    semantics: str = "none", seg_checkpoint: str | None = None, seg_flip: bool = True,
-                   load_map_path: str | None = None, warm_up: bool = False) -> MappingPipeline:
+                   load_map_path: str | None = None, warm_up: bool = False,
+                   seg_scales: tuple[float, ...] = (1.0,)) -> MappingPipeline:
     """Build the mapper (with the fusion network `config` names, or `checkpoint`) and, for
     `semantics="net"`, the segmenter (shipped light weights unless `seg_checkpoint`).
 
     Args:
         label_map: label map, or its name (`config/labels/NAME.yaml`) or path.
+        seg_scales: the segmenter's focal-length multiples (`Segmenter`).
         load_map_path: a `map.npz` to continue from.
         warm_up: load or compile the map kernels now rather than on the first frame.
 
@@ -87,7 +91,8 @@ def build_pipeline(config: MapperConfig, label_map: str | LabelMap = "scannet20"
         mapper = Mapper(config, labels, fusion=make_fusion(config, checkpoint or None))
         if warm_up:
             mapper.integrator.warm_up()
-        segmenter = build_segmenter(seg_checkpoint, config.map.device, seg_flip) if semantics == "net" else None
+        segmenter = (build_segmenter(seg_checkpoint, config.map.device, seg_flip, seg_scales)
+                     if semantics == "net" else None)
         if mapper.fusion_semantics and semantics == "none":
             _LOG.warning("fusion %s takes a semantic input, but semantics is none: it sees every pixel as unlabeled",
                          config.integrator.fusion)

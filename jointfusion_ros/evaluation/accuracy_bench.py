@@ -122,6 +122,7 @@ class BenchSettings:
     max_depth_m: float = 5.0
     seg_weights: str = "light"
     seg_flip: bool = True
+    seg_scales: tuple[float, ...] = (1.0,)  # the segmenter's focal-length multiples
     family: str = "a"  # the scene generator (`data.families`)
 
 
@@ -190,7 +191,7 @@ class _FrameSets:
                 self._sets[semantics] = [_strip_labels(f) for f in self.frames]
             else:
                 st = self.settings
-                seg = build_segmenter(st.seg_weights, st.device, st.seg_flip)
+                seg = build_segmenter(st.seg_weights, st.device, st.seg_flip, st.seg_scales)
                 self._sets[semantics] = [seg.label_frame(_strip_labels(f)) for f in self.frames]
         return self._sets[semantics]
 
@@ -294,6 +295,39 @@ def _run_scene_job(job: tuple[int, list[Method], BenchSettings]) -> list[SceneRe
     return run_scene(*job)
 
 
+def _settings_record(settings: BenchSettings) -> dict:
+    # the family is in each scene file's name, so one folder holds both families' scenes
+    record = json.loads(json.dumps(dataclasses.asdict(settings)))  # tuples as lists, as read back
+    record.pop("family")
+    return record
+
+
+def check_cached_settings(scene_dir: Path, settings: BenchSettings, write: bool = False) -> None:
+    """Refuse a results folder written with other settings (the cached results would be mixed
+    with new ones); with `write`, record these settings there when it has none.
+
+    Raises:
+        ValueError: one line naming the settings that differ.
+    """
+    path = scene_dir / "settings.json"
+    record = _settings_record(settings)
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            raise ValueError(f"{path} is not a settings file: remove the folder or use another --out") from None
+        differ = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
+        if differ:
+            what = ", ".join(f"{k} {old.get(k)!r} (now {record.get(k)!r})" for k in differ)
+            raise ValueError(f"{scene_dir} holds results of other settings: {what}; use another --out or remove it")
+    elif write:
+        if any(scene_dir.glob("scene_*.json")):
+            raise ValueError(f"{scene_dir} holds results without their settings (an older run): use another --out or "
+                             f"remove it")
+        scene_dir.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record, indent=1))
+
+
 def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings, jobs: int = 1, progress=None,
                scene_dir: Path | None = None) -> list[SceneResult]:  # noqa: ANN001
     """`run_scene` for every seed, in `jobs` processes (one torch thread each) when jobs > 1.
@@ -302,7 +336,11 @@ def run_scenes(seeds: list[int], methods: list[Method], settings: BenchSettings,
     `scene_b<seed>.json`) as soon as it is done, and the methods a scene's file already holds are
     read instead of mapped again: an interrupted benchmark continues where it stopped, and a
     rerun with more methods maps only the new ones (the file keeps every method's results).
+    The settings are kept beside them (`settings.json`); other settings refuse the folder
+    (`check_cached_settings`).
     """
+    if scene_dir is not None:
+        check_cached_settings(scene_dir, settings, write=True)
     prefix = "scene_" if settings.family == "a" else f"scene_{settings.family}"
     cached: dict[int, list[SceneResult]] = {}
     todo: list[tuple[int, list[Method]]] = []

@@ -112,8 +112,12 @@ def cmd_bench_accuracy(args: argparse.Namespace) -> int:
     settings = ab.BenchSettings(n_frames=args.frames, size=args.size, noise=args.noise, voxel_size_m=args.voxel_size,
                                 min_weight=args.min_weight, sweep=tuple(args.sweep), samples=args.samples,
                                 device=args.device, max_depth_m=args.max_depth, seg_weights=args.seg_weights,
-                                seg_flip=args.seg_flip, family=args.family)
+                                seg_flip=args.seg_flip, seg_scales=tuple(args.seg_scales), family=args.family)
     out = Path(args.out)
+    try:
+        ab.check_cached_settings(out / "scenes", settings)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     fps_path = out / "fps.json"
     fps: dict[str, dict[int, float]] = {m.label: {} for m in methods}
     if fps_path.is_file():  # an interrupted run: keep its timings
@@ -189,9 +193,26 @@ def _segment_fps(segmenter, width: int, height: int, fx_px: float | None, frames
     return 1.0 / float(np.median(times))
 
 
-# (width, height, focal length in pixels) of the timed cameras: the benchmark renders (90 degrees)
-# and a Kinect-like 640x480 camera
-TIMED_CAMERAS = ((256, 256, 128.0), (640, 480, 525.0))
+# (width, height, focal length in pixels) of the timed cameras: the benchmark renders (90 degrees),
+# a 320x240 camera of the same field of view and a Kinect-like 640x480 camera
+TIMED_CAMERAS = ((256, 256, 128.0), (320, 240, 160.0), (640, 480, 525.0))
+
+
+def parse_scale_sets(texts: list[str]) -> list[tuple[float, ...]]:
+    """`bench seg --scales` values ("1", "1,1.5") as the segmenter's scale tuples.
+
+    Raises:
+        CliError: not numbers, or not scales the segmenter takes (one line).
+    """
+    from jointfusion_ros.models.segmenter import check_scales
+
+    out = []
+    for text in texts:
+        try:
+            out.append(check_scales([float(x) for x in text.split(",")]))
+        except ValueError as exc:
+            raise CliError(f"bad --scales {text!r}: {exc}") from None
+    return out
 
 
 def cmd_bench_seg(args: argparse.Namespace) -> int:
@@ -205,6 +226,7 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
 
     rows = []
     flips = {"on": (True,), "off": (False,), "both": (True, False)}[args.flip]
+    scale_sets = parse_scale_sets(args.scales)
     views: dict[tuple[str, int], list] = {}  # held-out renders per family and size, shared by every net
     for source in args.nets:
         untrained = source.startswith("untrained:")
@@ -214,9 +236,11 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
         except CheckpointError as exc:
             raise CliError(str(exc)) from None
         net = seg.net
-        for flip in flips:
-            seg.flip = flip
-            row = {"net": source + ("" if flip else " (no flip)"), "flip": flip, "size": net.config.size,
+        for flip, scales in ((f, s) for s in scale_sets for f in flips):
+            seg.flip, seg.scales = flip, scales
+            name = source + ("" if flip else " (no flip)")
+            name += "" if scales == (1.0,) else f" (scales {','.join(f'{s:g}' for s in scales)})"
+            row = {"net": name, "flip": flip, "scales": list(scales), "size": net.config.size,
                    "depth_input": net.config.depth_input, "parameters": sum(p.numel() for p in net.parameters()),
                    "focal_px": seg.focal_px, "miou": {}, "per_class_iou": {}}
             if not untrained:
@@ -234,14 +258,14 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
     keys = [f"{f}/{s}" for f in args.families for s in args.image_sizes]
     print(f"device {args.device}, torch threads {torch.get_num_threads()}; fps at the working focal length "
           "(full resolution in brackets); 2D mIoU per scene family / image size")
-    print("| net | size | depth input | parameters | " + " | ".join(f"2D mIoU {k}" for k in keys) +
-          " | fps 256x256 | fps 640x480 |")
-    print("|---|---|---|---|" + "---|" * len(keys) + "---|---|")
+    cams = [f"{w}x{h}" for w, h, _ in TIMED_CAMERAS]
+    print("| net | size | depth input | parameters | " + " | ".join(f"2D mIoU {k}" for k in keys) + " | " +
+          " | ".join(f"fps {c}" for c in cams) + " |")
+    print("|---|---|---|---|" + "---|" * (len(keys) + len(cams)))
     for r in rows:
         mious = " | ".join(f"{r['miou'][k]:.1f}" if k in r["miou"] else "-" for k in keys)
-        print(f"| {r['net']} | {r['size']} | {r['depth_input']} | {r['parameters'] / 1e6:.2f} M | {mious} | "
-              f"{r['fps_256x256']:.1f} ({r['fps_256x256_full_res']:.1f}) | "
-              f"{r['fps_640x480']:.1f} ({r['fps_640x480_full_res']:.1f}) |")
+        fps = " | ".join(f"{r[f'fps_{c}']:.1f} ({r[f'fps_{c}_full_res']:.1f})" for c in cams)
+        print(f"| {r['net']} | {r['size']} | {r['depth_input']} | {r['parameters'] / 1e6:.2f} M | {mious} | {fps} |")
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 import torch.nn.functional as F
@@ -15,6 +16,17 @@ from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
 from jointfusion_ros.models.segmentation import SegNet
 
 MIN_SIDE_PX = 16
+MAX_SCALES = 4
+DEFAULT_SCALES = (1.0,)
+
+
+def check_scales(scales: tuple[float, ...] | list[float]) -> tuple[float, ...]:
+    """The segmenter's focal-length multiples as a tuple; raises ValueError unless 1 to
+    `MAX_SCALES` finite values in [0.25, 4]."""
+    scales = tuple(float(s) for s in scales)
+    if not 1 <= len(scales) <= MAX_SCALES or not all(math.isfinite(s) and 0.25 <= s <= 4.0 for s in scales):
+        raise ValueError(f"segmentation scales must be 1 to {MAX_SCALES} values in [0.25, 4], got {list(scales)}")
+    return scales
 
 
 class Segmenter:
@@ -34,6 +46,10 @@ class Segmenter:
             (images are used as they are when neither gives one).
         flip: also segment the mirrored image and average the two probability maps (the
             training saw mirrored images; one batch of two, about twice the time on CPU).
+        scales: the focal lengths to segment at, as multiples of `focal_px`; the class
+            probabilities of all of them (each with its mirror when `flip`) are averaged at the
+            input's pixels. (1.0,) = one scale. A larger scale sees small parts with more
+            pixels, a smaller one more context; the cost grows with the sum of the squares.
         threads: CPU threads of the network (torch intra-op threads, set for the calling thread
             during `segment` and restored after). At the working sizes (tens of pixels a side) its
             ~100 small operations are faster on one thread than waking a second for each: measured
@@ -47,7 +63,8 @@ class Segmenter:
     """
 
     def __init__(self, net: SegNet | None = None, source: str = "light", device: str = "cpu",
-                 focal_px: float | None = None, flip: bool = True, threads: int = 1) -> None:
+                 focal_px: float | None = None, flip: bool = True, threads: int = 1,
+                 scales: tuple[float, ...] = DEFAULT_SCALES) -> None:
         self.net = net if net is not None else load_seg_net(source, device)
         self.net.eval()
         self.device = device
@@ -57,6 +74,7 @@ class Segmenter:
             raise ValueError(f"focal_px must be positive, got {focal_px}")
         self.focal_px = focal_px
         self.flip = flip
+        self.scales = check_scales(scales)
         if threads < 0:
             raise ValueError(f"threads must be >= 0, got {threads}")
         self.threads = threads
@@ -71,11 +89,12 @@ class Segmenter:
         """Forget the tracked floor (a new map)."""
         self.floor.reset()
 
-    def working_size(self, height: int, width: int, fx_px: float | None) -> tuple[int, int]:
-        """The (height, width) an image of this size and focal length is segmented at."""
+    def working_size(self, height: int, width: int, fx_px: float | None, scale: float = 1.0) -> tuple[int, int]:
+        """The (height, width) an image of this size and focal length is segmented at (at one of
+        `scales`: the working focal length is `scale * focal_px`)."""
         if self.focal_px is None or fx_px is None or not fx_px > 0:
             return height, width
-        s = self.focal_px / fx_px
+        s = scale * self.focal_px / fx_px
         if abs(s - 1) < 0.05:
             return height, width
         return max(MIN_SIDE_PX, round(height * s)), max(MIN_SIDE_PX, round(width * s))
@@ -105,7 +124,23 @@ class Segmenter:
         h, w = rgb.shape[:2]
         x = rgb.to(self.device).permute(2, 0, 1)[None].float() / 255.0
         d = depth_m.to(self.device)[None, None].float()
-        size = self.working_size(h, w, fx_px)
+        floor_z = None
+        prob = None
+        for scale in self.scales:
+            size = self.working_size(h, w, fx_px, scale)
+            p, floor_z = self._probabilities(x, d, size, K, T_W_C, floor_z)
+            if size != (h, w):
+                p = F.interpolate(p, size=(h, w), mode="bilinear", align_corners=False)
+            prob = p if prob is None else prob + p
+        assert prob is not None
+        conf, label = (prob / len(self.scales)).max(dim=1)
+        return label[0].cpu(), conf[0].cpu()
+
+    def _probabilities(self, x: torch.Tensor, d: torch.Tensor, size: tuple[int, int], K: torch.Tensor | None,
+                       T_W_C: torch.Tensor | None, floor_z: float | None) -> tuple[torch.Tensor, float | None]:
+        """(1, C, h, w) class probabilities at the working `size` (averaged with the mirror's when
+        `flip`), and the floor height used (tracked on the frame's first scale, reused after)."""
+        h, w = x.shape[-2:]
         if size != (h, w):
             x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
             d = F.interpolate(d, size=size, mode="nearest")
@@ -114,17 +149,13 @@ class Segmenter:
             Ks = resized_intrinsics(torch.as_tensor(K, dtype=torch.float64), (h, w), size).to(self.device)
             T = torch.as_tensor(T_W_C, dtype=torch.float64).to(self.device)
             depth, valid, z_W, up = gravity_geometry(d[0, 0], Ks, T)  # once, for the floor and the encoding
-            floor_z = self.floor.observe(z_W, up, float(T[2, 3]))
+            if floor_z is None:
+                floor_z = self.floor.observe(z_W, up, float(T[2, 3]))
             d = hha_encoding(depth, valid, z_W, up, floor_z, self.net.config.depth_scale_m)[None]
         if self.flip:
             prob = torch.softmax(self.net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
-            prob = 0.5 * (prob[:1] + prob[1:].flip(-1))
-        else:
-            prob = torch.softmax(self.net(x, d)[0], dim=1)
-        if size != (h, w):
-            prob = F.interpolate(prob, size=(h, w), mode="bilinear", align_corners=False)
-        conf, label = prob.max(dim=1)
-        return label[0].cpu(), conf[0].cpu()
+            return 0.5 * (prob[:1] + prob[1:].flip(-1)), floor_z
+        return torch.softmax(self.net(x, d)[0], dim=1), floor_z
 
     def label_frame(self, frame: Frame) -> Frame:
         """The frame with the network's labels and confidences (unchanged when it has no colour)."""

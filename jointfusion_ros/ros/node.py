@@ -91,7 +91,8 @@ class MapperNode(Node):
             if self.p.semantics == "net" and not self.p.color_topic:
                 raise StartupError("semantics net needs a colour image: set color_topic")
             self.pipeline = build_pipeline(config, self.p.label_map, self.p.checkpoint, self.p.semantics,
-                                           self.p.seg_checkpoint, self.p.seg_flip, self.p.load_map_path, warm_up=True)
+                                           self.p.seg_checkpoint, self.p.seg_flip, self.p.load_map_path, warm_up=True,
+                                           seg_scales=self.p.seg_scales)
         except (PipelineError, RuntimeError) as exc:
             raise StartupError(str(exc)) from None
         self.mapper = self.pipeline.mapper

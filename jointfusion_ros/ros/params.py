@@ -68,6 +68,9 @@ class NodeParams:
     seg_checkpoint: str = _param("", "segmentation weights for semantics net; empty = the shipped light net", True)
     seg_flip: bool = _param(True, "semantics net also segments the mirrored image and averages (+0.7 to 1.2 points of "
           "2D mIoU here; about 2x its time)", True)
+    seg_scales: tuple[float, ...] = _param((1.0,), "semantics net: focal lengths to segment at, as multiples of the "
+          "weights' training focal length (1 to 4 values, each in [0.25, 4]); their class probabilities are averaged",
+          True)
     label_update: str = _param("max", "voxel label rule: max (most confident label, published) | vote "
           "(confidence-weighted running vote)", True)
     label_score_max: float = _param(100.0, "cap of the vote rule's score, so that old labels can be outvoted", True)
@@ -185,6 +188,7 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
 CHOICES = {"input_qos": ("sensor", "reliable"), "pose_type": ("pose", "odometry"), "queue_policy": ("latest", "all"),
            "semantics": ("none", "topic", "net"), "color_mode": ("label", "rgb"),
            "network_precision": NETWORK_PRECISIONS}
+VARIABLE_LENGTH = ("seg_scales",)  # number arrays of any length (the others have their default's)
 POSITIVE = ("sync_timeout_s", "occupancy_resolution_m", "queue_size")
 NON_NEGATIVE = ("sync_tolerance_s", "max_pose_jump_m", "max_stamp_jump_s", "mesh_rate_hz", "mesh_budget_ms",
                 "points_rate_hz", "occupancy_rate_hz", "diagnostics_rate_hz")
@@ -234,13 +238,14 @@ def validate(values: dict[str, Any]) -> NodeParams:
         if isinstance(d, bool):
             ok = isinstance(v, bool)
         elif isinstance(d, list):
-            ok = isinstance(v, tuple) and len(v) == len(d)
+            ok = isinstance(v, tuple) and (len(v) == len(d) or p.name in VARIABLE_LENGTH and len(v) >= 1)
         elif isinstance(d, (int, float)):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (isinstance(d, float) or isinstance(v, int))
         else:
             ok = isinstance(v, type(d))
         if not ok:
-            what = f"list of {len(d)} numbers" if isinstance(d, list) else type(d).__name__
+            what = ("list of numbers" if p.name in VARIABLE_LENGTH else f"list of {len(d)} numbers"
+                    ) if isinstance(d, list) else type(d).__name__
             raise ValueError(f"{p.name} must be a {what} (default {d!r}), got {v!r}")
         if not all(math.isfinite(x) for x in (v if isinstance(v, tuple) else (v,)) if isinstance(x, float)):
             raise ValueError(f"{p.name} must be finite, got {v!r}")
@@ -262,6 +267,10 @@ def validate(values: dict[str, Any]) -> NodeParams:
         raise ValueError(f"device must be cpu, cuda or cuda:N, got {values['device']!r}")
     if values.get("fusion", NodeParams.fusion) == "auto" and str(values.get("checkpoint", "")).strip():
         raise ValueError("checkpoint needs fusion set to the checkpoint's variant (v1, v2 or v3), not auto")
+    if "seg_scales" in values:
+        from jointfusion_ros.models.segmenter import check_scales
+
+        check_scales(values["seg_scales"])
     params = NodeParams(**{p.name: values[p.name] for p in PARAMS if p.name in values})
     params.mapper_config()
     return params

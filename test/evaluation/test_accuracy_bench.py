@@ -1,5 +1,6 @@
 """`jointfusion bench accuracy` end to end on one tiny scene: table, JSON and the sweep figure."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -174,3 +175,15 @@ def test_a_rerun_with_more_methods_maps_only_the_new_ones(tmp_path, monkeypatch)
     assert [r.method for r in both] == ["tsdf ray_splat", "tsdf"] and both[1] == first[0]
     assert [r.method for r in again] == ["tsdf", "tsdf ray_splat"] and all(0 < r.fscore[0] <= 100 for r in again)
     assert len(json.loads((tmp_path / "scene_100.json").read_text())) == 2
+    # other settings refuse the folder instead of mixing its results with new ones (one line at the CLI)
+    with pytest.raises(ValueError, match=r"other settings: n_frames 3 \(now 4\)"):
+        ab.run_scenes([100], [tsdf], dataclasses.replace(st, n_frames=4), scene_dir=tmp_path)
+    with pytest.raises(ValueError, match=r"seg_scales \[1.0\] \(now \[1.0, 1.5\]\)"):
+        ab.check_cached_settings(tmp_path, dataclasses.replace(st, seg_scales=(1.0, 1.5)))
+    ab.check_cached_settings(tmp_path, dataclasses.replace(st, family="b"))  # a family has its own scene files
+    (tmp_path / "cli" / "scenes").mkdir(parents=True)
+    (tmp_path / "cli" / "scenes" / "settings.json").write_text((tmp_path / "settings.json").read_text())
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "accuracy", "--methods", "tsdf",
+                        "--seeds", "100", "--frames", "5", "--out", str(tmp_path / "cli")], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 2 and "other settings" in r.stderr and r.stderr.count("\n") == 1, r.stderr

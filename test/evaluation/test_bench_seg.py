@@ -47,15 +47,22 @@ def test_bench_seg_reports_miou_and_fps(tmp_path):
     assert r.returncode == 2 and "not found" in r.stderr and r.stderr.count("\n") == 1
 
 
-def test_bench_seg_measures_with_and_without_flip_averaging(tmp_path):
+def test_bench_seg_measures_with_and_without_flip_averaging_and_at_several_scales(tmp_path):
     out = tmp_path / "seg.json"
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--image-sizes",
-                        "64", "--per-scene", "1", "--frames", "1", "--flip", "both", "--families", "a", "--out",
-                        str(out)],
+                        "64", "--per-scene", "1", "--frames", "1", "--flip", "both", "--families", "a",
+                        "--scales", "1", "1,1.5", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rows = {row["net"]: row for row in json.loads(out.read_text())}
-    assert set(rows) == {"light", "light (no flip)"}
+    assert set(rows) == {"light", "light (no flip)", "light (scales 1,1.5)", "light (no flip) (scales 1,1.5)"}
     assert rows["light"]["flip"] is True and rows["light (no flip)"]["flip"] is False
+    assert rows["light"]["scales"] == [1.0] and rows["light (scales 1,1.5)"]["scales"] == [1.0, 1.5]
     for row in rows.values():
         assert 0 < row["miou"]["a/64"] <= 100 and row["fps_256x256"] > 0 and "b/64" not in row["miou"]
+        assert row["fps_320x240"] > 0
+    assert rows["light (scales 1,1.5)"]["miou"]["a/64"] != rows["light"]["miou"]["a/64"]
+    assert "fps 320x240" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--scales",
+                        "1,x"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "bad --scales" in r.stderr and r.stderr.count("\n") == 1, r.stderr

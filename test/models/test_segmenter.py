@@ -111,3 +111,57 @@ def test_the_segmenter_runs_on_its_own_thread_count_and_restores_the_callers(net
     assert (seen["one"][0] == seen["unchanged"][0]).float().mean() > 0.999
     with pytest.raises(ValueError, match="threads"):
         Segmenter(net, threads=-1)
+
+
+def test_several_scales_average_the_probabilities_of_each_scale(net):
+    """`scales`: each focal length's probabilities (resized to the input) are averaged; one
+    scale of 1 is the single-scale segmenter bit for bit; bad scales are refused."""
+    from jointfusion_ros.models.segmenter import check_scales
+
+    rng = np.random.default_rng(2)
+    rgb = torch.from_numpy(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8))
+    depth = torch.from_numpy(rng.uniform(0.5, 3.0, (96, 128)).astype(np.float32))
+    one = Segmenter(net, focal_px=32.0, flip=False).segment(rgb, depth, fx_px=64.0)
+    same = Segmenter(net, focal_px=32.0, flip=False, scales=(1.0,)).segment(rgb, depth, fx_px=64.0)
+    assert torch.equal(one[0], same[0]) and torch.equal(one[1], same[1])
+    seg = Segmenter(net, focal_px=32.0, flip=False, scales=(1.0, 1.5))
+    assert seg.working_size(96, 128, 64.0, 1.5) == (72, 96)
+    label, conf = seg.segment(rgb, depth, fx_px=64.0)
+    probs = []
+    with torch.no_grad():
+        for size in ((48, 64), (72, 96)):
+            x = F.interpolate(rgb.permute(2, 0, 1)[None].float() / 255, size=size, mode="bilinear", antialias=True)
+            d = F.interpolate(depth[None, None], size=size, mode="nearest")
+            probs.append(F.interpolate(torch.softmax(net(x, d)[0], 1), size=(96, 128), mode="bilinear"))
+    prob = 0.5 * (probs[0] + probs[1])
+    assert torch.equal(label, prob.max(1)[1][0]) and torch.allclose(conf, prob.max(1)[0][0], atol=1e-6)
+    assert not torch.allclose(conf, one[1])  # the second scale took part
+    assert check_scales([1, 2.0]) == (1.0, 2.0)
+    for bad in ((), (1.0,) * 5, (0.1,), (5.0,), (float("nan"),)):
+        with pytest.raises(ValueError, match="segmentation scales"):
+            Segmenter(net, scales=bad)
+
+
+def test_a_gravity_aware_net_tracks_the_floor_once_per_frame_at_several_scales():
+    """With two scales the floor tracker sees the frame once (the first scale's image) and both
+    scales encode heights above the same floor."""
+    torch.manual_seed(0)
+    hha_net = SegNet(SegNetConfig(size="light", depth_input="hha")).eval()
+    seg = Segmenter(hha_net, focal_px=32.0, flip=False, scales=(1.0, 1.5))
+    calls = []
+    observe = seg.floor.observe
+
+    def spy(z_W, up, camera_z_m):  # noqa: ANN001, ANN202
+        calls.append(z_W.shape)
+        return observe(z_W, up, camera_z_m)
+
+    seg.floor.observe = spy
+    K = torch.as_tensor(pinhole(128, 96, 90.0))
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = torch.tensor([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=torch.float64)  # looking along +y
+    T[2, 3] = 1.5
+    rng = np.random.default_rng(3)
+    rgb = torch.from_numpy(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8))
+    depth = torch.from_numpy(rng.uniform(0.5, 3.0, (96, 128)).astype(np.float32))
+    label, _ = seg.segment(rgb, depth, fx_px=float(K[0, 0]), K=K, T_W_C=T)
+    assert label.shape == (96, 128) and calls == [torch.Size([48, 64])]

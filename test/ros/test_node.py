@@ -333,6 +333,10 @@ def test_help_and_bad_parameters_exit_cleanly(tmp_path):
     node.proc.wait(60)
     log = node.stop()
     assert node.proc.returncode == 1 and "segmentation weights not found" in log and "Traceback" not in log
+    node = NodeProcess(domain, {"semantics": "net", "seg_scales": "[1.0, 9.0]"}, tmp_path / "bad5.log")
+    node.proc.wait(60)
+    log = node.stop()
+    assert node.proc.returncode == 1 and "segmentation scales must be" in log and "Traceback" not in log
 
 
 def test_a_converted_dataset_bag_feeds_the_node(room, tmp_path):

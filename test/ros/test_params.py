@@ -37,6 +37,20 @@ def test_values_are_coerced_and_checked():
     assert unknown_names(["voxel_sise_m", "map_origin_m"]) == ["voxel_sise_m (did you mean voxel_size_m?)"]
 
 
+def test_seg_scales_is_a_list_of_any_length_within_the_segmenters_limits():
+    import array
+
+    assert validate({}).seg_scales == (1.0,)
+    assert validate(coerce({"seg_scales": [1, 1.5]})).seg_scales == (1.0, 1.5)
+    assert validate(coerce({"seg_scales": array.array("d", [0.75, 1.0, 1.25])})).seg_scales == (0.75, 1.0, 1.25)
+    for bad, message in (({"seg_scales": []}, "list of numbers"), ({"seg_scales": "1.5"}, "list of numbers"),
+                         ({"seg_scales": [0.1]}, "segmentation scales"),
+                         ({"seg_scales": [1.0] * 5}, "segmentation scales"),
+                         ({"seg_scales": [1.0, float("inf")]}, "finite")):
+        with pytest.raises(ValueError, match=message):
+            validate(coerce(bad))
+
+
 def test_fusion_auto_is_learned_on_cuda_and_projective_classic_on_the_cpu():
     from jointfusion_ros.ros.params import resolved_fusion
 

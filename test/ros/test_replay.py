@@ -142,6 +142,16 @@ def test_replay_with_the_segmenter_labels_the_map(bags, tmp_path):
     assert r.returncode == 0, r.stderr
     noflip = read_labelled_ply(tmp_path / "noflip" / "mesh.ply")
     assert np.array_equal(noflip.vertices, mesh.vertices) and (noflip.labels > 0).mean() > 0.5
+    # two focal-length scales: same geometry, labels present; a bad scale is one line, exit 2
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "scales", "--fusion", "tsdf", "--semantics", "net",
+           "--seg-checkpoint", weights, "--voxel-size", "0.04", "--min-weight", "0.5", "--seg-scales", "1", "1.5",
+           "--quiet")
+    assert r.returncode == 0, r.stderr
+    scales = read_labelled_ply(tmp_path / "scales" / "mesh.ply")
+    assert np.array_equal(scales.vertices, mesh.vertices) and (scales.labels > 0).mean() > 0.5
+    r = jf("replay", bags["mcap"], "--out", tmp_path / "bad_scales", "--semantics", "net", "--seg-checkpoint", weights,
+           "--seg-scales", "9", "--quiet")
+    assert r.returncode == 2 and "segmentation scales" in r.stderr and r.stderr.count("\n") == 1, r.stderr
     # the vote rule on the bag's consistent ground-truth labels (confidence 1): the same labels as
     # the max rule, and the stored score is the vote margin, about one per frame that saw a voxel
     runs = {}
