@@ -91,10 +91,9 @@ def cmd_train_fusion(args: argparse.Namespace) -> int:
                             n_samples=args.samples, n_tail=args.tail, confidence=args.confidence),
         seeds=parse_seeds(args.seeds), families=tuple(args.families), frames_per_scene=args.frames_per_scene,
         size=args.size, noise_presets=tuple(args.noise), steps=args.steps, accumulate=args.accumulate,
-        optimizer=args.optimizer,
-        lr=args.lr, weight_decay=args.weight_decay, reset_probability=args.reset_probability, seed=args.seed,
-        checkpoint_every=args.checkpoint_every, kernels=args.kernels, splat_weight=args.splat_weight,
-        confidence_weight=args.confidence_weight,
+        optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
+        reset_probability=args.reset_probability, seed=args.seed, checkpoint_every=args.checkpoint_every,
+        kernels=args.kernels, splat_weight=args.splat_weight, confidence_weight=args.confidence_weight,
     )
     summary = train_fusion(config, args.out, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
                            progress=not args.quiet)

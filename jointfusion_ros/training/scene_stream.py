@@ -74,11 +74,9 @@ class SceneStream:
 
     def _next_scene(self) -> None:
         seed = int(self.rng.choice(self.seeds))
-        if len(self.families) == 1:  # (one family draws as before: the same scenes for the same rng_seed)
-            self.scene = generate_family_scene(self.families[0], seed, n_frames=self.frames_per_scene)
-        else:
-            family = str(self.rng.choice(self.families))
-            self.scene = generate_family_scene(family, seed, n_frames=self.frames_per_scene)
+        # one family draws nothing more: the same scenes as before for the same rng_seed
+        family = self.families[0] if len(self.families) == 1 else str(self.rng.choice(self.families))
+        self.scene = generate_family_scene(family, seed, n_frames=self.frames_per_scene)
         self.noise = noise_preset(str(self.rng.choice(self.noise_presets)))
         self.index = 0
         self.n_scenes += 1
