@@ -50,6 +50,8 @@ class Segmenter:
             probabilities of all of them (each with its mirror when `flip`) are averaged at the
             input's pixels. (1.0,) = one scale. A larger scale sees small parts with more
             pixels, a smaller one more context; the cost grows with the sum of the squares.
+            Scales that give the same working size (every scale, without a focal length) run
+            the network once.
         threads: CPU threads of the network (torch intra-op threads, set for the calling thread
             during `segment` and restored after). At the working sizes (tens of pixels a side) its
             ~100 small operations are faster on one thread than waking a second for each: measured
@@ -126,14 +128,21 @@ class Segmenter:
         d = depth_m.to(self.device)[None, None].float()
         floor_z = None
         prob = None
+        # scales that give the same working size (all of them where no focal length is known)
+        # give the same probabilities: one pass each, counted as often as it occurs
+        counts: dict[tuple[int, int], int] = {}
         for scale in self.scales:
             size = self.working_size(h, w, fx_px, scale)
+            counts[size] = counts.get(size, 0) + 1
+        for size, count in counts.items():
             p, floor_z = self._probabilities(x, d, size, K, T_W_C, floor_z)
             if size != (h, w):
                 p = F.interpolate(p, size=(h, w), mode="bilinear", align_corners=False)
+            if count > 1 and len(counts) > 1:
+                p = p * count
             prob = p if prob is None else prob + p
         assert prob is not None
-        conf, label = (prob / len(self.scales)).max(dim=1)
+        conf, label = (prob if len(counts) == 1 else prob / len(self.scales)).max(dim=1)
         return label[0].cpu(), conf[0].cpu()
 
     def _probabilities(self, x: torch.Tensor, d: torch.Tensor, size: tuple[int, int], K: torch.Tensor | None,

@@ -165,3 +165,41 @@ def test_a_gravity_aware_net_tracks_the_floor_once_per_frame_at_several_scales()
     depth = torch.from_numpy(rng.uniform(0.5, 3.0, (96, 128)).astype(np.float32))
     label, _ = seg.segment(rgb, depth, fx_px=float(K[0, 0]), K=K, T_W_C=T)
     assert label.shape == (96, 128) and calls == [torch.Size([48, 64])]
+
+
+def test_scales_with_the_same_working_size_run_the_network_once(net):
+    """Without a focal length every scale is the input size: one pass, the single-scale result
+    bit for bit; scales of equal working size among others count as often as they occur."""
+    rng = np.random.default_rng(4)
+    rgb = torch.from_numpy(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    depth = torch.from_numpy(rng.uniform(0.5, 3.0, (48, 64)).astype(np.float32))
+    calls = []
+
+    class Counting(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.inner = net
+            self.config = net.config
+
+        def forward(self, x, d):  # noqa: ANN001, ANN202
+            calls.append(tuple(x.shape[-2:]))
+            return self.inner(x, d)
+
+    one = Segmenter(net, flip=False).segment(rgb, depth)
+    seg = Segmenter(Counting(), flip=False, scales=(1.0, 1.5, 2.0))
+    label, conf = seg.segment(rgb, depth)  # no fx_px: all three at 48 x 64
+    assert calls == [(48, 64)]
+    assert torch.equal(label, one[0]) and torch.equal(conf, one[1])
+    calls.clear()
+    seg = Segmenter(Counting(), focal_px=32.0, flip=False, scales=(1.0, 1.02, 1.5))
+    label, conf = seg.segment(rgb, depth, fx_px=32.0)  # 1.02 is within 5 % of the input size
+    assert calls == [(48, 64), (72, 96)]
+    with torch.no_grad():
+        x = rgb.permute(2, 0, 1)[None].float() / 255
+        d = depth[None, None]
+        p1 = torch.softmax(net(x, d)[0], 1)
+        x15 = F.interpolate(x, size=(72, 96), mode="bilinear", antialias=True)
+        p15 = F.interpolate(torch.softmax(net(x15, F.interpolate(d, size=(72, 96), mode="nearest"))[0], 1),
+                            size=(48, 64), mode="bilinear")
+    prob = (2 * p1 + p15) / 3
+    assert torch.equal(label, prob.max(1)[1][0]) and torch.allclose(conf, prob.max(1)[0][0], atol=1e-6)
