@@ -153,7 +153,7 @@ class IntegratorConfig:
             frames for every camera and voxel size) or
             "density" (each ray's weights scaled by (z / (f * voxel))**2, at most
             `SPLAT_SCALE_MAX`, so that a frame adds about 1 to every voxel it observes, as
-            projective fusion does, whatever the range). Measured (README, shipped v1, ToF-like
+            projective fusion does, whatever the range). Measured (docs/measurements.md, shipped v1, ToF-like
             noise, 256x256, 1 cm): against "unit", "frame" gains 8.1 points of F@1cm at 24 frames
             and 1.6 at 60 and loses about 1.5 at 150; "density" gains 7.7 at 24 and loses 2.4 at 60
             and 7.5 at 150 (precision). "projective": no splat; every voxel of

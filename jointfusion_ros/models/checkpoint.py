@@ -87,7 +87,7 @@ def read_metadata(path: str | Path) -> tuple[FusionNetConfig, dict]:
 
 _WARNED: set[tuple[str, str, str | None]] = set()
 # "frame" is "unit" rescaled by one factor per frame: a net trained with either reads the other's
-# weights at the same relative scale within every frame (measured with the shipped nets: README)
+# weights at the same relative scale within every frame (measured with the shipped nets: docs/measurements.md)
 _SAME_SPLAT_WEIGHTS = {"unit": "unit", "frame": "unit"}
 
 

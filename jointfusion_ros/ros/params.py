@@ -136,7 +136,7 @@ def resolved_fusion(fusion: str, device: str) -> str:
     """The fusion mode `fusion` names on `device`: "auto" is the learned v1 on CUDA and projective
     classic fusion ("tsdf") on the CPU. On 2 CPU cores v1 with the segmenter takes about 0.45 s a
     frame, so the node fed a 5 Hz camera integrates 40 % of the frames and its mesh scores lower
-    than classic fusion's from 80 % of them (README, *The node in real time*)."""
+    than classic fusion's from 80 % of them (docs/measurements.md, *The node in real time*)."""
     if fusion != "auto":
         return fusion
     return "v1" if str(device).startswith("cuda") else "tsdf"
