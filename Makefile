@@ -13,7 +13,7 @@ export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import random; print(random.randin
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 unexport _ROS_WHEELS_BOOTSTRAP_COMPLETE
 
-.PHONY: demo test venv clean bench bench-peer gpu-check weights seg-weights material-ablation
+.PHONY: demo test venv clean bench bench-peer gpu-check weights seg-weights material-ablation seg-cross-family
 
 venv: $(STAMP)
 
@@ -118,6 +118,23 @@ material-ablation: $(STAMP)
 		--methods v1@$(MAT)/fusion_v1_mat2400_none.safetensors v1+gt@$(MAT)/fusion_v1_mat2400_scalar.safetensors \
 		v1+net@$(MAT)/fusion_v1_mat2400_scalar.safetensors \
 		$(MAT_BENCH)
+
+# The cross-family protocol of the segmenter in both directions (README, "Semantics"): the same
+# short recipe (the fused net from scratch, gravity-aware depth, appearance randomisation, class
+# balance; 800 steps: 13 min on family A, 43 min on family B, whose scenes render slower) trained
+# on family A alone and on family B alone, then each scored on both families in 2D (bench seg)
+# and in 3D (bench accuracy, classic geometry, with the ground-truth upper bound). Not shipped.
+XF_TRAIN := $(SEG) --modality rgbd --depth-input hha --appearance --class-balance --optimizer adamw --lr 2e-3 \
+	--weight-decay 1e-2 --steps 800 --val-every 200 --image-size 128 --seed 11
+XF_BENCH := --methods tsdf+gt tsdf+net --seeds 100 101 102 --frames 24 --size 256 --max-depth 4 --sweep 2 \
+	--samples 30000 --noise tof --fps-frames 0
+seg-cross-family: $(STAMP)
+	$(XF_TRAIN) --out runs/seg_x800_a --families a & $(XF_TRAIN) --out runs/seg_x800_b --families b & wait
+	$(VENV)/bin/jointfusion bench seg --nets runs/seg_x800_a/seg_light_rgbd.safetensors \
+		runs/seg_x800_b/seg_light_rgbd.safetensors --image-sizes 128 --per-scene 6 --families a b --out runs/bench_seg_x
+	for n in a b; do for f in a b; do \
+		$(VENV)/bin/jointfusion bench accuracy --out runs/bench_x800_$$n$$f --family $$f \
+			--seg-weights runs/seg_x800_$$n/seg_light_rgbd.safetensors $(XF_BENCH) || exit 1; done; done
 
 clean:
 	rm -rf $(VENV) out build install log

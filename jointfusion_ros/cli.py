@@ -476,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--per-scene", type=int, default=6, help="held-out images per test scene (default: 6)")
     seg.add_argument("--families", nargs="+", default=["a", "b"], choices=FAMILIES,
                      help="scene families whose test scenes are scored, each on its own (default: a b)")
-    seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5)")
+    seg.add_argument("--frames", type=int, default=5, help="timed frames per size (default: 5; 0: accuracy only)")
     seg.add_argument("--flip", default="on", choices=["on", "off", "both"],
                      help="mirrored-image averaging: on (the default of the node and replay), off, or both rows")
     seg.add_argument("--scales", nargs="+", default=["1"],

@@ -227,6 +227,8 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
     rows = []
     flips = {"on": (True,), "off": (False,), "both": (True, False)}[args.flip]
     scale_sets = parse_scale_sets(args.scales)
+    if args.frames < 0:
+        raise CliError(f"--frames must not be negative, got {args.frames}")
     views: dict[tuple[str, int], list] = {}  # held-out renders per family and size, shared by every net
     for source in args.nets:
         untrained = source.startswith("untrained:")
@@ -251,9 +253,11 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
                         ious, miou = _segmenter_miou(seg, views[(family, size)], net.config.n_classes)
                         row["miou"][f"{family}/{size}"] = miou
                         row["per_class_iou"][f"{family}/{size}"] = ious
-            for w, h, fx in TIMED_CAMERAS:
-                row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device)
-                row[f"fps_{w}x{h}_full_res"] = _segment_fps(seg, w, h, None, args.frames, args.device)
+            for w, h, fx in TIMED_CAMERAS:  # --frames 0: accuracy only (None in the JSON, "-" in the table)
+                timed = args.frames > 0
+                row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device) if timed else None
+                row[f"fps_{w}x{h}_full_res"] = (_segment_fps(seg, w, h, None, args.frames, args.device) if timed
+                                                else None)
             rows.append(row)
     keys = [f"{f}/{s}" for f in args.families for s in args.image_sizes]
     print(f"device {args.device}, torch threads {torch.get_num_threads()}; fps at the working focal length "
@@ -264,7 +268,8 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
     print("|---|---|---|---|" + "---|" * (len(keys) + len(cams)))
     for r in rows:
         mious = " | ".join(f"{r['miou'][k]:.1f}" if k in r["miou"] else "-" for k in keys)
-        fps = " | ".join(f"{r[f'fps_{c}']:.1f} ({r[f'fps_{c}_full_res']:.1f})" for c in cams)
+        fps = " | ".join(f"{r[f'fps_{c}']:.1f} ({r[f'fps_{c}_full_res']:.1f})" if r[f"fps_{c}"] is not None else "-"
+                         for c in cams)
         print(f"| {r['net']} | {r['size']} | {r['depth_input']} | {r['parameters'] / 1e6:.2f} M | {mious} | {fps} |")
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))

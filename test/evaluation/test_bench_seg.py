@@ -66,3 +66,17 @@ def test_bench_seg_measures_with_and_without_flip_averaging_and_at_several_scale
     r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--scales",
                         "1,x"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "bad --scales" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_bench_seg_with_no_timed_frames_reports_accuracy_only(tmp_path):
+    out = tmp_path / "seg.json"
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--image-sizes",
+                        "64", "--per-scene", "1", "--frames", "0", "--families", "a", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    (row,) = json.loads(out.read_text())
+    assert 0 < row["miou"]["a/64"] <= 100 and row["fps_320x240"] is None and row["fps_640x480_full_res"] is None
+    assert "| - | - | - |" in r.stdout and "nan" not in r.stdout and "Warning" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "bench", "seg", "--nets", "light", "--frames",
+                        "-1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--frames must not be negative" in r.stderr and r.stderr.count("\n") == 1, r.stderr
