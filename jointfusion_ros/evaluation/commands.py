@@ -229,6 +229,7 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
     scale_sets = parse_scale_sets(args.scales)
     if args.frames < 0:
         raise CliError(f"--frames must not be negative, got {args.frames}")
+    timed = args.frames > 0  # 0: accuracy only (None in the JSON, "-" in the table)
     views: dict[tuple[str, int], list] = {}  # held-out renders per family and size, shared by every net
     for source in args.nets:
         untrained = source.startswith("untrained:")
@@ -253,11 +254,9 @@ def cmd_bench_seg(args: argparse.Namespace) -> int:
                         ious, miou = _segmenter_miou(seg, views[(family, size)], net.config.n_classes)
                         row["miou"][f"{family}/{size}"] = miou
                         row["per_class_iou"][f"{family}/{size}"] = ious
-            for w, h, fx in TIMED_CAMERAS:  # --frames 0: accuracy only (None in the JSON, "-" in the table)
-                timed = args.frames > 0
-                row[f"fps_{w}x{h}"] = _segment_fps(seg, w, h, fx, args.frames, args.device) if timed else None
-                row[f"fps_{w}x{h}_full_res"] = (_segment_fps(seg, w, h, None, args.frames, args.device) if timed
-                                                else None)
+            for w, h, fx in TIMED_CAMERAS:
+                for key, focal in ((f"fps_{w}x{h}", fx), (f"fps_{w}x{h}_full_res", None)):
+                    row[key] = _segment_fps(seg, w, h, focal, args.frames, args.device) if timed else None
             rows.append(row)
     keys = [f"{f}/{s}" for f in args.families for s in args.image_sizes]
     print(f"device {args.device}, torch threads {torch.get_num_threads()}; fps at the working focal length "

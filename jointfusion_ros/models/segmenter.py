@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import Counter
 
 import torch
 import torch.nn.functional as F
@@ -129,20 +130,17 @@ class Segmenter:
         floor_z = None
         prob = None
         # scales that give the same working size (all of them where no focal length is known)
-        # give the same probabilities: one pass each, counted as often as it occurs
-        counts: dict[tuple[int, int], int] = {}
-        for scale in self.scales:
-            size = self.working_size(h, w, fx_px, scale)
-            counts[size] = counts.get(size, 0) + 1
+        # give the same probabilities: one pass each, weighted by how often it occurs
+        counts = Counter(self.working_size(h, w, fx_px, scale) for scale in self.scales)
         for size, count in counts.items():
             p, floor_z = self._probabilities(x, d, size, K, T_W_C, floor_z)
             if size != (h, w):
                 p = F.interpolate(p, size=(h, w), mode="bilinear", align_corners=False)
-            if count > 1 and len(counts) > 1:
-                p = p * count
+            if count != len(self.scales):  # a single size keeps its probabilities (bit for bit, no pass)
+                p = p * (count / len(self.scales))
             prob = p if prob is None else prob + p
         assert prob is not None
-        conf, label = (prob if len(counts) == 1 else prob / len(self.scales)).max(dim=1)
+        conf, label = prob.max(dim=1)
         return label[0].cpu(), conf[0].cpu()
 
     def _probabilities(self, x: torch.Tensor, d: torch.Tensor, size: tuple[int, int], K: torch.Tensor | None,

@@ -25,28 +25,22 @@ import dataclasses
 import numpy as np
 import torch
 
+from jointfusion_ros.data.scene_truth import scene_gt_mesh
 from jointfusion_ros.evaluation import accuracy_bench as ab
 from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface
 from jointfusion_ros.evaluation.visibility import seen_mask
-from jointfusion_ros.data.scene_truth import scene_gt_mesh
 from jointfusion_ros.resources import load_label_map
 
 
-def blend_into(learned, classic, share: float, base_values: torch.Tensor, base_weights: torch.Tensor,  # noqa: ANN001
-               slots: torch.Tensor) -> None:
-    """Overwrite the learned map's values and weights with the blend of its own (`base_*`,
-    (M, V) as gathered before any blend) and `share` times the classic map's."""
-    ws = learned.map.gather(slots)
-    b = learned.map.config.block_size
-    g = torch.arange(b)
-    local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
-    coords = (learned.map.block_coords[slots][:, None, :] * b + local[None]).reshape(-1, 3)
-    c = classic.map.read_voxels(coords)
-    wc = share * c.weights.reshape(base_weights.shape)
-    w = base_weights + wc
-    v = torch.where(w > 0, (base_weights * base_values + wc * c.values.reshape(base_values.shape)) / w.clamp_min(1e-12),
-                    base_values)
-    learned.map.scatter(dataclasses.replace(ws, values=v, weights=w))
+def blend_into(learned, base, classic_values: torch.Tensor, classic_weights: torch.Tensor,  # noqa: ANN001
+               share: float) -> None:
+    """Overwrite the learned map's values and weights with the blend of its own (`base`, the
+    `WorkingSet` of its blocks gathered before any blend, (M, V)) and `share` times the classic
+    map's at the same voxels ((M, V) each)."""
+    wc = share * classic_weights
+    w = base.weights + wc
+    v = torch.where(w > 0, (base.weights * base.values + wc * classic_values) / w.clamp_min(1e-12), base.values)
+    learned.map.scatter(dataclasses.replace(base, values=v, weights=w))
 
 
 def main() -> None:
@@ -82,10 +76,10 @@ def main() -> None:
             learned.integrate(f)
         rows.setdefault("tsdf (projective classic)", []).append(score(classic))
         rows.setdefault("v1", []).append(score(learned))
-        slots = learned.map.active_slots()
-        base = learned.map.gather(slots)
+        base = learned.map.gather(learned.map.active_slots())
+        c = classic.map.read_voxels(learned.map.all_voxels().coords)  # the same blocks, in the same order
         for share in args.shares:
-            blend_into(learned, classic, share, base.values, base.weights, slots)
+            blend_into(learned, base, c.values.reshape(base.values.shape), c.weights.reshape(base.weights.shape), share)
             for mw in args.min_weights:
                 learned.set_mesh_config(dataclasses.replace(learned.config.mesh, min_weight=mw))
                 rows.setdefault(f"v1 + {share:g} x classic, min_weight {mw:g}", []).append(score(learned))
