@@ -33,6 +33,9 @@ mapper:
     label_update: "max"  # voxel label rule: max (most confident label, published) | vote (confidence-weighted running vote) [ro]
     label_score_max: 100.0  # cap of the vote rule's score, so that old labels can be outvoted [ro]
     splat_weight: "frame"  # ray-splat integration (learned fusion, classic_mode ray_splat): frame (unit weights scaled by one factor per frame, (z_med / (f voxel))^2 of its median depth, so min_weight counts frames for any camera) | unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 per observed voxel) | projective (no splat: each voxel takes its pixel's ray observation at its place along the ray, weight 1) [ro]
+    classic_blend: 0.25  # learned fusion: after each learned frame the same depth is fused again by projective classic fusion (geometry only), each voxel observation of this weight, so every voxel averages the network's observations (about 1 a frame) with the depth's own; 0 = off; classic fusion ignores it [ro]
+    classic_blend_layer: "separate"  # classic_blend: separate (a classic layer of its own, blended into meshes, points and the occupancy grid when read: the network reads only its own observations; twice the map memory) | shared (into the learned map: the network reads the blend) [ro]
+    classic_blend_cap: 1.0  # classic_blend_layer separate only: a voxel's classic share (classic_blend times its classic weight) is at most this, so where the network has observed a voxel many times its own observations decide; 0 = no cap [ro]
     label_map: "scannet20"  # label map name (config/labels/NAME.yaml) or path [ro]
     min_weight: 2.0  # outlier filter: voxels with less accumulated weight are not meshed
     color_mode: "label"  # mesh and point colours: label (palette) | rgb (fused colour)

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jointfusion_ros.core.config import (LABEL_UPDATES, NETWORK_PRECISIONS, SPLAT_WEIGHTS, IntegratorConfig, MapConfig,
-                                         MapperConfig, MeshConfig)
+from jointfusion_ros.core.config import (BLEND_LAYERS, LABEL_UPDATES, NETWORK_PRECISIONS, SPLAT_WEIGHTS,
+                                         IntegratorConfig, MapConfig, MapperConfig, MeshConfig)
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.kernel_runtime import KernelError
 from jointfusion_ros.core.mapper import MapFileError
@@ -197,7 +197,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
             integrator=IntegratorConfig(fusion=args.fusion, label_update=args.label_update,
                                         classic_mode=args.classic_mode, kernels=args.kernels,
                                         fusion_resolution=args.fusion_resolution,
-                                        network_precision=args.network_precision, splat_weight=args.splat_weight),
+                                        network_precision=args.network_precision, splat_weight=args.splat_weight,
+                                        classic_blend=args.classic_blend, classic_blend_layer=args.classic_blend_layer,
+                                        classic_blend_cap=args.classic_blend_cap),
             mesh=MeshConfig(min_weight=args.min_weight, color_mode=args.color_mode,
                             label_vote_radius=args.label_vote),
         )
@@ -309,6 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--splat-weight", default=IntegratorConfig.splat_weight, choices=list(SPLAT_WEIGHTS),
                      help="ray-splat integration (learned fusion, --classic-mode ray_splat): unit (each sample "
                           "splats weight 1) or density (a frame adds about 1 per observed voxel)")
+    rep.add_argument("--classic-blend", type=float, default=IntegratorConfig.classic_blend,
+                     help="learned fusion: each frame also fused by projective classic fusion at this weight per "
+                          f"voxel observation (0 = off; default: {IntegratorConfig.classic_blend:g})")
+    rep.add_argument("--classic-blend-layer", default=IntegratorConfig.classic_blend_layer, choices=list(BLEND_LAYERS),
+                     help="--classic-blend: separate (a classic layer of its own, blended when read; twice the map "
+                          "memory) or shared (into the learned map)")
+    rep.add_argument("--classic-blend-cap", type=float, default=IntegratorConfig.classic_blend_cap,
+                     help="--classic-blend-layer separate: a voxel's classic share is at most this (0 = none; "
+                          f"default: {IntegratorConfig.classic_blend_cap:g})")
     rep.add_argument("--network-precision", default="float32", choices=list(NETWORK_PRECISIONS),
                      help="learned fusion's network: float32 (default; the same map bit for bit on every run), "
                           "bfloat16 (1.7x faster on CPUs with AMX or AVX512-BF16, not bit-reproducible) or auto "
@@ -425,7 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="our modes (default: all; projective_unfiltered: without the depth support filter; "
                             "projective_rgbd: depth and colour only, the inputs Open3D takes, no labels; "
                             "extract+integrate / extract+per_voxel: learned fusion's extraction with a stand-in "
-                            "network, then the splat / splat_weight projective)")
+                            "network, then the splat / splat_weight projective; extract+integrate+blend: then also "
+                            "the classic layer of the default classic_blend)")
     integ.add_argument("--eager", action="store_true", help="also time the eager PyTorch reference of each mode")
     integ.add_argument("--peer", default=None, choices=["open3d"],
                        help="also run Open3D's VoxelBlockGrid on the same frames (needs open3d-cpu==0.19.0)")

@@ -44,7 +44,7 @@ class RunStats:
             "voxel_size_m": mapper.config.map.voxel_size_m,
             "blocks_allocated": mapper.map.n_blocks,
             "bytes_per_voxel": mapper.map.bytes_per_voxel,
-            "map_storage_bytes": mapper.map.storage_bytes,
+            "map_storage_bytes": mapper.storage_bytes,
             "fusion": mapper.config.integrator.fusion,
             "network_dtype": str(getattr(mapper.fusion, "precision", "")).replace("torch.", "") or None,
         }

@@ -18,6 +18,7 @@ CLASSIC_MODES = ("projective", "ray_splat")
 KERNEL_BACKENDS = ("warp", "eager")
 NETWORK_PRECISIONS = ("float32", "bfloat16", "auto")
 SPLAT_WEIGHTS = ("unit", "frame", "density", "projective")
+BLEND_LAYERS = ("separate", "shared")
 SPLAT_SCALE_MAX = 16.0  # cap of the "density" splat weight scale (rays 4x sparser than voxels)
 
 
@@ -161,6 +162,23 @@ class IntegratorConfig:
             observation interpolated at its position along the ray, where it lies inside the
             observation window, weight 1 per frame (as projective classic fusion; no scatter
             collisions, so one kernel pass replaces the splat and the apply pass).
+        classic_blend: learned fusion only (classic fusion ignores it): each frame is also fused
+            by projective classic fusion (`classic_*` settings, geometry only: labels and colour
+            stay the network's), each voxel observation of weight `classic_blend`; so every
+            voxel is the weighted average of the network's observations (weight ~1 a frame) and
+            the depth's own (this share a frame). 0 = off.
+        classic_blend_layer: where the classic observations of `classic_blend` go: "separate"
+            (a layer of their own, `ClassicLayer`, blended into the map's outputs when read: the
+            network reads only its own observations; twice the map's memory) or "shared" (into
+            the learned map, after each learned frame: the network reads the blend).
+        classic_blend_cap: "separate" only ("shared" ignores it: one map cannot tell the classic
+            share's weight apart): the classic share's weight of a voxel, `classic_blend` times
+            its classic weight, is at most this, so that where the network has observed a voxel
+            many times its own observations decide (0 = no cap).
+            Measured (docs/benchmarks/learned_blend_session19.md, shipped v1 with ground-truth
+            labels, ToF-like noise, 256x256, 1 cm, scenes 100-102): the defaults (0.25,
+            separate, cap 1) give F@1cm 73.65 -> 75.62 over 24 frames and 77.01 -> 78.43 over
+            150 (projective classic 70.9 and 69.9); shared at 0.125, 74.7 over 24 frames.
         label_score_max: the vote score is clamped here, so that old evidence can be outvoted.
             Under "vote" the stored score (the confidence of meshes and points) is the vote
             margin, not a probability.
@@ -182,9 +200,19 @@ class IntegratorConfig:
     label_update: str = "max"
     label_score_max: float = 100.0
     splat_weight: str = "frame"
+    classic_blend: float = 0.25
+    classic_blend_layer: str = "separate"
+    classic_blend_cap: float = 1.0
 
     def __post_init__(self) -> None:
         _floats_as_float(self)
+        if self.classic_blend_layer not in BLEND_LAYERS:
+            raise ValueError(f"classic_blend_layer must be one of {BLEND_LAYERS}, got {self.classic_blend_layer!r}")
+        if not (0.0 <= self.classic_blend <= 100.0):  # also refuses NaN
+            raise ValueError(f"classic_blend must be in [0, 100] (0 = off), got {self.classic_blend}")
+        if not (0.0 <= self.classic_blend_cap < math.inf):
+            raise ValueError(f"classic_blend_cap must be a number >= 0 (0 = none), got {self.classic_blend_cap}")
+
         if self.splat_weight not in SPLAT_WEIGHTS:
             raise ValueError(f"splat_weight must be one of {SPLAT_WEIGHTS}, got {self.splat_weight!r}")
         if self.fusion not in FUSION_MODES:

@@ -203,7 +203,7 @@ class EagerIntegrator:
 
         if fusion.projective:
             t3 = t4 = t2
-            self._integrate_projective(frame, layout, ws)
+            self._integrate_projective(frame, layout, ws, fusion.observation_weight)
         else:
             inputs = None
             if fusion.needs_extraction:
@@ -347,8 +347,9 @@ class EagerIntegrator:
         pix = (v.clamp(0, h - 1) * w + u.clamp(0, w - 1)).to(torch.int64)
         return q, zc, pix, inside
 
-    def _integrate_projective(self, frame: Frame, layout: PaddedLayout, ws: WorkingSet) -> None:
-        """Voxel-projective TSDF fusion of every voxel of the working set (the kernel's reference)."""
+    def _integrate_projective(self, frame: Frame, layout: PaddedLayout, ws: WorkingSet, weight: float) -> None:
+        """Voxel-projective TSDF fusion of every voxel of the working set, each observation of
+        weight `weight` (the kernel's reference)."""
         mcfg, cfg = self.map.config, self.config
         dev = ws.values.device
         vs, trunc = mcfg.voxel_size_m, mcfg.truncation_m
@@ -360,21 +361,22 @@ class EagerIntegrator:
         sdf, pix = sdf[idx], pix[idx]
         W, V = ws.weights.view(-1), ws.values.view(-1)
         w_old = W[idx]
-        w_new = w_old + 1.0
+        w_new = w_old + weight
         near = sdf.abs() <= self.label_band_vox * vs
-        self._pixel_semantics(frame, ws, idx[near], pix[near], w_old[near], w_new[near])
-        V[idx] = (w_old * V[idx] + sdf.clamp_max(trunc)) / w_new
+        self._pixel_semantics(frame, ws, idx[near], pix[near], w_old[near], w_new[near], weight)
+        V[idx] = (w_old * V[idx] + weight * sdf.clamp_max(trunc)) / w_new
         W[idx] = w_new.clamp_max(mcfg.max_weight)
         self.map.scatter(_without_void_row(ws))
 
     def _pixel_semantics(self, frame: Frame, ws: WorkingSet, idx: torch.Tensor, pix: torch.Tensor,
-                         w_old: torch.Tensor, w_new: torch.Tensor) -> None:
-        """Colour (running average) and the label rule of voxels `idx` from pixels `pix`."""
+                         w_old: torch.Tensor, w_new: torch.Tensor, weight: float = 1.0) -> None:
+        """Colour (running average, the pixels of weight `weight`) and the label rule of voxels
+        `idx` from pixels `pix`."""
         dev = ws.values.device
         if frame.rgb is not None:
             C = ws.colors.view(-1, 3)
             rgb = frame.rgb.to(dev).reshape(-1, 3)[pix].to(torch.float32)
-            C[idx] = ((w_old[:, None] * C[idx] + rgb) / w_new[:, None]).round().clamp(0, 255)
+            C[idx] = ((w_old[:, None] * C[idx] + weight * rgb) / w_new[:, None]).round().clamp(0, 255)
         if frame.labels is not None and frame.confidence is not None:
             key = label_keys(frame.labels.to(dev).reshape(-1)[pix], frame.confidence.to(dev).reshape(-1)[pix])
             L, S = ws.labels.view(-1), ws.scores.view(-1)

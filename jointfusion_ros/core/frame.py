@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 
 
 class FrameError(ValueError):
@@ -148,13 +148,17 @@ class FrameArrays:
 
 @dataclass(frozen=True)
 class StageTimings:
-    """Wall-clock time of each stage of one `Mapper.integrate` call, in milliseconds."""
+    """Wall-clock time of each stage of one `Mapper.integrate` call, in milliseconds.
+
+    `blend_ms` is the whole classic pass of a learned-plus-classic blend
+    (`IntegratorConfig.classic_blend`), 0 without one; `total_ms` includes it."""
 
     prepare_ms: float = 0.0
     allocate_ms: float = 0.0
     extract_ms: float = 0.0
     fuse_ms: float = 0.0
     integrate_ms: float = 0.0
+    blend_ms: float = 0.0
     total_ms: float = 0.0
 
 
@@ -179,3 +183,14 @@ class IntegrationResult:
     n_blocks_evicted: int
     n_blocks_total: int
     timings: StageTimings
+
+    def with_blend(self, blend: IntegrationResult) -> IntegrationResult:
+        """This (learned) frame's result with its classic blend pass `blend` added: the blocks
+        touched by the larger pass, new and evicted blocks of both, the total after both, and
+        the blend's whole time as `timings.blend_ms`."""
+        timings = dataclasses.replace(self.timings, blend_ms=blend.timings.total_ms,
+                                      total_ms=self.timings.total_ms + blend.timings.total_ms)
+        return dataclasses.replace(self, n_blocks_touched=max(self.n_blocks_touched, blend.n_blocks_touched),
+                                   n_blocks_new=self.n_blocks_new + blend.n_blocks_new,
+                                   n_blocks_evicted=self.n_blocks_evicted + blend.n_blocks_evicted,
+                                   n_blocks_total=blend.n_blocks_total, timings=timings)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -76,6 +77,11 @@ class Fusion(Protocol):
         """Whether the frame is fused voxel-projectively (then `offsets_vox` only bounds the
         band of blocks that are updated, and `observations` is not called)."""
 
+    @property
+    def observation_weight(self) -> float:
+        """Projective fusion only: the weight of each voxel's observation (1 but for the classic
+        share of a blend, `IntegratorConfig.classic_blend`)."""
+
     def observe(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> Observations:
         """The frame's `Observations`, in ray order of `inputs.valid`."""
 
@@ -104,15 +110,23 @@ class ClassicFusion:
             which removes the projective over-estimate at oblique views.
         mode: "projective" or "ray_splat".
         mark_step_vox: projective mode: the spacing of the points that mark the window's blocks.
+        observation_weight: projective mode: the weight of each voxel's observation (the classic
+            share of a learned-plus-classic blend; 1 for classic fusion on its own).
     """
 
     def __init__(self, voxel_size_m: float, truncation_m: float, front_m: float, back_m: float,
-                 distance: str = "ray", mode: str = "projective", mark_step_vox: int = 1) -> None:
+                 distance: str = "ray", mode: str = "projective", mark_step_vox: int = 1,
+                 observation_weight: float = 1.0) -> None:
         if distance not in ("ray", "normal"):
             raise ValueError(f"distance must be 'ray' or 'normal', got {distance!r}")
         if mode not in CLASSIC_MODES:
             raise ValueError(f"mode must be one of {CLASSIC_MODES}, got {mode!r}")
+        if not (observation_weight > 0 and math.isfinite(observation_weight)):
+            raise ValueError(f"observation_weight must be a positive number, got {observation_weight}")
+        if mode != "projective" and observation_weight != 1.0:
+            raise ValueError("observation_weight applies to projective mode only")
         self.mode = mode
+        self._observation_weight = float(observation_weight)
         n_front = int(round(front_m / voxel_size_m))
         n_back = int(round(back_m / voxel_size_m))
         self._offsets = torch.arange(-n_front, n_back + 1, dtype=torch.float32)
@@ -146,6 +160,10 @@ class ClassicFusion:
     @property
     def projective(self) -> bool:
         return self.mode == "projective"
+
+    @property
+    def observation_weight(self) -> float:
+        return self._observation_weight
 
     def observe(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> Observations:
         return Observations(self.observations(n_rays, inputs, cos_incidence))
@@ -203,6 +221,10 @@ class NetworkFusion:
     @property
     def projective(self) -> bool:
         return False
+
+    @property
+    def observation_weight(self) -> float:
+        return 1.0
 
     def _fast(self) -> torch.nn.Module:
         """The net's weights in channels-last layout, oneDNN's fast one (2-3x on the CPU): a copy,

@@ -14,7 +14,8 @@ row in the frame. Then, by fusion mode:
   counts every sample into the bins of its blocks, extraction files it there, and one kernel
   splats and applies block by block in a scratch block that stays in cache (same bits);
 - projective classic: one kernel projects every voxel of the frame's blocks into the depth image
-  and updates it in place.
+  and updates it in place, each observation of the fusion's `observation_weight` (1, or the
+  share of a learned-plus-classic blend, which `Mapper` runs as a second pass of the frame).
 
 The support filter of projective fusion and the rays are kernels too
 (`projective_kernels.py`). The kernels (NVIDIA Warp) read and write the map's flat storage where it lives on
@@ -137,7 +138,7 @@ class Integrator:
         try:
             if fusion.projective:
                 t3 = t4 = t2
-                self._integrate_projective(frame, blocks, store)
+                self._integrate_projective(frame, blocks, store, fusion.observation_weight)
             else:
                 inputs = None
                 bins = (self._bin_splat.bins(samples, fusion.n_integrate, self._table_args(blocks), blocks.n_rows,
@@ -326,13 +327,13 @@ class Integrator:
                                 wp.from_torch(rays.dirs_W.contiguous(), dtype=wp.vec3), obs.reshape(-1), n_obs, first,
                                 step, mcfg.voxel_size_m, self.label_band_vox])
 
-    def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: FrameStore) -> None:
+    def _integrate_projective(self, frame: Frame, blocks: FrameBlocks, store: FrameStore, weight: float) -> None:
         mcfg, cfg = self.map.config, self.config
         cam = ProjectiveCamera.from_frame(frame, mcfg.voxel_size_m)
         self._launch_per_voxel(self._projective.integrate_projective, frame, blocks, store, cam,
                                [frame.depth_m.to(self.map.compute_device).reshape(-1).contiguous(), cfg.min_depth_m,
                                 cfg.max_depth_m, mcfg.voxel_size_m, mcfg.truncation_m,
-                                self.label_band_vox * mcfg.voxel_size_m])
+                                self.label_band_vox * mcfg.voxel_size_m, float(weight)])
 
     def _launch_per_voxel(self, kernel, frame: Frame, blocks: FrameBlocks, store: FrameStore,  # noqa: ANN001
                           cam: ProjectiveCamera, middle: list) -> None:

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from jointfusion_ros.core.block_map import BlockMap, pack_block_keys
+from jointfusion_ros.core.classic_layer import ClassicLayer
 from jointfusion_ros.core.config import MapperConfig, MeshConfig
 from jointfusion_ros.core.export import atomic_write_bytes
 from jointfusion_ros.core.frame import Frame, IntegrationResult
@@ -64,12 +65,23 @@ class Mapper:
         self.label_map = label_map
         self._far_warned = False
         self.fusion = fusion
+        share = config.integrator.classic_blend
+        blended = share > 0 and not fusion.projective and fusion.needs_extraction  # classic fusion ignores it
+        separate = blended and config.integrator.classic_blend_layer == "separate"
+        self.blend_fusion = self._blend_fusion(config) if blended and not separate else None
+        self.classic_layer = ClassicLayer(config, share) if separate else None
         self.map = BlockMap(config.map)
         self.map.dirty_min_weight = config.mesh.min_weight
         self.integrator = Integrator(self.map, config.integrator)
-        self.mesh = MeshLayer(ChunkMesher(self.map, config.mesh, label_map))
+        self.mesh = MeshLayer(ChunkMesher(self.map, config.mesh, label_map, self.classic_layer))
         self._update_version = 0
         self.n_frames = 0
+
+    @property
+    def storage_bytes(self) -> int:
+        """Bytes of voxel storage allocated: the map's and the classic layer's."""
+        layer = 0 if self.classic_layer is None else self.classic_layer.map.storage_bytes
+        return self.map.storage_bytes + layer
 
     @property
     def fusion_semantics(self) -> bool:
@@ -129,8 +141,25 @@ class Mapper:
                 "voxels; set map_origin_m near the robot's area", distance / 1000, where, precision_m / 1000,
                 self.config.map.voxel_size_m)
         result = self.integrator.integrate(frame, self.fusion)
+        if self.blend_fusion is not None:  # geometry only: labels and colour stay the network's
+            depth_only = dataclasses.replace(frame, rgb=None, labels=None, confidence=None)
+            result = result.with_blend(self.integrator.integrate(depth_only, self.blend_fusion))
+        elif self.classic_layer is not None:
+            blend, changed = self.classic_layer.integrate(frame)
+            slots = self.map.lookup(changed)
+            self.map.mark_changed(slots[slots >= 0])  # the blend moved there: mesh those blocks again
+            result = result.with_blend(blend)
         self.n_frames += 1
         return result
+
+    @staticmethod
+    def _blend_fusion(config: MapperConfig) -> ClassicFusion:
+        """The projective classic pass of a learned-plus-classic blend into the learned map
+        (`classic_blend` with `classic_blend_layer: shared`)."""
+        icfg, mcfg = config.integrator, config.map
+        return ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
+                             mode="projective", mark_step_vox=max(1, mcfg.block_size // 2),
+                             observation_weight=icfg.classic_blend)
 
     @property
     def mesher(self) -> ChunkMesher:
@@ -187,12 +216,14 @@ class Mapper:
         """Change the outlier threshold, colour mode or chunk size; the next update re-meshes all."""
         self.config = dataclasses.replace(self.config, mesh=mesh_config)
         self.map.dirty_min_weight = mesh_config.min_weight
-        self.mesh.clear(ChunkMesher(self.map, mesh_config, self.label_map))
+        self.mesh.clear(ChunkMesher(self.map, mesh_config, self.label_map, self.classic_layer))
         self.map.mark_all_changed()
 
     def reset(self) -> None:
         """Forget the whole map."""
         self.map.reset()
+        if self.classic_layer is not None:
+            self.classic_layer.reset()
         self.mesh.clear()
         self.n_frames = 0
 
@@ -218,8 +249,20 @@ class Mapper:
             labels=m.labels.index_select(0, idx).cpu().numpy(),
             scores=m.scores.index_select(0, idx).cpu().numpy(),
             colors=m.colors.index_select(0, idx).cpu().numpy(),
+            **self._classic_layer_arrays(),
         )
         atomic_write_bytes(path, buf.getvalue())
+
+    def _classic_layer_arrays(self) -> dict[str, np.ndarray]:
+        """The classic layer's blocks, values and weights for `save` (none without a layer)."""
+        if self.classic_layer is None:
+            return {}
+        c = self.classic_layer.map
+        slots = c.active_slots()
+        idx = slots.to(c.storage_device)
+        return {"classic_block_coords": c.block_coords[slots].cpu().numpy().astype(np.int32),
+                "classic_values": c.values.index_select(0, idx).cpu().numpy(),
+                "classic_weights": c.weights.index_select(0, idx).cpu().numpy()}
 
     def load(self, path: str | Path) -> None:
         """Replace the map by one saved with `save`; raises `MapFileError` on a bad file."""
@@ -235,6 +278,34 @@ class Mapper:
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
             raise MapFileError(f"{path}: not a readable map file ({exc})") from None
         self._restore(path, arrays)
+
+    def _checked_classic_layer(self, path: Path, a: dict[str, np.ndarray]
+                               ) -> tuple[torch.Tensor, np.ndarray, np.ndarray] | None:
+        """The file's classic layer (`classic_blend_layer: separate`) as (coordinates, values,
+        weights), checked; None where the file has none (a map of a mapper without the layer:
+        the layer starts empty). A mapper without the layer ignores a file's."""
+        keys = ("classic_block_coords", "classic_values", "classic_weights")
+        present = [k for k in keys if k in a]
+        if not present:
+            return None
+        if len(present) != len(keys):
+            raise MapFileError(f"{path}: an incomplete classic layer (has {', '.join(present)})")
+        n = a["classic_block_coords"].shape[0] if a["classic_block_coords"].ndim == 2 else -1
+        v = self.config.map.voxels_per_block
+        for key, shape, kinds in (("classic_block_coords", (n, 3), "iu"), ("classic_values", (n, v), "f"),
+                                  ("classic_weights", (n, v), "f")):
+            if a[key].shape != shape or a[key].dtype.kind not in kinds:
+                raise MapFileError(f"{path}: {key} has shape {a[key].shape} and dtype {a[key].dtype}, expected {shape}")
+        if n > self.config.map.max_blocks:
+            raise MapFileError(f"{path}: the classic layer's {n} blocks exceed the memory budget")
+        if not (np.isfinite(a["classic_values"]).all() and np.isfinite(a["classic_weights"]).all()):
+            raise MapFileError(f"{path}: the classic layer's values or weights are not finite")
+        if n and a["classic_weights"].min() < 0:
+            raise MapFileError(f"{path}: negative weights in the classic layer")
+        coords = torch.from_numpy(a["classic_block_coords"].astype(np.int64)).to(self.map.compute_device)
+        if torch.unique(pack_block_keys(coords)).shape[0] != n:
+            raise MapFileError(f"{path}: duplicate block coordinates in the classic layer")
+        return coords, a["classic_values"], a["classic_weights"]
 
     def _restore(self, path: Path, a: dict[str, np.ndarray]) -> None:
         cfg = self.config.map
@@ -281,10 +352,11 @@ class Mapper:
             bad = np.setdiff1d(np.unique(a["labels"]), known)
             raise MapFileError(f"{path}: labels {bad[:5].tolist()} are not in the label map (ids {known.min()}.."
                                f"{known.max()})")
-        self.reset()
         coords = torch.from_numpy(a["block_coords"].astype(np.int64)).to(self.map.compute_device)
         if torch.unique(pack_block_keys(coords)).shape[0] != n:
             raise MapFileError(f"{path}: duplicate block coordinates")
+        classic = self._checked_classic_layer(path, a)
+        self.reset()  # only now: a bad file leaves the map as it was
         alloc = self.map.allocate(coords, torch.zeros(3))
         m, idx = self.map, alloc.slots.to(self.map.storage_device)
         m.values.index_copy_(0, idx, torch.from_numpy(a["values"]).to(m.values.dtype).to(m.storage_device))
@@ -293,4 +365,11 @@ class Mapper:
         m.scores.index_copy_(0, idx, torch.from_numpy(a["scores"]).to(m.scores.dtype).to(m.storage_device))
         m.colors.index_copy_(0, idx, torch.from_numpy(a["colors"]).to(torch.uint8).to(m.storage_device))
         m.mark_all_changed()  # allocation leaves blocks clean: the loaded ones all need meshing
+        if classic is not None and self.classic_layer is not None:
+            c_coords, c_values, c_weights = classic
+            c = self.classic_layer.map
+            c_idx = c.allocate(c_coords, torch.zeros(3)).slots.to(c.storage_device)
+            c.values.index_copy_(0, c_idx, torch.from_numpy(c_values).to(c.values.dtype).to(c.storage_device))
+            c.weights.index_copy_(0, c_idx, torch.from_numpy(c_weights).to(torch.float32).to(c.storage_device))
+            c.take_changed_blocks()
         self.n_frames = int(a.get("n_frames", 0))

@@ -9,6 +9,7 @@ only where all 8 corners are observed with weight >= the outlier threshold.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -17,6 +18,9 @@ from skimage.measure import marching_cubes
 from jointfusion_ros.core.block_map import BlockMap, pack_block_keys, unpack_block_keys
 from jointfusion_ros.core.config import MeshConfig
 from jointfusion_ros.core.labels import LabelMap
+
+if TYPE_CHECKING:
+    from jointfusion_ros.core.classic_layer import ClassicLayer
 
 ChunkKey = tuple[int, int, int]
 _CHUNK_BATCH = 64
@@ -146,10 +150,13 @@ def majority_vote(labels: np.ndarray, valid: np.ndarray, radius: int) -> np.ndar
 
 
 class ChunkMesher:
-    """Meshes chunks of a `BlockMap`."""
+    """Meshes chunks of a `BlockMap` (blended with a `ClassicLayer`'s values and weights where
+    `classic` is given)."""
 
-    def __init__(self, block_map: BlockMap, config: MeshConfig, label_map: LabelMap) -> None:
+    def __init__(self, block_map: BlockMap, config: MeshConfig, label_map: LabelMap,
+                 classic: ClassicLayer | None = None) -> None:
         self.map = block_map
+        self.classic = classic
         self.config = config
         self.label_map = label_map
         self._palette = label_map.palette()
@@ -216,20 +223,32 @@ class ChunkMesher:
         flat = (base[:, rel_of] + local_of).reshape(-1)
         k = len(chunks)
 
-        def take(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> np.ndarray:
+        def take_t(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> torch.Tensor:
             data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, flat)
             if dtype is not None:
                 data = data.to(dtype)
-            data.masked_fill_(missing.reshape((-1,) + (1,) * (data.ndim - 1)), fill)
+            return data.masked_fill_(missing.reshape((-1,) + (1,) * (data.ndim - 1)), fill)
+
+        def take(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> np.ndarray:
+            data = take_t(t, fill, dtype)
             return data.cpu().numpy().reshape((k, c, c, c) + tuple(data.shape[1:]))
 
         trunc = self.map.config.truncation_m
-        values = take(self.map.values, trunc, torch.float32)
+        values_t, weights_t = take_t(self.map.values, trunc, torch.float32), take_t(self.map.weights, 0.0)
+        if self.classic is not None:  # the blend, on the learned map's blocks only
+            cv, cw = self.classic.read(coords)  # (k * n**3, B^3), in the order of `slots`
+            nv = self.map.config.voxels_per_block
+            rows = torch.arange(k * n**3, dtype=torch.int64, device=cv.device).reshape(k, n**3) * nv
+            at = (rows[:, rel_of.to(cv.device)] + local_of.to(cv.device)).reshape(-1)
+            cv, cw = cv.reshape(-1)[at].to(values_t.device), cw.reshape(-1)[at].to(values_t.device)
+            cw = cw.masked_fill(missing, 0.0)
+            values_t, weights_t = self.classic.blend_voxels(values_t, weights_t, cv, cw)
+        values = values_t.cpu().numpy().reshape(k, c, c, c)
         # a voxel exactly on the surface (projective fusion of axis-aligned planes gives exact
         # zeros) counts as outside: otherwise a zero layer on a chunk face is a crossing for
         # neither chunk and the surface there is lost
         values[values == 0.0] = 1e-6 * trunc
-        weights = take(self.map.weights, 0.0)
+        weights = weights_t.cpu().numpy().reshape(k, c, c, c)
         labels = take(self.map.labels, 0)
         scores = take(self.map.scores, 0.0)
         colors = take(self.map.colors, 0)

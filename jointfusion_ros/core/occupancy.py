@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from jointfusion_ros.core.block_map import BlockMap
+
+if TYPE_CHECKING:
+    from jointfusion_ros.core.classic_layer import ClassicLayer
 
 OCCUPIED = 100
 FREE = 0
@@ -39,8 +43,10 @@ class OccupancySnapshot:
     z_max_m: float
 
 
-def occupancy_snapshot(block_map: BlockMap, z_min_m: float, z_max_m: float) -> OccupancySnapshot:
-    """Copy the blocks that reach into [z_min_m, z_max_m] (fast; the part that reads the map)."""
+def occupancy_snapshot(block_map: BlockMap, z_min_m: float, z_max_m: float,
+                       classic: ClassicLayer | None = None) -> OccupancySnapshot:
+    """Copy the blocks that reach into [z_min_m, z_max_m] (fast; the part that reads the map),
+    blended with the `classic` layer where one is given (`Mapper.classic_layer`)."""
     if not z_max_m > z_min_m:
         raise ValueError(f"need z_max_m > z_min_m, got {z_min_m}..{z_max_m}")
     cfg = block_map.config
@@ -54,18 +60,21 @@ def occupancy_snapshot(block_map: BlockMap, z_min_m: float, z_max_m: float) -> O
     idx = slots.to(block_map.storage_device)
     values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
     weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    if classic is not None:
+        values, weights = (t.reshape(n, b, b, b) for t in classic.blend(coords, values.reshape(n, -1),
+                                                                         weights.reshape(n, -1)))
     return OccupancySnapshot(coords, values, weights, vs, z_min_m, z_max_m)
 
 
 def occupancy_grid(block_map: BlockMap, resolution_m: float, z_min_m: float, z_max_m: float,
-                   min_weight: float) -> OccupancyGrid2D:
+                   min_weight: float, classic: ClassicLayer | None = None) -> OccupancyGrid2D:
     """Project observed voxels with centres in [z_min_m, z_max_m] onto the xy plane.
 
     A voxel is occupied when its TSDF value is at most half a voxel (at or inside a surface) and
     free when larger; a cell is occupied if any of its voxels is, free if it has only free
     voxels, unknown otherwise. Only voxels with weight >= `min_weight` count.
     """
-    return occupancy_grid_from(occupancy_snapshot(block_map, z_min_m, z_max_m), resolution_m, min_weight)
+    return occupancy_grid_from(occupancy_snapshot(block_map, z_min_m, z_max_m, classic), resolution_m, min_weight)
 
 
 def occupancy_grid_from(snap: OccupancySnapshot, resolution_m: float, min_weight: float) -> OccupancyGrid2D:

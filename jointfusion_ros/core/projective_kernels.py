@@ -100,23 +100,25 @@ def pixel_of(pc: wp.vec3, fx: float, fy: float, cx: float, cy: float, skew: floa
 
 
 @wp.func
-def fuse_voxel(idx: int, pix: int, observation: float, near: bool, max_weight: float, values: wp.array(dtype=Any),
+def fuse_voxel(idx: int, pix: int, observation: float, obs_weight: float, near: bool, max_weight: float,
+               values: wp.array(dtype=Any),
                weights: wp.array(dtype=wp.float32), has_color: int, rgb: wp.array(dtype=wp.uint8),
                colors: wp.array(dtype=wp.uint8), has_labels: int, pixel_key: wp.array(dtype=wp.int64),
                labels: wp.array(dtype=wp.int16), scores: wp.array(dtype=Any), vote: int, score_max: float,
                min_weight: float, near_m: float) -> int:
     """A projective update of voxel `idx` from pixel `pix`: the running average of `observation`
-    with weight 1, colour and the label rule where `near`; 1 where it matters for the mesh
-    (`mesh_relevant`)."""
+    with weight `obs_weight` (1 but for the classic share of a blend, `IntegratorConfig.classic_blend`;
+    `1.0 * x` is `x`, so weight 1 keeps the bits), colour and the label rule where `near`; 1
+    where it matters for the mesh (`mesh_relevant`)."""
     w_old = weights[idx]
     v_old = float(values[idx])
-    w_new = w_old + 1.0
+    w_new = w_old + obs_weight
     other = int(0)
     if has_color == 1 and near:
-        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + float(rgb[pix * 3])) / w_new)
-        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + float(rgb[pix * 3 + 1])) / w_new)
-        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + float(rgb[pix * 3 + 2])) / w_new)
-    values[idx] = values.dtype((w_old * v_old + observation) / w_new)
+        for c in range(3):
+            other += store_color(colors, idx * 3 + c,
+                                 (w_old * float(colors[idx * 3 + c]) + obs_weight * float(rgb[pix * 3 + c])) / w_new)
+    values[idx] = values.dtype((w_old * v_old + obs_weight * observation) / w_new)
     weights[idx] = wp.min(w_new, max_weight)
     if has_labels == 1 and near:
         key = pixel_key[pix]
@@ -137,7 +139,7 @@ def line_start(q0: wp.vec3i, R_C_W: wp.mat33, voxel_size_m: float, origin_frac_m
 @wp.func
 def projective_voxel(pc: wp.vec3, idx: int, fx: float, fy: float,
                      cx: float, cy: float, skew: float, width: int, height: int, depth: wp.array(dtype=wp.float32),
-                     min_depth_m: float, max_depth_m: float, truncation_m: float, band_m: float,
+                     min_depth_m: float, max_depth_m: float, truncation_m: float, band_m: float, obs_weight: float,
                      max_weight: float, values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
                      has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
                      has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
@@ -151,8 +153,8 @@ def projective_voxel(pc: wp.vec3, idx: int, fx: float, fy: float,
         if d >= min_depth_m and d <= max_depth_m:
             sdf = d - pc[2]
             if sdf >= -truncation_m:
-                return fuse_voxel(idx, pix, wp.min(sdf, truncation_m), wp.abs(sdf) <= band_m, max_weight, values,
-                                  weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores, vote,
+                return fuse_voxel(idx, pix, wp.min(sdf, truncation_m), obs_weight, wp.abs(sdf) <= band_m, max_weight,
+                                  values, weights, has_color, rgb, colors, has_labels, pixel_key, labels, scores, vote,
                                   score_max, min_weight, near_m)
     return 0
 
@@ -163,7 +165,7 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                          R_C_W: wp.mat33, fx: float, fy: float, cx: float, cy: float, skew: float,
                          width: int, height: int, depth: wp.array(dtype=wp.float32),
                          min_depth_m: float, max_depth_m: float,
-                         voxel_size_m: float, truncation_m: float, band_m: float, max_weight: float,
+                         voxel_size_m: float, truncation_m: float, band_m: float, obs_weight: float, max_weight: float,
                          values: wp.array(dtype=Any), weights: wp.array(dtype=wp.float32),
                          has_color: int, rgb: wp.array(dtype=wp.uint8), colors: wp.array(dtype=wp.uint8),
                          has_labels: int, pixel_key: wp.array(dtype=wp.int64), labels: wp.array(dtype=wp.int16),
@@ -171,7 +173,7 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                          min_weight: float, near_m: float, row_changed: wp.array(dtype=wp.int32)):
     """Voxel-projective TSDF fusion (Curless-Levoy / KinectFusion): every voxel of the frame's
     blocks is projected to its nearest pixel and updated with `clamp(d(u, v) - z, max=trunc)`,
-    weight 1; voxels more than `truncation_m` behind the surface are left alone. Colour and the
+    weight `obs_weight`; voxels more than `truncation_m` behind the surface are left alone. Colour and the
     label rule apply where |sdf| <= `band_m`; `row_changed` as in `apply_accumulators`.
 
     A thread that takes a whole block (the CPU) walks it in three nested loops, without the
@@ -194,8 +196,9 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                 for k in range(block_size):
                     changed = changed | projective_voxel(
                         start + float(k) * dline, slot_base + line + k, fx, fy, cx, cy, skew, width, height, depth,
-                        min_depth_m, max_depth_m, truncation_m, band_m, max_weight, values, weights, has_color, rgb,
-                        colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight, near_m)
+                        min_depth_m, max_depth_m, truncation_m, band_m, obs_weight, max_weight, values, weights,
+                        has_color, rgb, colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight,
+                        near_m)
     else:
         for k in range(per_thread):
             a = first + k
@@ -205,8 +208,8 @@ def integrate_projective(first_item: int, n_items: int, per_thread: int, block_s
                 start = line_start(corner + wp.vec3i(ijk[0], ijk[1], 0), R_C_W, voxel_size_m, origin_frac_m)
                 changed = changed | projective_voxel(
                     start + float(ijk[2]) * dline, slot_base + local, fx, fy, cx, cy, skew, width, height, depth,
-                    min_depth_m, max_depth_m, truncation_m, band_m, max_weight, values, weights, has_color, rgb,
-                    colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight, near_m)
+                    min_depth_m, max_depth_m, truncation_m, band_m, obs_weight, max_weight, values, weights,
+                    has_color, rgb, colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight, near_m)
     if changed == 1:
         row_changed[row] = 1
 
@@ -237,7 +240,7 @@ def profile_voxel(ijk: wp.vec3i, pc: wp.vec3, idx: int, fx: float, fy: float, cx
                 j = wp.min(int(wp.floor(t)), n_obs - 2)
                 fr = t - float(j)
                 o = obs[ray * n_obs + j] * (1.0 - fr) + obs[ray * n_obs + j + 1] * fr
-                return fuse_voxel(idx, pix, o, wp.abs(along) <= band_vox, max_weight, values, weights, has_color,
+                return fuse_voxel(idx, pix, o, 1.0, wp.abs(along) <= band_vox, max_weight, values, weights, has_color,
                                   rgb, colors, has_labels, pixel_key, labels, scores, vote, score_max, min_weight,
                                   near_m)
     return 0

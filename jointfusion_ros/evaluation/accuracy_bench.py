@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from jointfusion_ros.core.config import (LABEL_UPDATES, SPLAT_WEIGHTS, IntegratorConfig, MapConfig, MapperConfig,
-                                         MeshConfig)
+from jointfusion_ros.core.config import (BLEND_LAYERS, LABEL_UPDATES, SPLAT_WEIGHTS, IntegratorConfig, MapConfig,
+                                         MapperConfig, MeshConfig)
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.data.analytic import pinhole
@@ -57,13 +57,31 @@ class Method:
     checkpoint: str | None = None
     label_update: str = "max"  # IntegratorConfig.label_update
     splat_weight: str = IntegratorConfig.splat_weight
+    classic_blend: float = IntegratorConfig.classic_blend
+    classic_blend_layer: str = IntegratorConfig.classic_blend_layer
+    classic_blend_cap: float = IntegratorConfig.classic_blend_cap
 
     @staticmethod
     def parse(text: str) -> "Method":
-        """`NAME[+gt|+net][/max|/vote][:unit|:frame|:density|:projective][@WEIGHTS]` (the suffix
-        is `IntegratorConfig.splat_weight`, its default where absent), e.g. `tsdf+net/vote`, `v1+net:projective` or
-        `v1@runs/v1/fusion_v1.safetensors`."""
+        """`NAME[+gt|+net][/max|/vote][:unit|:frame|:density|:projective][~SHARE[=LAYER][^CAP]][@WEIGHTS]`
+        (the `:` suffix is `IntegratorConfig.splat_weight`; `~`, `=` and `^` its `classic_blend`,
+        `classic_blend_layer` and `classic_blend_cap`, for learned fusion; their defaults where
+        absent; a shared layer ignores the cap), e.g. `tsdf+net/vote`, `v1+net:projective`,
+        `v1~0.125^1`, `v1~0.125=shared`, `v1~0` (no blend) or `v1@runs/v1/fusion_v1.safetensors`."""
         name, _, ckpt = text.partition("@")
+        name, tilde, share = name.partition("~")
+        share, hat, cap = share.partition("^")
+        share, _, layer = share.partition("=")
+        blend, layer = IntegratorConfig.classic_blend, layer or IntegratorConfig.classic_blend_layer
+        cap_m = IntegratorConfig.classic_blend_cap
+        if tilde:
+            try:
+                blend, cap_m = float(share), float(cap) if hat else cap_m
+                IntegratorConfig(classic_blend=blend, classic_blend_layer=layer, classic_blend_cap=cap_m)
+            except ValueError:
+                raise ValueError(f"bad method {text!r}: ~SHARE[=LAYER][^CAP] is a classic_blend share in [0, 100], "
+                                 f"a classic_blend_layer ({' or '.join(BLEND_LAYERS)}) and a classic_blend_cap "
+                                 ">= 0") from None
         name, _, splat = name.partition(":")
         name, _, rule = name.partition("/")
         fusion, _, sem = name.partition("+")
@@ -74,11 +92,14 @@ class Method:
         if fusion == "open3d" and (sem or rule or ckpt or splat):
             raise ValueError(f"bad method {text!r}: open3d (the peer) fuses geometry only: no semantics, rule, splat "
                              "weights or network weights")
+        if tilde and fusion not in ("v1", "v2", "v3"):
+            raise ValueError(f"bad method {text!r}: ~SHARE blends classic into learned fusion (v1, v2, v3)")
         if fusion in ("tsdf", "splat") and ckpt:
             raise ValueError(f"bad method {text!r}: classic fusion has no weights")
         if fusion == "tsdf" and splat:
             raise ValueError(f"bad method {text!r}: projective classic fusion does not splat")
-        return Method(fusion, sem or "none", ckpt or None, rule or "max", splat or IntegratorConfig.splat_weight)
+        return Method(fusion, sem or "none", ckpt or None, rule or "max", splat or IntegratorConfig.splat_weight, blend,
+                      layer, cap_m)
 
     @property
     def label(self) -> str:
@@ -88,6 +109,12 @@ class Method:
         if self.splat_weight != IntegratorConfig.splat_weight:
             s += {"unit": " (unit splat weights)", "frame": " (frame splat weights)", "density": " (density splat weights)",
                   "projective": " (per-voxel integration)"}[self.splat_weight]
+        if (self.classic_blend, self.classic_blend_layer, self.classic_blend_cap) != (
+                IntegratorConfig.classic_blend, IntegratorConfig.classic_blend_layer, IntegratorConfig.classic_blend_cap):
+            layer = self.classic_blend_layer
+            layer = "" if layer == IntegratorConfig.classic_blend_layer else f", {layer}"
+            cap = f", cap {self.classic_blend_cap:g}" if self.classic_blend_cap and layer == "" else ""
+            s += f" (classic blend {self.classic_blend:g}{layer}{cap})" if self.classic_blend else " (no classic blend)"
         return s + (f" ({Path(self.checkpoint).name})" if self.checkpoint else "")
 
 
@@ -150,7 +177,8 @@ def render_frames(seed: int, n_frames: int, size: int, noise: str, family: str =
     return TestScene(scene, frames, clean)
 
 
-def _config(method: Method, settings: BenchSettings, min_weight: float) -> MapperConfig:
+def bench_config(method: Method, settings: BenchSettings, min_weight: float) -> MapperConfig:
+    """The mapper configuration of one method of the table."""
     if method.fusion == "open3d":
         raise ValueError("open3d is not one of our mappers")
     classic = "ray_splat" if method.fusion == "splat" else IntegratorConfig.classic_mode
@@ -158,7 +186,10 @@ def _config(method: Method, settings: BenchSettings, min_weight: float) -> Mappe
                         integrator=IntegratorConfig(fusion="tsdf" if method.fusion == "splat" else method.fusion,
                                                     classic_mode=classic, max_depth_m=settings.max_depth_m,
                                                     label_update=method.label_update,
-                                                    splat_weight=method.splat_weight),
+                                                    splat_weight=method.splat_weight,
+                                                    classic_blend=method.classic_blend,
+                                                    classic_blend_layer=method.classic_blend_layer,
+                                                    classic_blend_cap=method.classic_blend_cap),
                         mesh=MeshConfig(min_weight=min_weight))
 
 
@@ -171,7 +202,7 @@ def _open3d(settings: BenchSettings) -> Open3dFusion:
 def _mapper(method: Method, settings: BenchSettings, min_weight: float, label_map) -> Mapper:  # noqa: ANN001
     # frames with labels (ground truth, or segmented beforehand) are what `semantics: topic` feeds
     semantics = "none" if method.semantics == "none" else "topic"
-    return build_pipeline(_config(method, settings, min_weight), label_map, method.checkpoint, semantics).mapper
+    return build_pipeline(bench_config(method, settings, min_weight), label_map, method.checkpoint, semantics).mapper
 
 
 def _strip_labels(f: Frame) -> Frame:
@@ -200,7 +231,7 @@ def method_parameters(method: Method, device: str = "cpu") -> int:
     """Trainable parameters of the method's network (0 for classic fusion)."""
     if method.fusion == "open3d":
         return 0
-    fusion = make_fusion(_config(method, BenchSettings(device=device), 2.0), method.checkpoint)
+    fusion = make_fusion(bench_config(method, BenchSettings(device=device), 2.0), method.checkpoint)
     net = getattr(fusion, "net", None)
     return count_parameters(net) if net is not None else 0
 

@@ -31,8 +31,9 @@ from jointfusion_ros.evaluation.open3d_peer import Open3dFusion
 from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.resources import load_label_map
 
-STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "total_ms")
-MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate", "extract+per_voxel")
+STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "blend_ms", "total_ms")
+MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate", "extract+per_voxel",
+         "extract+integrate+blend")
 BENCH_WINDOW = 9  # samples per ray extracted and integrated by the stand-in network: the shipped v1's 9 of 9
 
 
@@ -110,7 +111,10 @@ def _mapper(mode: str, kernels: str, s: IntegrateBenchSettings) -> Mapper:
                           integrator=IntegratorConfig(classic_mode=classic, classic_min_support=support, kernels=kernels,
                                                       max_depth_m=s.max_depth_m,
                                                       splat_weight="projective" if mode == "extract+per_voxel"
-                                                      else IntegratorConfig.splat_weight),
+                                                      else IntegratorConfig.splat_weight,
+                                                      # the default classic blend in its mode only
+                                                      classic_blend=IntegratorConfig.classic_blend
+                                                      if mode.endswith("+blend") else 0.0),
                           mesh=MeshConfig(min_weight=s.min_weight))
     fusion = None
     if mode.startswith("extract+"):
@@ -193,14 +197,15 @@ def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
     lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
              f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
              "F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
-             "| input | mode | prepare | allocate | extract | fuse | integrate | total ms | fps | speed vs Open3D | "
-             "F@1cm | F@2cm | P@1cm | R@1cm |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| input | mode | prepare | allocate | extract | fuse | integrate | blend | total ms | fps | "
+             "speed vs Open3D | F@1cm | F@2cm | P@1cm | R@1cm |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r.stage_ms
         ratio = f"{peer[r.size].stage_ms['total_ms'] / m['total_ms']:.2f}" if r.size in peer and m["total_ms"] else "-"
         f = (f"{r.fscore[0]:.1f} | {r.fscore[1]:.1f} | {r.precision[0]:.1f} | {r.recall[0]:.1f}" if r.fscore
              else "- | - | - | -")
         lines.append(f"| {r.size} | {r.mode} | {m['prepare_ms']:.1f} | {m['allocate_ms']:.1f} | {m['extract_ms']:.1f} | "
-                     f"{m['fuse_ms']:.1f} | {m['integrate_ms']:.1f} | {m['total_ms']:.1f} | {r.fps:.1f} | {ratio} | {f} |")
+                     f"{m['fuse_ms']:.1f} | {m['integrate_ms']:.1f} | {m['blend_ms']:.1f} | {m['total_ms']:.1f} | "
+                     f"{r.fps:.1f} | {ratio} | {f} |")
     return "\n".join(lines)

@@ -52,8 +52,8 @@ MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durabili
 
 
 # a frame's stages in the diagnostics (`stage_ms_<name>`, medians): segmenting, waiting for the
-# mapper lock, then `StageTimings`
-STAGES = ("label", "lock_wait", "prepare", "allocate", "extract", "fuse", "integrate")
+# mapper lock, then `StageTimings` (`blend`: the classic pass of `classic_blend`, 0 without one)
+STAGES = ("label", "lock_wait", "prepare", "allocate", "extract", "fuse", "integrate", "blend")
 LOSSLESS_QUEUE = 1000  # synchroniser buffers with queue_policy all [messages per input]
 
 
@@ -294,7 +294,7 @@ class MapperNode(Node):
                 done = time.monotonic()
                 t = result.timings
                 self.stage_ms.append((item.label_s * 1000.0, self.pipeline.last_lock_wait_ms, t.prepare_ms,
-                                      t.allocate_ms, t.extract_ms, t.fuse_ms, t.integrate_ms))
+                                      t.allocate_ms, t.extract_ms, t.fuse_ms, t.integrate_ms, t.blend_ms))
                 # the pipeline's pace: its slower stage
                 self.frame_times.append(max(done - t0, item.label_s))
                 self.latencies_ms.append((done - item.received) * 1000.0)
@@ -352,7 +352,8 @@ class MapperNode(Node):
         with self.lock:  # a copy of the band's blocks; the grid is computed outside the lock
             if self.mapper.n_frames == 0:
                 return
-            snap = occupancy_snapshot(self.mapper.map, self.p.occupancy_z_min_m - oz, self.p.occupancy_z_max_m - oz)
+            snap = occupancy_snapshot(self.mapper.map, self.p.occupancy_z_min_m - oz, self.p.occupancy_z_max_m - oz,
+                                      self.mapper.classic_layer)
             min_weight = self.mapper.config.mesh.min_weight
         grid = occupancy_grid_from(snap, self.p.occupancy_resolution_m, min_weight)
         if grid.cells.size:
@@ -373,7 +374,7 @@ class MapperNode(Node):
             "latency_ms_median": f"{statistics.median(self.latencies_ms):.1f}" if self.latencies_ms else "nan",
             "frames_dropped": sum(drops.values()),
             "blocks_allocated": self.mapper.map.n_blocks,
-            "map_bytes": self.mapper.map.storage_bytes,
+            "map_bytes": self.mapper.storage_bytes,
             "queue_length": len(self.work) + len(self.labelled),
             "mesh_backlog_chunks": self.mapper.mesh.backlog,
         }

@@ -79,6 +79,16 @@ class NodeParams:
           "frames for any camera) | unit (each sample splats weight 1, the paper) | density (weights scaled by (z / (f voxel))^2 so a frame adds about 1 "
           "per observed voxel) | projective (no splat: each voxel takes its pixel's ray observation at its place "
           "along the ray, weight 1)", True)
+    classic_blend: float = _param(0.25, "learned fusion: after each learned frame the same depth is fused again by "
+          "projective classic fusion (geometry only), each voxel observation of this weight, so every voxel averages "
+          "the network's observations (about 1 a frame) with the depth's own; 0 = off; classic fusion ignores it",
+          True)
+    classic_blend_layer: str = _param("separate", "classic_blend: separate (a classic layer of its own, blended "
+          "into meshes, points and the occupancy grid when read: the network reads only its own observations; twice "
+          "the map memory) | shared (into the learned map: the network reads the blend)", True)
+    classic_blend_cap: float = _param(1.0, "classic_blend_layer separate only: a voxel's classic share (classic_blend "
+          "times its classic weight) is at most this, so where the network has observed a voxel many times its own "
+          "observations decide; 0 = no cap", True)
     label_map: str = _param("scannet20", "label map name (config/labels/NAME.yaml) or path", True)
     # meshing and outputs
     min_weight: float = _param(2.0, "outlier filter: voxels with less accumulated weight are not meshed")
@@ -175,6 +185,9 @@ def mapper_config_from(values: dict[str, Any]) -> MapperConfig:
             label_update=str(v["label_update"]),
             label_score_max=float(v["label_score_max"]),
             splat_weight=str(v["splat_weight"]),
+            classic_blend=float(v["classic_blend"]),
+            classic_blend_layer=str(v["classic_blend_layer"]),
+            classic_blend_cap=float(v["classic_blend_cap"]),
         ),
         mesh=MeshConfig(
             min_weight=float(v["min_weight"]),

@@ -259,7 +259,9 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
     # 4^3 blocks: the same voxels, but far less copying per frame for the sparse rays of small images
     mcfg = MapConfig(voxel_size_m=config.voxel_size_m, truncation_m=config.net.truncation_m, device=device,
                      block_size=4, max_blocks=1_000_000)
-    icfg = IntegratorConfig(fusion=config.net.variant, kernels=config.kernels, splat_weight=config.splat_weight)
+    # the network learns from its own map: no classic layer (it would only cost time)
+    icfg = IntegratorConfig(fusion=config.net.variant, kernels=config.kernels, splat_weight=config.splat_weight,
+                            classic_blend=0.0)
     fusion = _TrainingFusion(forward, config.net.n_samples, config.net.n_tail)
     mapper = Mapper(MapperConfig(map=mcfg, integrator=icfg), load_label_map(), fusion=fusion)
     # the data stream depends on (seed, rank, step): a resumed run continues with fresh scenes

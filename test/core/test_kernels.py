@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from jointfusion_ros.core import Frame, IntegratorConfig, MapConfig, Mapper, MapperConfig
-from jointfusion_ros.core.fusion import NetworkFusion, ProjectiveSdfNet
+from jointfusion_ros.core.fusion import ClassicFusion, NetworkFusion, ProjectiveSdfNet
 from jointfusion_ros.data import analytic
 from jointfusion_ros.resources import load_label_map
 
@@ -52,12 +52,14 @@ class _ConfidentSdfNet(ProjectiveSdfNet):
 
 
 def _mapper(kernels, mode="projective", learned=False, label_update="max", dtype="float16", max_blocks=400_000,
-            threads=2, block_size=8, voxel=0.02, splat_weight="unit", confident=False, const=None):
+            threads=2, block_size=8, voxel=0.02, splat_weight="unit", confident=False, const=None, blend=0.0,
+            layer="shared"):
     cfg = MapperConfig(map=MapConfig(voxel_size_m=voxel, truncation_m=4 * voxel, block_size=block_size,
                                      storage_dtype=dtype, max_blocks=max_blocks),
                        integrator=IntegratorConfig(kernels=kernels, classic_mode=mode, label_update=label_update,
                                                    kernel_threads=threads, label_score_max=1.5,
-                                                   splat_weight=splat_weight))
+                                                   splat_weight=splat_weight, classic_blend=blend,
+                                                   classic_blend_layer=layer, classic_blend_cap=0.0))
     fusion = None
     if learned:
         net = _ConfidentSdfNet(9, voxel, 4 * voxel, const) if confident else ProjectiveSdfNet(9, voxel, 4 * voxel)
@@ -314,6 +316,73 @@ def test_extraction_reads_what_integration_wrote():
         # the kernel sums the 8 corners in order, torch's reduction in its own: float32 rounding
         assert torch.allclose(ve, vw, atol=1e-6) and torch.allclose(we, ww, atol=1e-5)
     assert float(seen["warp"][-1][1].max()) > 1.0  # later frames read earlier ones
+
+
+@pytest.mark.parametrize("label_update", ["max", "vote"])
+def test_a_classic_blend_is_bit_identical_to_the_eager_reference_and_leaves_labels_alone(label_update):
+    """`classic_blend`: the projective pass of weight 0.25 after each learned frame, kernels
+    against the eager reference; it changes geometry but not the labels, which stay the
+    network pass's (the label rule does not read weights)."""
+    frames = _frames()
+    eager, warp = _run_both(frames, learned=True, label_update=label_update, blend=0.25)
+    _assert_same_maps(eager, warp)
+    alone = _mapper("warp", learned=True, label_update=label_update)
+    for f in frames:
+        alone.integrate(f)
+    a_vox, b_vox = alone.map.all_voxels(), warp.map.all_voxels()
+    key_a = {tuple(c): i for i, c in enumerate(a_vox.coords.tolist())}
+    common = [(key_a[tuple(c)], j) for j, c in enumerate(b_vox.coords.tolist()) if tuple(c) in key_a]
+    ia, ib = (torch.tensor(x) for x in zip(*common))
+    assert torch.equal(a_vox.labels[ia], b_vox.labels[ib])
+    assert torch.equal(a_vox.scores[ia], b_vox.scores[ib])
+    observed = a_vox.weights[ia] > 0
+    assert int(observed.sum()) > 1000
+    assert float((b_vox.weights[ib] - a_vox.weights[ia])[observed].max()) > 0.2  # the classic share
+
+
+def test_one_blended_frame_is_the_weighted_average_of_both_maps():
+    """On an empty map one blended frame gives, per voxel, `(w_l v_l + a w_c v_c) / (w_l + a w_c)`
+    with weight `w_l + a w_c`: the learned map `l` and the classic map `c` of the same frame, the
+    post-hoc blend that `test/benchmarks/learned_classic_blend.py` measured (float32 storage)."""
+    frame = _frames(1)[0]
+    a = 0.125
+    maps = {}
+    for name, kw in {"l": {"learned": True}, "c": {}, "b": {"learned": True, "blend": a}}.items():
+        m = _mapper("warp", dtype="float32", **kw)
+        m.integrate(frame)
+        vox = m.map.all_voxels()
+        maps[name] = {tuple(c): (float(w), float(v)) for c, w, v in zip(vox.coords.tolist(), vox.weights, vox.values)
+                      if w > 0}
+    both = set(maps["l"]) & set(maps["c"])
+    assert len(both) > 1000 and len(set(maps["c"]) - set(maps["l"])) > 0
+    assert set(maps["b"]) == set(maps["l"]) | set(maps["c"])
+    for key, (w, v) in maps["b"].items():
+        wl, vl = maps["l"].get(key, (0.0, 0.0))
+        wc, vc = maps["c"].get(key, (0.0, 0.0))
+        assert w == pytest.approx(wl + a * wc, rel=1e-6)
+        assert v == pytest.approx((wl * vl + a * wc * vc) / (wl + a * wc), abs=1e-6)
+
+
+def test_a_classic_blend_is_timed_ignored_by_classic_fusion_and_checked():
+    frame = _frames(1)[0]
+    blended = _mapper("warp", learned=True, blend=0.5)
+    result = blended.integrate(frame)
+    assert result.timings.blend_ms > 0
+    assert result.timings.total_ms >= result.timings.blend_ms + result.timings.integrate_ms
+    assert _mapper("warp", learned=True).integrate(frame).timings.blend_ms == 0.0
+    classic = _mapper("warp", blend=0.5)  # classic fusion ignores the share: the classic map, bit for bit
+    assert classic.blend_fusion is None
+    classic.integrate(frame)
+    plain = _mapper("warp")
+    plain.integrate(frame)
+    _assert_same_maps(classic, plain)
+    for bad in (-0.1, float("nan"), 101.0):
+        with pytest.raises(ValueError, match="classic_blend"):
+            IntegratorConfig(classic_blend=bad)
+    with pytest.raises(ValueError, match="observation_weight"):
+        ClassicFusion(0.02, 0.08, 0.1, 0.04, observation_weight=0.0)
+    with pytest.raises(ValueError, match="projective mode only"):
+        ClassicFusion(0.02, 0.08, 0.1, 0.04, mode="ray_splat", observation_weight=0.5)
 
 
 def test_projective_fusion_of_a_frontal_plane_is_exact():

@@ -26,8 +26,17 @@ def test_method_strings():
     assert Method.parse("v1+net:density").label == "v1 + predicted semantics (density splat weights)"
     assert Method.parse("splat:frame") == Method("splat")  # the default splat weights
     assert Method.parse("v1+net:unit").label == "v1 + predicted semantics (unit splat weights)"
+    assert Method.parse("v1+gt~0.125") == Method("v1", "gt", classic_blend=0.125)
+    assert Method.parse("v1+gt~0.125").label == "v1 + GT semantics (classic blend 0.125, cap 1)"
+    assert Method.parse("v1~0").label == "v1 (no classic blend)" and Method.parse("v1").label == "v1"
+    assert Method.parse("v1~0.25=shared").label == "v1 (classic blend 0.25, shared)"
+    assert Method.parse("v1~0.25^1").classic_blend_cap == 1.0
+    assert Method.parse("v1~0.25^0").classic_blend_cap == 0.0
+    assert Method.parse("v2:unit~0.5=separate@/w.safetensors") == Method("v2", "none", "/w.safetensors", "max", "unit",
+                                                                         0.5, "separate")
     for bad in ("v4", "tsdf+net/median", "tsdf+pred", "open3d+gt", "open3d/vote", "splat@w.safetensors",
-                "tsdf:density", "open3d:unit", "v1:dense"):
+                "tsdf:density", "open3d:unit", "v1:dense", "tsdf~0.25", "open3d~1", "v1~", "v1~-1", "v1~nan",
+                "v1~x", "v1~0.5=both", "v1~0.5^-1"):
         with pytest.raises(ValueError, match="bad method"):
             Method.parse(bad)
 

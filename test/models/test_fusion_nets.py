@@ -172,7 +172,8 @@ def test_the_sample_window_travels_with_the_weights(tmp_path):
     save_fusion_net(path, net.eval())
     assert read_metadata(path)[0].n_tail == 15
     config = MapperConfig(map=MapConfig(voxel_size_m=0.02, truncation_m=0.2),
-                          integrator=IntegratorConfig(fusion="v1", classic_front_m=0.2, classic_back_m=0.08),
+                          integrator=IntegratorConfig(fusion="v1", classic_front_m=0.2, classic_back_m=0.08,
+                                                      classic_blend=0.0),  # the network's map alone
                           mesh=MeshConfig(min_weight=0.5))
     fusion = make_fusion(config, str(path))
     assert fusion.offsets_vox.tolist() == list(range(-10, 11)) and fusion.n_integrate == 15

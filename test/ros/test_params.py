@@ -26,12 +26,15 @@ def test_values_are_coerced_and_checked():
     assert params.voxel_size_m == 1.0 and isinstance(params.voxel_size_m, float)
     assert params.map_origin_m == (500_000.0, -20.0, 3.0)
     assert params.mapper_config().map.origin_m == (500_000.0, -20.0, 3.0)
+    blend = validate(coerce({"classic_blend": 1, "classic_blend_layer": "shared"})).mapper_config().integrator
+    assert blend.classic_blend == 1.0 and blend.classic_blend_layer == "shared"
     for bad, message in (({"map_origin_m": (1.0, 2.0)}, "list of 3 numbers"),
                          ({"map_origin_m": "here"}, "list of 3 numbers"),
                          ({"map_origin_m": (1.0, float("nan"), 0.0)}, "finite"),
                          ({"queue_size": 0}, "positive"), ({"input_qos": "fast"}, "one of"),
                          ({"voxel_size_m": "abc"}, "must be a float"), ({"device": "tpu"}, "cpu, cuda"),
-                         ({"truncation_m": 0.001}, "truncation_m")):
+                         ({"truncation_m": 0.001}, "truncation_m"), ({"classic_blend": -0.5}, "classic_blend"),
+                         ({"classic_blend_layer": "both"}, "classic_blend_layer")):
         with pytest.raises(ValueError, match=message):
             validate(coerce(bad))
     assert unknown_names(["voxel_sise_m", "map_origin_m"]) == ["voxel_sise_m (did you mean voxel_size_m?)"]
