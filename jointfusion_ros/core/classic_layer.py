@@ -9,9 +9,10 @@ voxel of the learned map's blocks
     v = (w_l v_l + b v_c) / (w_l + b),    w = w_l + b,    b = min(a w_c, cap),
 
 with (v_l, w_l) the learned map's value and weight, (v_c, w_c) the classic layer's, `a` the
-share (`classic_blend`) and `cap` its cap (`classic_blend_cap`; none by default). Voxels only the classic layer holds stay out, as in the post-hoc blend that
-`test/benchmarks/learned_classic_blend.py` measured. It costs a second map: about twice the
-memory, and the classic pass's time per frame.
+share (`classic_blend`, 0.25 by default) and `cap` its cap (`classic_blend_cap`, 1 by default;
+0 = none). Voxels only the classic layer holds stay out, as in the post-hoc blend that
+`test/benchmarks/learned_classic_blend.py` measures. It costs a second map (about twice the
+memory) and the classic pass's time per frame.
 """
 
 from __future__ import annotations
