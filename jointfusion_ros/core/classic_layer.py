@@ -24,7 +24,7 @@ import torch
 from jointfusion_ros.core.block_map import BlockMap
 from jointfusion_ros.core.config import MapperConfig
 from jointfusion_ros.core.frame import Frame, IntegrationResult
-from jointfusion_ros.core.fusion import ClassicFusion
+from jointfusion_ros.core.fusion import classic_fusion_of
 from jointfusion_ros.core.integrator import Integrator
 
 
@@ -72,8 +72,7 @@ class ClassicLayer:
         self.map = BlockMap(mcfg)
         self.map.dirty_min_weight = 0.0  # any change may move the blend: the learned map decides what to mesh
         self.integrator = Integrator(self.map, icfg)
-        self.fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
-                                    mode="projective", mark_step_vox=max(1, mcfg.block_size // 2))
+        self.fusion = classic_fusion_of(config, "projective")
 
     def integrate(self, frame: Frame) -> tuple[IntegrationResult, torch.Tensor]:
         """Fuse the frame's depth (labels and colour are the learned map's business).
@@ -82,8 +81,7 @@ class ClassicLayer:
             (result, changed): the pass's result and the (M, 3) coordinates of the blocks it
             changed (the learned map's blocks among them must be meshed again).
         """
-        depth_only = Frame(frame.depth_m, frame.K, frame.T_W_C, stamp_ns=frame.stamp_ns)
-        result = self.integrator.integrate(depth_only, self.fusion)
+        result = self.integrator.integrate(frame.depth_only(), self.fusion)
         changed, _ = self.map.take_changed_blocks()
         return result, changed
 

@@ -212,7 +212,6 @@ class IntegratorConfig:
             raise ValueError(f"classic_blend must be in [0, 100] (0 = off), got {self.classic_blend}")
         if not (0.0 <= self.classic_blend_cap < math.inf):
             raise ValueError(f"classic_blend_cap must be a number >= 0 (0 = none), got {self.classic_blend_cap}")
-
         if self.splat_weight not in SPLAT_WEIGHTS:
             raise ValueError(f"splat_weight must be one of {SPLAT_WEIGHTS}, got {self.splat_weight!r}")
         if self.fusion not in FUSION_MODES:

@@ -127,6 +127,14 @@ class Frame:
         object.__setattr__(frame, "depth_m", depth_m)
         return frame
 
+    def depth_only(self) -> Frame:
+        """This frame without colour, labels and confidence (the classic pass of a blend fuses
+        geometry only), without checking the rest again."""
+        frame = copy.copy(self)
+        for name in ("rgb", "labels", "confidence"):
+            object.__setattr__(frame, name, None)
+        return frame
+
 
 @dataclass(frozen=True)
 class FrameArrays:

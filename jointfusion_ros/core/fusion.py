@@ -14,7 +14,7 @@ from typing import Protocol
 
 import torch
 
-from jointfusion_ros.core.config import CLASSIC_MODES
+from jointfusion_ros.core.config import CLASSIC_MODES, MapperConfig
 
 
 @dataclass(frozen=True)
@@ -176,6 +176,17 @@ class ClassicFusion:
             raise ValueError("normal-corrected distances need incidence cosines")
         along = self._along.to(cos_incidence.device)
         return (along[None, :] * cos_incidence[:, None]).clamp(-self._truncation_m, self._truncation_m)
+
+
+def classic_fusion_of(config: MapperConfig, mode: str | None = None, observation_weight: float = 1.0
+                      ) -> ClassicFusion:
+    """The mapper's classic fusion from its `classic_*` settings: `mode` the configured
+    `classic_mode` where None, its blocks marked half a block apart (the mapper's choice, see
+    `ClassicFusion`), each projective observation of `observation_weight`."""
+    icfg, mcfg = config.integrator, config.map
+    return ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
+                         icfg.classic_distance, mode or icfg.classic_mode, mark_step_vox=max(1, mcfg.block_size // 2),
+                         observation_weight=observation_weight)
 
 
 class NetworkFusion:

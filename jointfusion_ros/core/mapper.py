@@ -15,7 +15,7 @@ from jointfusion_ros.core.classic_layer import ClassicLayer
 from jointfusion_ros.core.config import MapperConfig, MeshConfig
 from jointfusion_ros.core.export import atomic_write_bytes
 from jointfusion_ros.core.frame import Frame, IntegrationResult
-from jointfusion_ros.core.fusion import ClassicFusion, Fusion
+from jointfusion_ros.core.fusion import Fusion, classic_fusion_of
 from jointfusion_ros.core.integrator import Integrator
 from jointfusion_ros.core.labels import LabelMap
 from jointfusion_ros.core.mesh_layer import MeshJob, MeshLayer, MeshUpdate
@@ -58,9 +58,7 @@ class Mapper:
                 raise ValueError(
                     f"fusion {config.integrator.fusion!r} needs a network; pass fusion=NetworkFusion(...)"
                 )
-            icfg, mcfg = config.integrator, config.map
-            fusion = ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
-                                   icfg.classic_distance, icfg.classic_mode, mark_step_vox=max(1, mcfg.block_size // 2))
+            fusion = classic_fusion_of(config)
         self.config = config
         self.label_map = label_map
         self._far_warned = False
@@ -68,7 +66,8 @@ class Mapper:
         share = config.integrator.classic_blend
         blended = share > 0 and not fusion.projective and fusion.needs_extraction  # classic fusion ignores it
         separate = blended and config.integrator.classic_blend_layer == "separate"
-        self.blend_fusion = self._blend_fusion(config) if blended and not separate else None
+        # `shared`: the projective pass into the learned map, each observation of the share
+        self.blend_fusion = classic_fusion_of(config, "projective", share) if blended and not separate else None
         self.classic_layer = ClassicLayer(config, share) if separate else None
         self.map = BlockMap(config.map)
         self.map.dirty_min_weight = config.mesh.min_weight
@@ -142,8 +141,7 @@ class Mapper:
                 self.config.map.voxel_size_m)
         result = self.integrator.integrate(frame, self.fusion)
         if self.blend_fusion is not None:  # geometry only: labels and colour stay the network's
-            depth_only = dataclasses.replace(frame, rgb=None, labels=None, confidence=None)
-            result = result.with_blend(self.integrator.integrate(depth_only, self.blend_fusion))
+            result = result.with_blend(self.integrator.integrate(frame.depth_only(), self.blend_fusion))
         elif self.classic_layer is not None:
             blend, changed = self.classic_layer.integrate(frame)
             slots = self.map.lookup(changed)
@@ -151,15 +149,6 @@ class Mapper:
             result = result.with_blend(blend)
         self.n_frames += 1
         return result
-
-    @staticmethod
-    def _blend_fusion(config: MapperConfig) -> ClassicFusion:
-        """The projective classic pass of a learned-plus-classic blend into the learned map
-        (`classic_blend` with `classic_blend_layer: shared`)."""
-        icfg, mcfg = config.integrator, config.map
-        return ClassicFusion(mcfg.voxel_size_m, mcfg.truncation_m, icfg.classic_front_m, icfg.classic_back_m,
-                             mode="projective", mark_step_vox=max(1, mcfg.block_size // 2),
-                             observation_weight=icfg.classic_blend)
 
     @property
     def mesher(self) -> ChunkMesher:
@@ -302,10 +291,16 @@ class Mapper:
             raise MapFileError(f"{path}: the classic layer's values or weights are not finite")
         if n and a["classic_weights"].min() < 0:
             raise MapFileError(f"{path}: negative weights in the classic layer")
-        coords = torch.from_numpy(a["classic_block_coords"].astype(np.int64)).to(self.map.compute_device)
-        if torch.unique(pack_block_keys(coords)).shape[0] != n:
-            raise MapFileError(f"{path}: duplicate block coordinates in the classic layer")
+        coords = self._unique_block_coords(path, a["classic_block_coords"], " in the classic layer")
         return coords, a["classic_values"], a["classic_weights"]
+
+    def _unique_block_coords(self, path: Path, block_coords: np.ndarray, where: str = "") -> torch.Tensor:
+        """A map file's (n, 3) block coordinates as int64 on the compute device; MapFileError
+        where one repeats."""
+        coords = torch.from_numpy(block_coords.astype(np.int64)).to(self.map.compute_device)
+        if torch.unique(pack_block_keys(coords)).shape[0] != coords.shape[0]:
+            raise MapFileError(f"{path}: duplicate block coordinates{where}")
+        return coords
 
     def _restore(self, path: Path, a: dict[str, np.ndarray]) -> None:
         cfg = self.config.map
@@ -352,9 +347,7 @@ class Mapper:
             bad = np.setdiff1d(np.unique(a["labels"]), known)
             raise MapFileError(f"{path}: labels {bad[:5].tolist()} are not in the label map (ids {known.min()}.."
                                f"{known.max()})")
-        coords = torch.from_numpy(a["block_coords"].astype(np.int64)).to(self.map.compute_device)
-        if torch.unique(pack_block_keys(coords)).shape[0] != n:
-            raise MapFileError(f"{path}: duplicate block coordinates")
+        coords = self._unique_block_coords(path, a["block_coords"])
         classic = self._checked_classic_layer(path, a)
         self.reset()  # only now: a bad file leaves the map as it was
         alloc = self.map.allocate(coords, torch.zeros(3))

@@ -212,22 +212,27 @@ class ChunkMesher:
         rel = torch.tensor([[x, y, z] for x in range(n) for y in range(n) for z in range(n)],
                            dtype=torch.int64, device=dev)
         coords = (chunk_t[:, None, :] * cb + rel[None]).reshape(-1, 3)
-        slots = self.map.lookup(coords).reshape(len(chunks), n**3).to(self.map.storage_device)
+        k = len(chunks)
         # only the voxels a chunk's volume holds: its own blocks and one layer of its neighbours
         # (a third of the 27 blocks' voxels), gathered straight into volume order; every field
         # in its stored dtype (a float32 copy of labels and colours cost more than the gather),
         # voxels of missing blocks filled in place
         rel_of, local_of = self._index
-        missing = (slots < 0)[:, rel_of].reshape(-1)  # (k * c**3,)
-        base = slots.clamp_min(0) * self.map.config.voxels_per_block  # (k, n**3): per block, then per voxel
-        flat = (base[:, rel_of] + local_of).reshape(-1)
-        k = len(chunks)
 
-        def take_t(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> torch.Tensor:
-            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, flat)
+        def voxels_of(block_map: BlockMap) -> tuple[torch.Tensor, torch.Tensor]:
+            """The volumes' (k * c**3,) flat storage indices in `block_map` and where its block is missing."""
+            slots = block_map.lookup(coords).reshape(k, n**3).to(block_map.storage_device)
+            base = slots.clamp_min(0) * block_map.config.voxels_per_block  # (k, n**3): per block, then per voxel
+            return (base[:, rel_of] + local_of).reshape(-1), (slots < 0)[:, rel_of].reshape(-1)
+
+        flat, missing = voxels_of(self.map)
+
+        def take_t(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None, at: torch.Tensor = flat,
+                   gone: torch.Tensor = missing) -> torch.Tensor:
+            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, at)
             if dtype is not None:
                 data = data.to(dtype)
-            return data.masked_fill_(missing.reshape((-1,) + (1,) * (data.ndim - 1)), fill)
+            return data.masked_fill_(gone.reshape((-1,) + (1,) * (data.ndim - 1)), fill)
 
         def take(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> np.ndarray:
             data = take_t(t, fill, dtype)
@@ -236,12 +241,10 @@ class ChunkMesher:
         trunc = self.map.config.truncation_m
         values_t, weights_t = take_t(self.map.values, trunc, torch.float32), take_t(self.map.weights, 0.0)
         if self.classic is not None:  # the blend, on the learned map's blocks only
-            cv, cw = self.classic.read(coords)  # (k * n**3, B^3), in the order of `slots`
-            nv = self.map.config.voxels_per_block
-            rows = torch.arange(k * n**3, dtype=torch.int64, device=cv.device).reshape(k, n**3) * nv
-            at = (rows[:, rel_of.to(cv.device)] + local_of.to(cv.device)).reshape(-1)
-            cv, cw = cv.reshape(-1)[at].to(values_t.device), cw.reshape(-1)[at].to(values_t.device)
-            cw = cw.masked_fill(missing, 0.0)
+            layer = self.classic.map
+            at, gone = voxels_of(layer)
+            cv = take_t(layer.values, trunc, torch.float32, at, gone)
+            cw = take_t(layer.weights, 0.0, None, at, gone | missing)
             values_t, weights_t = self.classic.blend_voxels(values_t, weights_t, cv, cw)
         values = values_t.cpu().numpy().reshape(k, c, c, c)
         # a voxel exactly on the surface (projective fusion of axis-aligned planes gives exact

@@ -61,7 +61,7 @@ def _same_layer(a, b, fields=("values", "weights")):
 def _posthoc(frames, cap=float("inf")):
     """The learned mapper with the classic mapper's map blended in after all frames (the
     prototype's measurement), in float32 storage."""
-    learned, classic = _run(_mapper(), frames), _run(_mapper(learned=False), [_geometry(f) for f in frames])
+    learned, classic = _run(_mapper(), frames), _run(_mapper(learned=False), [f.depth_only() for f in frames])
     base = learned.map.gather(learned.map.active_slots())
     c = classic.map.read_voxels(learned.map.all_voxels().coords)
     v, w = blend_layers(base.values, base.weights, c.values.reshape(base.values.shape),
@@ -69,10 +69,6 @@ def _posthoc(frames, cap=float("inf")):
     learned.map.scatter(dataclasses.replace(base, values=v, weights=w))
     learned.map.mark_all_changed()
     return learned, classic
-
-
-def _geometry(f):
-    return dataclasses.replace(f, rgb=None, labels=None, confidence=None)
 
 
 def _sorted_vertices(mesh):
@@ -83,7 +79,7 @@ def test_the_layers_hold_each_fusion_alone(frames):
     blended = _run(_mapper(share=SHARE), frames)
     alone = _run(_mapper(), frames)
     _same_layer(blended.map, alone.map, ("values", "weights", "labels", "scores", "colors"))
-    classic = _run(_mapper(learned=False), [_geometry(f) for f in frames])
+    classic = _run(_mapper(learned=False), [f.depth_only() for f in frames])
     _same_layer(blended.classic_layer.map, classic.map)
     assert blended.blend_fusion is None  # nothing is written into the learned map
 
