@@ -47,10 +47,12 @@ def blend_layers(values: torch.Tensor, weights: torch.Tensor, classic_values: to
     if not (values.shape == weights.shape == classic_values.shape == classic_weights.shape):
         raise ValueError(f"layer shapes differ: {tuple(values.shape)}, {tuple(weights.shape)}, "
                          f"{tuple(classic_values.shape)}, {tuple(classic_weights.shape)}")
-    wc = (share * classic_weights).clamp_max(cap)
+    # in place on three temporaries: as fast as the arithmetic (each new tensor of a chunk batch's
+    # size costs its page faults; five times slower written as one expression), the same bits
+    wc = classic_weights.mul(share).clamp_max_(cap)
     w = weights + wc
-    v = torch.where(w > 0, (weights * values + wc * classic_values) / w.clamp_min(1e-12), values)
-    return v, w
+    v = weights.mul(values).add_(wc.mul_(classic_values)).div_(w.clamp_min(1e-12))
+    return torch.where(w > 0, v, values), w
 
 
 class ClassicLayer:

@@ -114,6 +114,12 @@ class _ChunkVolume:
     colors: np.ndarray
 
 
+# the volume of a chunk without a surface (no observed voxel on one side of zero): one unobserved
+# voxel, which meshes to nothing
+_NO_SURFACE = _ChunkVolume(np.zeros(3, np.int64), np.ones((1, 1, 1), np.float32), np.zeros((1, 1, 1), bool),
+                           np.zeros((1, 1, 1), np.int16), np.zeros((1, 1, 1), np.float16),
+                           np.zeros((1, 1, 1, 3), np.uint8))
+
 def majority_vote(labels: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
     """Each valid voxel takes the most frequent label (> 0) among the valid voxels of its
     (2 radius + 1)^3 neighbourhood inside the volume; ties keep the voxel's own label when it is
@@ -220,46 +226,56 @@ class ChunkMesher:
         rel_of, local_of = self._index
 
         def voxels_of(block_map: BlockMap) -> tuple[torch.Tensor, torch.Tensor]:
-            """The volumes' (k * c**3,) flat storage indices in `block_map` and where its block is missing."""
+            """The volumes' (k, c**3) flat storage indices in `block_map` and where its block is missing."""
             slots = block_map.lookup(coords).reshape(k, n**3).to(block_map.storage_device)
             base = slots.clamp_min(0) * block_map.config.voxels_per_block  # (k, n**3): per block, then per voxel
-            return (base[:, rel_of] + local_of).reshape(-1), (slots < 0)[:, rel_of].reshape(-1)
+            return base.index_select(1, rel_of).add_(local_of), (slots < 0).index_select(1, rel_of)
 
         flat, missing = voxels_of(self.map)
 
-        def take_t(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None, at: torch.Tensor = flat,
-                   gone: torch.Tensor = missing) -> torch.Tensor:
-            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, at)
+        def take_t(t: torch.Tensor, fill: float, dtype: torch.dtype | None, at: torch.Tensor,
+                   gone: torch.Tensor) -> torch.Tensor:
+            data = t.reshape((-1,) + tuple(t.shape[2:])).index_select(0, at.reshape(-1))
             if dtype is not None:
                 data = data.to(dtype)
             return data.masked_fill_(gone.reshape((-1,) + (1,) * (data.ndim - 1)), fill)
 
-        def take(t: torch.Tensor, fill: float, dtype: torch.dtype | None = None) -> np.ndarray:
-            data = take_t(t, fill, dtype)
-            return data.cpu().numpy().reshape((k, c, c, c) + tuple(data.shape[1:]))
-
         trunc = self.map.config.truncation_m
-        values_t, weights_t = take_t(self.map.values, trunc, torch.float32), take_t(self.map.weights, 0.0)
+        values_t = take_t(self.map.values, trunc, torch.float32, flat, missing)
+        weights_t = take_t(self.map.weights, 0.0, None, flat, missing)
         if self.classic is not None:  # the blend, on the learned map's blocks only
             layer = self.classic.map
             at, gone = voxels_of(layer)
             cv = take_t(layer.values, trunc, torch.float32, at, gone)
             cw = take_t(layer.weights, 0.0, None, at, gone | missing)
             values_t, weights_t = self.classic.blend_voxels(values_t, weights_t, cv, cw)
-        values = values_t.cpu().numpy().reshape(k, c, c, c)
         # a voxel exactly on the surface (projective fusion of axis-aligned planes gives exact
         # zeros) counts as outside: otherwise a zero layer on a chunk face is a crossing for
         # neither chunk and the surface there is lost
-        values[values == 0.0] = 1e-6 * trunc
-        weights = weights_t.cpu().numpy().reshape(k, c, c, c)
-        labels = take(self.map.labels, 0)
-        scores = take(self.map.scores, 0.0)
-        colors = take(self.map.colors, 0)
-        valid = (weights > 0) & (weights >= self.config.min_weight)
-        return [
-            _ChunkVolume(np.asarray(chunks[i], np.int64) * cb * b, values[i], valid[i], labels[i], scores[i], colors[i])
-            for i in range(k)
-        ]
+        values_t[values_t == 0.0] = 1e-6 * trunc
+        valid_t = ((weights_t > 0) & (weights_t >= self.config.min_weight)).reshape(k, -1)
+        # a chunk without both signs among its observed voxels has no surface: the rest of its
+        # fields are not gathered (most chunks of a map are free space or behind surfaces)
+        vk = values_t.reshape(k, -1)
+        meshable = ((vk < 0) & valid_t).any(dim=1) & ((vk > 0) & valid_t).any(dim=1)
+        keep = torch.nonzero(meshable, as_tuple=True)[0]
+        out: list[_ChunkVolume] = [_NO_SURFACE] * k
+        if keep.numel() == 0:
+            return out
+        flat, missing = flat.index_select(0, keep), missing.index_select(0, keep)
+        m = keep.numel()
+
+        def take(t: torch.Tensor, fill: float) -> np.ndarray:
+            data = take_t(t, fill, None, flat, missing)
+            return data.cpu().numpy().reshape((m, c, c, c) + tuple(data.shape[1:]))
+
+        values = vk.index_select(0, keep).cpu().numpy().reshape(m, c, c, c)
+        valid = valid_t.index_select(0, keep).cpu().numpy().reshape(m, c, c, c)
+        labels, scores, colors = take(self.map.labels, 0), take(self.map.scores, 0.0), take(self.map.colors, 0)
+        for j, i in enumerate(keep.tolist()):
+            out[i] = _ChunkVolume(np.asarray(chunks[i], np.int64) * cb * b, values[j], valid[j], labels[j], scores[j],
+                                  colors[j])
+        return out
 
     def _mesh_volume(self, vol: _ChunkVolume) -> Mesh:
         v = vol.valid
@@ -291,14 +307,17 @@ class ChunkMesher:
             vol = _ChunkVolume(vol.origin_vox, vol.values, vol.valid,
                                majority_vote(vol.labels, vol.valid, self.config.label_vote_radius), vol.scores,
                                vol.colors)
-        labels, confidence, rgb = self._vertex_attributes(vol, verts)
-        colors = self._palette[np.clip(labels, 0, len(self._palette) - 1)] if self.config.color_mode == "label" else rgb
+        by_label = self.config.color_mode == "label"
+        labels, confidence, rgb = self._vertex_attributes(vol, verts, with_rgb=not by_label)
+        colors = self._palette[np.clip(labels, 0, len(self._palette) - 1)] if by_label else rgb
         vs = self.map.config.voxel_size_m
         world = ((verts.astype(np.float64) + vol.origin_vox) * vs).astype(np.float32)
         return Mesh(world, faces.astype(np.int32), colors.astype(np.uint8), labels, confidence)
 
-    def _vertex_attributes(self, vol: _ChunkVolume, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per vertex: majority label of the 8 surrounding voxels, its mean score, trilinear RGB."""
+    def _vertex_attributes(self, vol: _ChunkVolume, verts: np.ndarray, with_rgb: bool = True
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Per vertex: majority label of the 8 surrounding voxels, its mean score, trilinear RGB
+        (None without `with_rgb`: label colours need none)."""
         c = vol.values.shape[0] - 1
         base = np.clip(np.floor(verts).astype(np.int64), 0, c - 1)
         frac = np.clip(verts - base, 0.0, 1.0)
@@ -323,6 +342,8 @@ class ChunkMesher:
         confidence = np.where(
             winners.any(axis=1), (score * winners).sum(axis=1) / np.maximum(winners.sum(axis=1), 1), 0.0
         ).astype(np.float32)
+        if not with_rgb:
+            return labels, confidence, None
         w_axis = np.where(offs[None].astype(bool), frac[:, None, :], 1.0 - frac[:, None, :]).prod(axis=2)
         w_axis = w_axis * valid
         rgb = (vol.colors[ix, iy, iz] * w_axis[..., None]).sum(axis=1) / np.maximum(w_axis.sum(axis=1), 1e-9)[:, None]

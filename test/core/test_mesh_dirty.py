@@ -86,26 +86,39 @@ def test_a_loaded_map_is_meshed_whole(tmp_path):
 
 def test_chunk_volumes_hold_exactly_the_map_voxels_they_cover():
     """The mesher gathers a chunk's (C+1)^3 volume straight from the blocks it covers (its own and
-    one voxel layer of its neighbours); it must equal reading those voxels one by one."""
+    one voxel layer of its neighbours); it must equal reading those voxels one by one. A chunk
+    whose observed voxels are all on one side of zero has no surface: it gets the one-voxel
+    volume that meshes to nothing, and exactly those chunks do."""
     import torch
+
+    from jointfusion_ros.core.meshing import _NO_SURFACE
 
     m = _mapper("warp")
     for f in _frames(n=2):
         m.integrate(f)
     mesher = m.mesher
-    chunks = mesher.chunks_of_blocks(m.map.block_coords[m.map.active_slots()])[:40]
+    chunks = mesher.chunks_of_blocks(m.map.block_coords[m.map.active_slots()])
     c = mesher.chunk_voxels + 1
     x = torch.arange(c)
     grid = torch.stack(torch.meshgrid(x, x, x, indexing="ij"), -1).reshape(-1, 3)
+    held = culled = 0
     for key, vol in mesher.volumes(chunks):
         coords = grid + torch.tensor(key) * mesher.chunk_voxels
         ref = m.map.read_voxels(coords)
         values = ref.values.numpy().reshape(c, c, c).copy()
         values[values == 0.0] = 1e-6 * m.config.map.truncation_m  # (the mesher's exact-zero rule)
+        weights = ref.weights.numpy().reshape(c, c, c)
+        valid = (weights > 0) & (weights >= m.config.mesh.min_weight)
+        if not ((values[valid] < 0).any() and (values[valid] > 0).any()):
+            assert vol is _NO_SURFACE, key
+            assert mesher.mesh_volumes([(key, vol)])[key].n_faces == 0
+            culled += 1
+            continue
+        held += 1
         assert np.array_equal(vol.values, values), key
         assert np.array_equal(vol.labels, ref.labels.numpy().reshape(c, c, c)), key
-        weights = ref.weights.numpy().reshape(c, c, c)
-        assert np.array_equal(vol.valid, (weights > 0) & (weights >= m.config.mesh.min_weight)), key
+        assert np.array_equal(vol.valid, valid), key
+    assert held > 0 and culled > 0, (held, culled)
 
 
 @pytest.mark.parametrize("band", [(0.05, 0.1, 1.8, 0.5), (0.03, 0.4, 0.9, 1.5), (0.1, -1.0, 5.0, 0.0)])
