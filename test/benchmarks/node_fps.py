@@ -91,6 +91,9 @@ def realtime(args: argparse.Namespace) -> int:
     if not args.bag:
         print("--realtime needs --bag")
         return 2
+    from jointfusion_ros.data.bags import BagTopics, bag_message_count
+
+    n_frames = bag_message_count(args.bag, BagTopics().depth)  # the share is of the bag's frames, not --frames
     tmp = Path(tempfile.mkdtemp(prefix="jf_node_rt_"))
     domain = random_domain()
     listener = Listener(domain)
@@ -126,9 +129,9 @@ def realtime(args: argparse.Namespace) -> int:
         diag["latency_ms_median"] = latency.group(1)
     diag["frames_integrated"] = str(integrated)
     diag["processing_fps"] = f"{integrated / max(t_play, 1e-9):.2f}"  # integrated frames per second of playback
-    print(f"bag {args.bag}: {args.frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults"
+    print(f"bag {args.bag}: {n_frames} frames played in {t_play:.1f} s (rc {play.returncode}); node defaults"
           + (f" but {', '.join(args.set)}" if args.set else ""))
-    print(f"node: {integrated} integrated ({100.0 * integrated / max(args.frames, 1):.0f} %), "
+    print(f"node: {integrated} integrated ({100.0 * integrated / max(n_frames, 1):.0f} %), "
           f"{diag.get('frames_dropped')} dropped; processing {diag.get('processing_fps')} frames/s, latency median "
           f"{diag.get('latency_ms_median')} ms; {listener.mesh_msgs} mesh messages received")
     print(f"diagnostics (the listener's last message; counts, latency and fps from the node's shutdown lines): "
