@@ -228,8 +228,9 @@ class ChunkMesher:
         def voxels_of(block_map: BlockMap) -> tuple[torch.Tensor, torch.Tensor]:
             """The volumes' (k, c**3) flat storage indices in `block_map` and where its block is missing."""
             slots = block_map.lookup(coords).reshape(k, n**3).to(block_map.storage_device)
-            base = slots.clamp_min(0) * block_map.config.voxels_per_block  # (k, n**3): per block, then per voxel
-            return base.index_select(1, rel_of).add_(local_of), (slots < 0).index_select(1, rel_of)
+            per_voxel = slots.index_select(1, rel_of)  # (k, c**3): each voxel's slot, -1 where missing
+            missing_of = per_voxel < 0
+            return per_voxel.clamp_min_(0).mul_(block_map.config.voxels_per_block).add_(local_of), missing_of
 
         flat, missing = voxels_of(self.map)
 
