@@ -39,9 +39,11 @@ def main() -> None:
     p.add_argument("--caps", type=float, nargs="+", default=[math.inf, 1.0, 2.0])
     p.add_argument("--min-weight", type=float, default=2.0)
     p.add_argument("--samples", type=int, default=30000)
+    p.add_argument("--voxel-size", type=float, default=0.01, help="voxel edge length [m]")
     args = p.parse_args()
     torch.set_num_threads(1)
-    st = ab.BenchSettings(n_frames=args.frames, size=256, noise=args.noise, voxel_size_m=0.01, samples=args.samples)
+    st = ab.BenchSettings(n_frames=args.frames, size=256, noise=args.noise, voxel_size_m=args.voxel_size,
+                          samples=args.samples)
     label_map = load_label_map()
     method = ab.Method("v1", "gt", classic_blend=max(args.shares[0], 1e-3), classic_blend_layer="separate")
     for seed in args.seeds:
@@ -61,7 +63,7 @@ def main() -> None:
                 mesh = mapper.extract_mesh()
                 d = mesh_distances(mesh.vertices, mesh.faces, gt.vertices, gt.faces, args.samples, gt_points=gt_pts)
                 g = geometry_scores(d.d_pred, d.d_gt[seen], (0.01,))
-                print(json.dumps({"noise": args.noise, "frames": args.frames, "seed": seed, "share": share,
+                print(json.dumps({"noise": args.noise, "voxel_size_m": args.voxel_size, "frames": args.frames, "seed": seed, "share": share,
                                   "cap": None if math.isinf(cap) else cap, "fscore": round(g.fscore[0], 2),
                                   "precision": round(g.precision[0], 2), "recall": round(g.recall[0], 2)}),
                       flush=True)
