@@ -81,8 +81,8 @@ class NodeParams:
           "along the ray, weight 1)", True)
     classic_blend: float = _param(0.25, "learned fusion: after each learned frame the same depth is fused again by "
           "projective classic fusion (geometry only), each voxel observation of this weight, so every voxel averages "
-          "the network's observations (about 1 a frame) with the depth's own; 0 = off; classic fusion ignores it",
-          True)
+          "the network's observations (about 1 a frame) with the depth's own; 0 = off (measured better with 2 cm "
+          "voxels); classic fusion ignores it", True)
     classic_blend_layer: str = _param("separate", "classic_blend: separate (a classic layer of its own, blended "
           "into meshes, points and the occupancy grid when read: the network reads only its own observations; twice "
           "the map memory) | shared (into the learned map: the network reads the blend)", True)
