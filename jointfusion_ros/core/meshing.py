@@ -120,6 +120,7 @@ _NO_SURFACE = _ChunkVolume(np.zeros(3, np.int64), np.ones((1, 1, 1), np.float32)
                            np.zeros((1, 1, 1), np.int16), np.zeros((1, 1, 1), np.float16),
                            np.zeros((1, 1, 1, 3), np.uint8))
 
+
 def majority_vote(labels: np.ndarray, valid: np.ndarray, radius: int) -> np.ndarray:
     """Each valid voxel takes the most frequent label (> 0) among the valid voxels of its
     (2 radius + 1)^3 neighbourhood inside the volume; ties keep the voxel's own label when it is
