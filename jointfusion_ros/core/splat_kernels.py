@@ -91,6 +91,14 @@ def splat_blocks(first_item: int, n_items: int, per_thread: int, run: int,
                 o = obs[i * n_int + t]
                 in_band = band[t]
                 ray_w = ray_weight(has_scale, ray_scale, i)
+                # the ray's colour and label key, read once per entry (not after every corner's store)
+                col = wp.vec4(0.0)
+                key_i = wp.int64(-1)
+                if in_band == 1:
+                    if has_color == 1:
+                        col = wp.vec4(rgb[i * 3], rgb[i * 3 + 1], rgb[i * 3 + 2], 1.0)
+                    if has_labels == 1:
+                        key_i = label_key[i]
                 b0, l0, f = sample_cell(p, block_size, shift)
                 v0 = l0 + b0 * block_size - row_lo[row]  # the cell's lowest corner in this row's block
                 # per axis: which of the cell's two corners (0: v0, 1: v0 + 1) lie in this block
@@ -113,10 +121,9 @@ def splat_blocks(first_item: int, n_items: int, per_thread: int, run: int,
                                             acc_w[a] = acc_w[a] + wp.vec2(sw, sw * o)
                                             if in_band == 1:
                                                 if has_color == 1:
-                                                    acc_c[a] = acc_c[a] + wp.vec4(sw * rgb[i * 3], sw * rgb[i * 3 + 1],
-                                                                                  sw * rgb[i * 3 + 2], sw)
+                                                    acc_c[a] = acc_c[a] + sw * col
                                                 if has_labels == 1 and cw > LABEL_TOUCH_MIN_WEIGHT:
-                                                    acc_key[a] = wp.max(acc_key[a], label_key[i])
+                                                    acc_key[a] = wp.max(acc_key[a], key_i)
             base = int(row_slot[row]) * nv
             for v in range(nv):
                 a = s0 + v
