@@ -67,10 +67,19 @@ class AllocationResult:
 
 
 class BlockMap:
-    """Sparse voxel-block storage with on-demand allocation and a block budget."""
+    """Sparse voxel-block storage with on-demand allocation and a block budget.
 
-    def __init__(self, config: MapConfig) -> None:
+    Args:
+        config: voxels, truncation, budget, device and storage.
+        geometry_only: hold values and weights only (6 bytes a voxel with float16 values, against
+            13): labels, scores and colours are (slots, 0) fields, read as 0 (`gather`,
+            `read_voxels`, `all_voxels`) and never written; the integrator fuses depth only into
+            such a map. The classic layer of a blend is one.
+    """
+
+    def __init__(self, config: MapConfig, geometry_only: bool = False) -> None:
         self.config = config
+        self.geometry_only = geometry_only
         self.compute_device = torch.device(config.device)
         if self.compute_device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {config.device!r} requested but CUDA is not available")
@@ -136,11 +145,12 @@ class BlockMap:
         """Forget every block."""
         self._capacity = 0
         v = self.config.voxels_per_block
+        a = 0 if self.geometry_only else v  # voxels per slot of the label, score and colour fields
         self._values = self._storage_empty((0, v), self._value_dtype)
         self._weights = self._storage_empty((0, v), torch.float32)
-        self._labels = self._storage_empty((0, v), torch.int16)
-        self._scores = self._storage_empty((0, v), self._value_dtype)
-        self._colors = self._storage_empty((0, v, 3), torch.uint8)
+        self._labels = self._storage_empty((0, a), torch.int16)
+        self._scores = self._storage_empty((0, a), self._value_dtype)
+        self._colors = self._storage_empty((0, a, 3), torch.uint8)
         if self.cache is not None:
             self.cache.clear()
         dev = self.compute_device
@@ -162,9 +172,10 @@ class BlockMap:
 
     @property
     def bytes_per_voxel(self) -> int:
-        """Storage bytes per voxel: value, weight (float32), label (int16), score, RGB."""
+        """Storage bytes per voxel: value, weight (float32), label (int16), score, RGB (value and
+        weight only for a `geometry_only` map)."""
         value_bytes = 2 if self._value_dtype == torch.float16 else 4
-        return value_bytes + 4 + 2 + value_bytes + 3
+        return value_bytes + 4 + (0 if self.geometry_only else 2 + value_bytes + 3)
 
     @property
     def storage_bytes(self) -> int:
@@ -315,9 +326,12 @@ class BlockMap:
         dev = values.device
         w_old, w_new = self.weights.index_select(0, idx).to(dev), weights
         v_old, v_new = self.values.index_select(0, idx).to(dev).float(), values.float()
-        other = ((self.labels.index_select(0, idx).to(dev) != labels)
-                 | (self.scores.index_select(0, idx).to(dev) != scores)
-                 | (self.colors.index_select(0, idx).to(dev) != colors).any(dim=-1))
+        if self.geometry_only:  # no labels, scores or colours to change
+            other = torch.zeros_like(w_new, dtype=torch.bool)
+        else:
+            other = ((self.labels.index_select(0, idx).to(dev) != labels)
+                     | (self.scores.index_select(0, idx).to(dev) != scores)
+                     | (self.colors.index_select(0, idx).to(dev) != colors).any(dim=-1))
         m = self.dirty_min_weight
         crossed = (w_old >= m) != (w_new >= m)
         near = (v_old.abs() < self.dirty_near_m) | (v_new.abs() < self.dirty_near_m)
@@ -349,7 +363,11 @@ class BlockMap:
         dev = self.compute_device
         idx = slots.to(self.storage_device)
 
+        v = self.config.voxels_per_block
+
         def take(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+            if self.geometry_only and t.shape[1] == 0:  # a field this map does not hold: zeros
+                return torch.zeros((idx.shape[0], v) + tuple(t.shape[2:]), dtype=dtype, device=dev)
             return t.index_select(0, idx).to(device=dev, dtype=dtype, non_blocking=True)
 
         return WorkingSet(
@@ -370,7 +388,9 @@ class BlockMap:
                ws.labels.clamp(0, 32767).to(self.labels.dtype), ws.scores.to(self.scores.dtype),
                ws.colors.round().clamp(0, 255).to(self.colors.dtype)]
         changed = self.dirty_rule(ws.slots, *new)
-        for t, src in zip((self.values, self.weights, self.labels, self.scores, self.colors), new):
+        fields = (self.values, self.weights) if self.geometry_only else (self.values, self.weights, self.labels,
+                                                                         self.scores, self.colors)
+        for t, src in zip(fields, new):
             t.index_copy_(0, idx, src.to(dev))
         if self.cache is not None:  # the host copy is newer now
             self.cache.drop(ws.slots)
@@ -390,7 +410,7 @@ class BlockMap:
         li = lin.to(self.storage_device)
 
         def read(t: torch.Tensor, fill: float) -> torch.Tensor:
-            if t.shape[0] == 0:
+            if t.shape[0] == 0 or t.shape[1] == 0:  # no blocks, or a field a geometry-only map lacks
                 return torch.full((voxels.shape[0],), fill, device=self.compute_device)
             v = t[s, li].to(self.compute_device, torch.float32)
             return torch.where(found, v, torch.full_like(v, fill))
@@ -412,13 +432,15 @@ class BlockMap:
         local = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), dim=-1).reshape(-1, 3)
         coords = (self.block_coords[slots][:, None, :] * b + local[None]).reshape(-1, 3)
         idx = slots.to(self.storage_device)
-        return VoxelData(
-            coords=coords,
-            values=self.values.index_select(0, idx).to(dev, torch.float32).reshape(-1),
-            weights=self.weights.index_select(0, idx).to(dev, torch.float32).reshape(-1),
-            labels=self.labels.index_select(0, idx).to(dev, torch.int64).reshape(-1),
-            scores=self.scores.index_select(0, idx).to(dev, torch.float32).reshape(-1),
-        )
+
+        def take(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+            if t.shape[1] == 0:  # a field a geometry-only map lacks: zeros
+                return torch.zeros(coords.shape[0], dtype=dtype, device=dev)
+            return t.index_select(0, idx).to(dev, dtype).reshape(-1)
+
+        return VoxelData(coords=coords, values=take(self.values, torch.float32),
+                         weights=take(self.weights, torch.float32), labels=take(self.labels, torch.int64),
+                         scores=take(self.scores, torch.float32))
 
 
 @dataclass(frozen=True)
@@ -437,6 +459,8 @@ def _zero_rows(t: torch.Tensor, idx: torch.Tensor) -> None:
     bytes allow it (torch fills uint8 rows one byte at a time: 1.2 against 0.16 ms for 1500
     colour blocks)."""
     rows = t.view(t.shape[0], -1)
+    if rows.shape[1] == 0:  # a field a geometry-only map lacks
+        return
     if rows.shape[1] * rows.element_size() % 8 == 0:
         rows = rows.view(torch.int64)
     rows.index_fill_(0, idx, 0)

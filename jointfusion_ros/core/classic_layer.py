@@ -11,8 +11,9 @@ voxel of the learned map's blocks
 with (v_l, w_l) the learned map's value and weight, (v_c, w_c) the classic layer's, `a` the
 share (`classic_blend`, 0.25 by default) and `cap` its cap (`classic_blend_cap`, 1 by default;
 0 = none). Voxels only the classic layer holds stay out, as in the post-hoc blend that
-`test/benchmarks/learned_classic_blend.py` measures. It costs a second map (about twice the
-memory) and the classic pass's time per frame.
+`test/benchmarks/learned_classic_blend.py` measures. It costs a second map of values and weights
+only (`BlockMap(geometry_only=True)`: 6 bytes a voxel with float16 values, against the learned
+map's 13) and the classic pass's time per frame.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class ClassicLayer:
         mcfg, icfg = config.map, config.integrator
         self.share = float(share)
         self.cap = icfg.classic_blend_cap or math.inf  # 0 = none
-        self.map = BlockMap(mcfg)
+        self.map = BlockMap(mcfg, geometry_only=True)  # values and weights: 6 bytes a voxel, not 13
         self.map.dirty_min_weight = 0.0  # any change may move the blend: the learned map decides what to mesh
         self.integrator = Integrator(self.map, icfg)
         self.fusion = classic_fusion_of(config, "projective")

@@ -168,6 +168,8 @@ class FrameStore:
         idx = self.slots
         for name in FIELDS:
             dst = getattr(m, name)
+            if dst.shape[1] == 0:  # a field a geometry-only map lacks
+                continue
             dst.index_copy_(0, idx, getattr(self, name).reshape((-1,) + tuple(dst.shape[1:])).to(m.storage_device))
         if m.cache is not None:  # a frame too large for the cache: its lines of these blocks are stale
             m.cache.drop(idx)

@@ -94,6 +94,8 @@ class Integrator:
 
     def integrate(self, frame: Frame, fusion: Fusion) -> IntegrationResult:
         """Fuse one frame into the map (see the module docstring)."""
+        if self.map.geometry_only:  # the map holds no colours or labels (the kernels would write past its fields)
+            frame = frame.depth_only()
         if self._kernels is None:
             return self.eager.integrate(frame, fusion)
         mcfg = self.map.config

@@ -33,10 +33,10 @@ def frames():
     return out
 
 
-def _mapper(learned=True, share=0.0, layer="separate", dtype="float32", cap=0.0):
+def _mapper(learned=True, share=0.0, layer="separate", dtype="float32", cap=0.0, kernels="warp"):
     cfg = MapperConfig(map=MapConfig(voxel_size_m=VOXEL, truncation_m=4 * VOXEL, storage_dtype=dtype),
                        integrator=IntegratorConfig(classic_blend=share, classic_blend_layer=layer,
-                                                   classic_blend_cap=cap),
+                                                   classic_blend_cap=cap, kernels=kernels),
                        mesh=MeshConfig(min_weight=0.5))
     fusion = NetworkFusion(ProjectiveSdfNet(9, VOXEL, 4 * VOXEL), 9, 7) if learned else None
     return Mapper(cfg, LM, fusion=fusion)
@@ -82,6 +82,39 @@ def test_the_layers_hold_each_fusion_alone(frames):
     classic = _run(_mapper(learned=False), [f.depth_only() for f in frames])
     _same_layer(blended.classic_layer.map, classic.map)
     assert blended.blend_fusion is None  # nothing is written into the learned map
+
+
+@pytest.mark.parametrize("kernels,dtype", [("warp", "float16"), ("eager", "float32")])
+def test_the_classic_layer_stores_geometry_only(frames, kernels, dtype):
+    """The layer holds values and weights alone (6 bytes a voxel with float16 values, 8 with
+    float32), the same as a full classic map of the depth; its missing fields read as zeros."""
+    blended = _run(_mapper(share=SHARE, dtype=dtype, kernels=kernels), frames)
+    layer = blended.classic_layer.map
+    value_bytes = 2 if dtype == "float16" else 4
+    assert layer.geometry_only and layer.bytes_per_voxel == value_bytes + 4
+    assert blended.map.bytes_per_voxel == 2 * value_bytes + 9
+    v = layer.config.voxels_per_block
+    assert blended.storage_bytes == v * (blended.map.n_blocks * (2 * value_bytes + 9)
+                                         + layer.n_blocks * (value_bytes + 4))
+    assert layer.labels.numel() == layer.scores.numel() == layer.colors.numel() == 0
+    classic = _run(_mapper(learned=False, dtype=dtype, kernels=kernels), [f.depth_only() for f in frames])
+    _same_layer(layer, classic.map)
+    slots = layer.active_slots()[:5]
+    ws = layer.gather(slots)
+    assert ws.labels.shape == (5, v) and ws.colors.shape == (5, v, 3) and not ws.labels.any()
+    assert torch.equal(ws.values, layer.values[slots].float())
+    everything = layer.all_voxels()
+    assert everything.labels.shape == everything.values.shape and not everything.labels.any()
+    some = layer.read_voxels(everything.coords[:100])
+    assert torch.equal(some.values, everything.values[:100]) and not some.labels.any()
+    # a frame with colour and labels fused straight into the layer: its depth alone (through a
+    # device block cache, as a CUDA map with host storage has, too small for a frame or not)
+    for cache_blocks in (8, 4096):
+        layer_only = _mapper(share=SHARE, dtype=dtype, kernels=kernels).classic_layer
+        layer_only.map.enable_device_cache(cache_blocks)
+        for f in frames:
+            layer_only.integrator.integrate(f, layer_only.fusion)
+        _same_layer(layer_only.map, layer)
 
 
 def test_the_mesh_and_occupancy_are_the_post_hoc_blend_and_follow_each_frame(frames):
