@@ -119,10 +119,15 @@ def add_train_seg(sub: argparse._SubParsersAction) -> None:
                         "default: depth)")
     p.add_argument("--families", nargs="+", default=list(d.families), choices=FAMILIES,
                    help="scene families to train on (default: a)")
+    p.add_argument("--family-weights", nargs="+", type=float, default=None,
+                   help="how often each of --families is drawn, one weight each (default: equally)")
     p.add_argument("--appearance", action="store_true",
                    help="appearance randomisation: random lights with shadows, materials and camera effects")
     p.add_argument("--class-balance", action="store_true",
                    help="loss weights from the class frequencies (written to OUT/class_frequencies.json)")
+    p.add_argument("--balance-power", type=float, default=d.balance_power,
+                   help="--class-balance: loss weight (median frequency / frequency) ** this, in [0, 1] "
+                        f"(default: {d.balance_power}, the square root)")
     p.add_argument("--init-rgb", default=None, help="stage-1 RGB run's state.pt to initialise the RGB encoder")
     p.add_argument("--init-depth", default=None, help="stage-1 depth run's state.pt to initialise the depth encoder")
     p.add_argument("--init", default=None,
@@ -158,6 +163,7 @@ def cmd_train_seg(args: argparse.Namespace) -> int:
     config = replace(SegTrainConfig(), net=SegNetConfig(size=args.size, modality=args.modality,
                                                         depth_input=args.depth_input),
                      families=tuple(args.families), appearance=args.appearance, class_balance=args.class_balance,
+                     family_weights=tuple(args.family_weights or ()), balance_power=args.balance_power,
                      seeds=parse_seeds(args.seeds), size=args.image_size, batch=args.batch, steps=args.steps,
                      optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
                      val_every=args.val_every, seed=args.seed)

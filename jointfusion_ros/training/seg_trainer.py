@@ -57,11 +57,18 @@ class SegTrainConfig:
     families: tuple[str, ...] = ("a",)
     appearance: bool = False
     class_balance: bool = False
+    family_weights: tuple[float, ...] = ()  # one per family: how often each is drawn; () = equally
+    balance_power: float = 0.5  # class balance: loss weight (median frequency / frequency) ** power
 
     def __post_init__(self) -> None:
         bad = [f for f in self.families if f not in FAMILIES]
         if bad or not self.families:
             raise ValueError(f"scene families must be among {', '.join(FAMILIES)}, got {self.families}")
+        if len(set(self.families)) != len(self.families):
+            raise ValueError(f"scene families must not repeat (weight them with family_weights), got {self.families}")
+        family_probabilities(self.families, self.family_weights)  # raises on bad weights
+        if not 0.0 <= self.balance_power <= 1.0:
+            raise ValueError(f"balance_power must lie in [0, 1], got {self.balance_power}")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -72,9 +79,26 @@ class SegTrainConfig:
         d["net"] = SegNetConfig(**d["net"])
         d.setdefault("optimizer", "sgd")
         d.setdefault("families", ["a"])
-        for k in ("seeds", "noise_presets", "val_seeds", "families"):
+        d.setdefault("family_weights", [])
+        for k in ("seeds", "noise_presets", "val_seeds", "families", "family_weights"):
             d[k] = tuple(d[k])
         return SegTrainConfig(**d)
+
+
+def family_probabilities(families: tuple[str, ...], weights: tuple[float, ...]) -> np.ndarray | None:
+    """How often each of `families` is drawn: None (equally, the draw of runs before the weights
+    existed) for no `weights`, else the weights normalised.
+
+    Raises:
+        ValueError: not one non-negative weight per family, or all zero.
+    """
+    if not weights:
+        return None
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (len(families),) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"family weights must be one non-negative number per family ({len(families)}), "
+                         f"not all zero, got {list(weights)}")
+    return w / w.sum()
 
 
 class SegBatches:
@@ -89,13 +113,17 @@ class SegBatches:
     With `appearance`, seven renders in ten get a random light with shadows, half get a fresh
     draw of every material (textures and colours across the whole range), and every image goes
     through random camera effects (exposure, white balance, blur, noise, JPEG).
+
+    `family_weights` (one per family) draw the families unequally (`family_probabilities`).
     """
 
     def __init__(self, seeds: tuple[int, ...], size: int, noise_presets: tuple[str, ...], rng_seed: int,
                  augment: bool = True, frames_per_scene: int = 50, families: tuple[str, ...] = ("a",),
-                 depth_input: str = "depth", appearance: bool = False, depth_scale_m: float = 3.0) -> None:
+                 depth_input: str = "depth", appearance: bool = False, depth_scale_m: float = 3.0,
+                 family_weights: tuple[float, ...] = ()) -> None:
         self.seeds, self.size, self.augment = seeds, size, augment
         self.families, self.depth_input, self.appearance = families, depth_input, appearance
+        self._family_p = family_probabilities(families, family_weights)
         self.depth_scale_m = depth_scale_m
         self.noises = [noise_preset(n) for n in noise_presets]
         self.rng = np.random.default_rng(rng_seed)
@@ -154,7 +182,8 @@ class SegBatches:
         # first, and a floor error.
         first = not self._earlier_stream
         if family is None:
-            family = str(rng.choice(self.families)) if first else self.families[0]
+            family = (self.families[0] if not first else str(rng.choice(self.families)) if self._family_p is None
+                      else str(rng.choice(self.families, p=self._family_p)))
         seed = int(rng.choice(self.seeds)) if seed is None else seed
         index = int(rng.integers(self.frames_per_scene)) if index is None else index
         noise = (int(rng.integers(len(self.noises))) if first else None) if self.augment else 0
@@ -278,10 +307,11 @@ def validation_views(size: int, per_scene: int = 6, family: str = "a",
     return out
 
 
-def class_weights(data: SegBatches, n_classes: int, images: int = 64) -> tuple[list[float], torch.Tensor]:
+def class_weights(data: SegBatches, n_classes: int, images: int = 64, power: float = 0.5
+                  ) -> tuple[list[float], torch.Tensor]:
     """Pixel frequencies of each class over `images` training samples, and loss weights from them
-    (median-frequency balancing, square-rooted and clipped to [0.25, 4]; 0 for absent classes
-    and class 0)."""
+    (median-frequency balancing, `(median / frequency) ** power`, 0.5 the square root, clipped to
+    [0.25, 4]; 0 for absent classes and class 0)."""
     counts = np.zeros(n_classes)
     for _ in range(images):
         counts += np.bincount(data.sample()[2].reshape(-1), minlength=n_classes)[:n_classes]
@@ -289,7 +319,7 @@ def class_weights(data: SegBatches, n_classes: int, images: int = 64) -> tuple[l
     present = (freq > 0) & (np.arange(n_classes) > 0)
     w = np.zeros(n_classes)
     if present.any():
-        w[present] = np.clip(np.sqrt(np.median(freq[present]) / freq[present]), 0.25, 4.0)
+        w[present] = np.clip((np.median(freq[present]) / freq[present]) ** power, 0.25, 4.0)
     return [float(f) for f in freq], torch.tensor(w, dtype=torch.float32)
 
 
@@ -346,12 +376,13 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     data = SegBatches(config.seeds, config.size, config.noise_presets,
                       int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]),
                       families=config.families, depth_input=config.net.depth_input, appearance=config.appearance,
-                      depth_scale_m=config.net.depth_scale_m)
+                      depth_scale_m=config.net.depth_scale_m, family_weights=config.family_weights)
     weights = None
     if config.class_balance:
         freq, weights = class_weights(SegBatches(config.seeds, config.size, config.noise_presets, config.seed,
-                                                 families=config.families, depth_input=config.net.depth_input),
-                                      config.net.n_classes)
+                                                 families=config.families, depth_input=config.net.depth_input,
+                                                 family_weights=config.family_weights),
+                                      config.net.n_classes, power=config.balance_power)
         weights = weights.to(device)
         if rank == 0:
             (out / "class_frequencies.json").write_text(json.dumps(

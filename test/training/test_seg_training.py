@@ -5,12 +5,14 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
 from jointfusion_ros.models.seg_checkpoint import load_seg_net
 from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state
-from jointfusion_ros.training.seg_trainer import SegBatches, class_weights, confusion, iou_from_confusion
+from jointfusion_ros.training.seg_trainer import (SegBatches, SegTrainConfig, class_weights, confusion,
+                                                  iou_from_confusion)
 
 TINY = ["--steps", "3", "--batch", "2", "--image-size", "32", "--val-every", "2", "--quiet", "--threads", "1"]
 
@@ -54,6 +56,52 @@ def test_gravity_aware_batches_from_both_families_with_appearance_randomisation(
     assert w[rare] > w[common]
 
 
+def _fake_render(drawn):
+    """A stand-in for `SegBatches.render` that records the family drawn and returns labels
+    covering 60 % (class 1), 30 % (class 2) and 10 % (class 3) of a 10 x 10 image."""
+    labels = np.repeat(np.array([1] * 6 + [2] * 3 + [3])[None], 10, axis=0).astype(np.int64)
+
+    def render(self, seed, index, family="a", noise=0):
+        drawn.append(family)
+        return np.zeros((10, 10, 3), np.uint8), np.ones((10, 10), np.float32), labels.copy(), np.eye(4)
+    return render
+
+
+def test_family_weights_set_how_often_each_family_is_drawn(monkeypatch):
+    drawn = []
+    monkeypatch.setattr(SegBatches, "render", _fake_render(drawn))
+    weighted = SegBatches((0,), 10, ("clean",), rng_seed=0, augment=False, families=("a", "b"), family_weights=(1, 3))
+    for _ in range(600):
+        weighted.sample()
+    assert drawn.count("b") / len(drawn) == pytest.approx(0.75, abs=0.05)
+    drawn.clear()
+    equal = SegBatches((0,), 10, ("clean",), rng_seed=0, augment=False, families=("a", "b"))
+    for _ in range(600):
+        equal.sample()
+    assert drawn.count("b") / len(drawn) == pytest.approx(0.5, abs=0.05)
+
+
+@pytest.mark.parametrize("bad", [dict(families=("a", "b"), family_weights=(1.0,)),
+                                 dict(families=("a", "b"), family_weights=(0.0, 0.0)),
+                                 dict(families=("a", "b"), family_weights=(1.0, -1.0)),
+                                 dict(families=("a", "b", "b")),
+                                 dict(balance_power=1.5)])
+def test_bad_family_weights_and_balance_powers_are_refused(bad):
+    with pytest.raises(ValueError):
+        SegTrainConfig(**bad)
+
+
+def test_class_balance_power_sets_how_strongly_rare_classes_weigh(monkeypatch):
+    monkeypatch.setattr(SegBatches, "render", _fake_render([]))
+    data = SegBatches((0,), 10, ("clean",), rng_seed=0, augment=False)
+    freq, sqrt_w = class_weights(data, 5, images=3)
+    assert freq[1:4] == pytest.approx([0.6, 0.3, 0.1])
+    # median frequency 0.3: weights (0.3 / f) ** power, 0 for class 0 and absent classes
+    assert sqrt_w.tolist() == pytest.approx([0.0, 0.5 ** 0.5, 1.0, 3.0 ** 0.5, 0.0])
+    _, full_w = class_weights(data, 5, images=3, power=1.0)
+    assert full_w.tolist() == pytest.approx([0.0, 0.5, 1.0, 3.0, 0.0])
+
+
 def test_a_gravity_aware_two_family_run_starts_from_a_depth_only_net(tmp_path):
     from jointfusion_ros.models.seg_checkpoint import save_seg_net
 
@@ -71,11 +119,16 @@ def test_a_gravity_aware_two_family_run_starts_from_a_depth_only_net(tmp_path):
     assert torch.equal(w[:, :1], depth_only.depth_encoder.stem[0][0].weight) and not w[:, 1:].any()
     # the shipped net (gravity-aware) starts a run of its own kind as it is
     r = _cli("train-seg", "--out", tmp_path / "s", *TINY, "--depth-input", "hha", "--init", "light", "--optimizer",
-             "adamw", "--lr", "0")
+             "adamw", "--lr", "0", "--families", "a", "b", "--family-weights", "1", "2", "--class-balance",
+             "--balance-power", "0.75")
     assert r.returncode == 0, r.stderr
     shipped, tuned = load_seg_net("light"), load_seg_net(tmp_path / "s" / "seg_light_rgbd.safetensors")
     assert shipped.config.depth_input == "hha"
     assert all(torch.equal(p, q) for p, q in zip(shipped.parameters(), tuned.parameters()))
+    run = SegTrainConfig.from_json(torch.load(tmp_path / "s" / "state.pt", weights_only=True)["config"])
+    assert run.family_weights == (1.0, 2.0) and run.balance_power == 0.75
+    r = _cli("train-seg", "--out", tmp_path / "w", *TINY, "--families", "a", "b", "--family-weights", "1")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "family weights" in r.stderr
     freq = json.loads((tmp_path / "h" / "class_frequencies.json").read_text())
     assert len(freq["frequency"]) == 21 and len(freq["loss_weight"]) == 21
     r = _cli("train-seg", "--out", tmp_path / "x", *TINY, "--families", "c")
