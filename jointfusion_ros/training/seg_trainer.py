@@ -418,14 +418,16 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
             step += 1
             seconds = s0 + time.perf_counter() - t0
             miou_str = ""
-            if rank == 0 and (step % config.val_every == 0 or step == config.steps):
+            checkpoint = rank == 0 and (step % config.val_every == 0 or step == config.steps)
+            if checkpoint:
                 _, miou = evaluate(net, val, device)
                 miou_str = f"{miou:.2f}"
-                save_state()
-                log_file.flush()
             if rank == 0:
                 log.writerow([step, f"{float(loss.detach()):.5g}", f"{sched.get_last_lr()[0]:.3g}", miou_str,
                               f"{seconds:.1f}"])
+            if checkpoint:  # the log holds every step up to the saved state's, its validation row too
+                save_state()
+                log_file.flush()
             bar.update(1)
             if max_minutes is not None and time.perf_counter() - t0 > 60 * max_minutes:
                 break
