@@ -66,8 +66,9 @@ weights: $(STAMP)
 # AdamW, which from scratch converges faster than SGD; see the README), then two fine-tuning
 # stages of the whole fused model at lower learning rates on fresh samples (--seed), then the
 # gravity-aware stages: the depth encoder widened to the HHA-style input, scenes of both families,
-# appearance randomisation and class-balanced losses, then a second stage at a lower rate. About
-# 4 h on 1 core (the two new stages took 59 and 23 min here, beside other runs).
+# appearance randomisation and class-balanced losses, then a second stage at a lower rate, then a
+# third that draws family B twice as often as A with a stronger class balance (session 21). About
+# 5 h 20 min on 1 core (the three gravity-aware stages took 59, 23 and 99 min here).
 SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --quiet
 seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100 --image-size 96
@@ -85,7 +86,10 @@ seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_light_hha2 --modality rgbd --depth-input hha --families a b --appearance --class-balance \
 		--init runs/seg_light_hha/seg_light_rgbd.safetensors --optimizer adamw --lr 5e-4 --weight-decay 1e-2 \
 		--seed 4 --steps 1000 --val-every 250 --image-size 128
-	cp runs/seg_light_hha2/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
+	$(SEG) --out runs/seg_light_hha3 --modality rgbd --depth-input hha --families a b --family-weights 1 2 \
+		--appearance --class-balance --balance-power 0.75 --init runs/seg_light_hha2/seg_light_rgbd.safetensors \
+		--optimizer adamw --lr 5e-4 --weight-decay 1e-2 --seed 6 --steps 1800 --val-every 300 --image-size 128
+	cp runs/seg_light_hha3/seg_light_rgbd.safetensors $(WEIGHTS_DIR)/seg_light.safetensors
 
 # The fusion ablation under the material noise (README, "Semantics and fusion"): v1 trained on
 # that preset without semantics and with the scalar, one-hot and embedding semantic inputs (the
