@@ -502,6 +502,11 @@ def main(args: list[str] | None = None) -> int:
     except StartupError as exc:
         print(f"mapper: error: {exc}", file=sys.stderr)
         code = 1
+    except RuntimeError:  # rclpy's RCLError
+        # SIGINT shut the context down while the executor was building its wait set (rcl:
+        # "the given context is not valid", a race of rclpy's signal handler): a normal stop
+        if rclpy.ok():
+            raise
     finally:
         # a second SIGINT / SIGTERM while the queue drains and the map is saved must not lose it
         def _shutting_down(signum: int, _frame: object) -> None:

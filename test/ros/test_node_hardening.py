@@ -230,3 +230,30 @@ def test_poses_1000_km_out_map_exactly_with_a_map_origin(live):
     tris = mesh_from_markers(listener.markers).reshape(-1, 3)
     assert len(tris) > 100 and np.percentile(np.abs(scene.sdf(tris - shift)), 90) < 0.04
     assert _counts(listener)[1] == 0
+
+
+def test_a_shutdown_that_races_the_executors_wait_set_is_a_clean_stop(tmp_path, monkeypatch):
+    """SIGINT can shut the context down while the executor builds its wait set; rclpy then raises
+    RCLError ("the given context is not valid"). The node stops as on any SIGINT and saves."""
+    import rclpy
+    from rclpy._rclpy_pybind11 import RCLError
+    from rclpy.executors import MultiThreadedExecutor
+
+    from jointfusion_ros.ros import node as node_module
+
+    def racing_spin(self):
+        rclpy.try_shutdown()
+        raise RCLError("failed to initialize wait set: the given context is not valid")
+
+    monkeypatch.setattr(MultiThreadedExecutor, "spin", racing_spin)
+    out = tmp_path / "saved"
+    code = node_module.main(["mapper", "--ros-args", "-p", f"output_dir:={out}", "-p", "save_on_shutdown:=true",
+                             "-p", "voxel_size_m:=0.05"])
+    assert code == 0 and (out / "map.npz").is_file()
+
+    def failing_spin(self):  # the same error with the context still up is a bug to see, not a stop
+        raise RCLError("failed to initialize wait set: something else")
+
+    monkeypatch.setattr(MultiThreadedExecutor, "spin", failing_spin)
+    with pytest.raises(RCLError):
+        node_module.main(["mapper", "--ros-args", "-p", f"output_dir:={tmp_path / 'other'}"])
