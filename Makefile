@@ -68,7 +68,7 @@ weights: $(STAMP)
 # gravity-aware stages: the depth encoder widened to the HHA-style input, scenes of both families,
 # appearance randomisation and class-balanced losses, then a second stage at a lower rate, then a
 # third that draws family B twice as often as A with a stronger class balance (session 21). About
-# 5 h 20 min on 1 core (the three gravity-aware stages took 59, 23 and 99 min here).
+# 5 h 25 min on 1 core (the three gravity-aware stages took 59, 23 and 95 min here, beside other runs).
 SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --quiet
 seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100 --image-size 96
