@@ -187,8 +187,6 @@ class EagerIntegrator:
 
     def integrate(self, frame: Frame, fusion: Fusion) -> IntegrationResult:
         """Fuse one frame into the map (see the module docstring)."""
-        if self.map.geometry_only:  # the map holds no colours or labels
-            frame = frame.depth_only()
         cfg, mcfg = self.config, self.map.config
         dev = self.map.compute_device
         t0 = time.perf_counter()

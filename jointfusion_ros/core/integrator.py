@@ -94,8 +94,8 @@ class Integrator:
 
     def integrate(self, frame: Frame, fusion: Fusion) -> IntegrationResult:
         """Fuse one frame into the map (see the module docstring)."""
-        if self.map.geometry_only:  # the map holds no colours or labels (the kernels would write past its fields)
-            frame = frame.depth_only()
+        if self.map.geometry_only:  # no colour or label fields (the kernels would write past them); the
+            frame = frame.depth_only()  # eager path, and its fallback below, get the stripped frame too
         if self._kernels is None:
             return self.eager.integrate(frame, fusion)
         mcfg = self.map.config

@@ -85,7 +85,8 @@ class NodeParams:
           "voxels); classic fusion ignores it", True)
     classic_blend_layer: str = _param("separate", "classic_blend: separate (a classic layer of its own, blended "
           "into meshes, points and the occupancy grid when read: the network reads only its own observations; values "
-          "and weights only, 6 bytes a voxel beside the map's 13) | shared (into the learned map: the network reads the blend)", True)
+          "and weights only, 6 bytes a voxel beside the map's 13) | shared (into the learned map: the network reads "
+          "the blend)", True)
     classic_blend_cap: float = _param(1.0, "classic_blend_layer separate only: a voxel's classic share (classic_blend "
           "times its classic weight) is at most this, so where the network has observed a voxel many times its own "
           "observations decide; 0 = no cap", True)

@@ -181,9 +181,11 @@ class SegBatches:
         # (seed, frame, render, noise); any other run draws the family, seed, frame and noise
         # first, and a floor error.
         first = not self._earlier_stream
-        if family is None:
-            family = (self.families[0] if not first else str(rng.choice(self.families)) if self._family_p is None
-                      else str(rng.choice(self.families, p=self._family_p)))
+        if family is None and not first:
+            family = self.families[0]
+        elif family is None:  # without weights, the unweighted draw of earlier runs
+            family = str(rng.choice(self.families, p=self._family_p) if self._family_p is not None
+                         else rng.choice(self.families))
         seed = int(rng.choice(self.seeds)) if seed is None else seed
         index = int(rng.integers(self.frames_per_scene)) if index is None else index
         noise = (int(rng.integers(len(self.noises))) if first else None) if self.augment else 0
