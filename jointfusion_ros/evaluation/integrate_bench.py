@@ -6,8 +6,9 @@ preset; every mode integrates the same frames in the same process: our classic f
 and the ray-splat observation of the paper), the learned path with its network
 replaced by a parameter-free stand-in (extraction + integration, the network excluded), optionally
 the eager PyTorch reference of each, and, with `--peer open3d`, Open3D's `VoxelBlockGrid` at the
-same voxel size, truncation and depth range. Each row gives the median per-stage milliseconds, the
-frames per second and, for the classic modes and Open3D, F-scores of the extracted mesh against the
+same voxel size, truncation and depth range, all interleaved frame by frame (`interleave`), so
+that the drift of a shared machine's speed moves every row alike. Each row gives the median per-stage milliseconds, the
+frames per second, the speed against Open3D frame by frame (`paired_speed`) and, for the classic modes and Open3D, F-scores of the extracted mesh against the
 ground truth on the seen surface (DESIGN.md §4.4).
 """
 
@@ -69,6 +70,7 @@ class BenchRow:
     fscore: list[float] = field(default_factory=list)  # F@1, 2, 5 cm on the seen surface (percent)
     precision: list[float] = field(default_factory=list)
     recall: list[float] = field(default_factory=list)
+    speed_vs_peer: float | None = None  # `paired_speed` against the peer at the same size
 
     @property
     def fps(self) -> float:
@@ -76,7 +78,7 @@ class BenchRow:
 
     def to_dict(self) -> dict:
         return {"size": self.size, "mode": self.mode, "fps": self.fps, **self.stage_ms, "fscore": self.fscore,
-                "precision": self.precision, "recall": self.recall}
+                "precision": self.precision, "recall": self.recall, "speed_vs_peer": self.speed_vs_peer}
 
 
 @dataclass(frozen=True)
@@ -142,67 +144,108 @@ class _Scorer:
         return list(g.fscore), list(g.precision), list(g.recall)
 
 
-def _run_ours(mode: str, kernels: str, scene: _Scene, s: IntegrateBenchSettings, scorer: _Scorer | None,
-              size: str) -> BenchRow:
-    mapper = _mapper(mode, kernels, s)
-    mapper.integrator.warm_up()
-    frames = scene.frames
-    if mode == "projective_rgbd":  # depth and colour only, the inputs Open3D's integration takes
-        frames = [dataclasses.replace(f, labels=None, confidence=None) for f in frames]
-    results = [mapper.integrate(f) for f in frames]
-    timed = results[s.warmup:] or results
-    med = {k: statistics.median(getattr(r.timings, k) for r in timed) for k in STAGES}
-    label = mode if kernels == "warp" else f"{mode} (eager)"
-    row = BenchRow(size, label, med)
-    if scorer is not None and not mode.startswith("extract+"):
-        mesh = mapper.extract_mesh()
-        row.fscore, row.precision, row.recall = scorer.score(mesh.vertices, mesh.faces)
-    return row
+class _Ours:
+    """One of our modes, fed frame by frame."""
+
+    def __init__(self, mode: str, kernels: str, s: IntegrateBenchSettings) -> None:
+        self.mode = mode
+        self.label = mode if kernels == "warp" else f"{mode} (eager)"
+        self.mapper = _mapper(mode, kernels, s)
+        self.mapper.integrator.warm_up()
+        self.timings: list = []
+
+    def step(self, frame: Frame) -> None:
+        if self.mode == "projective_rgbd":  # depth and colour only, the inputs Open3D's integration takes
+            frame = dataclasses.replace(frame, labels=None, confidence=None)
+        self.timings.append(self.mapper.integrate(frame).timings)
+
+    def total_ms(self) -> list[float]:
+        return [t.total_ms for t in self.timings]
+
+    def row(self, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
+        timed = self.timings[s.warmup:] or self.timings
+        row = BenchRow(size, self.label, {k: statistics.median(getattr(t, k) for t in timed) for k in STAGES})
+        if scorer is not None and not self.mode.startswith("extract+"):
+            mesh = self.mapper.extract_mesh()
+            row.fscore, row.precision, row.recall = scorer.score(mesh.vertices, mesh.faces)
+        return row
 
 
-def _run_open3d(scene: _Scene, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
-    peer = Open3dFusion(s.voxel_size_m, s.truncation_m, s.max_depth_m)
-    times = peer.integrate_all(scene.frames)
-    timed = times[s.warmup:] or times
-    med = {k: 0.0 for k in STAGES}
-    med["total_ms"] = statistics.median(timed)
-    row = BenchRow(size, "open3d VoxelBlockGrid", med)
-    if scorer is not None:
-        row.fscore, row.precision, row.recall = scorer.score(*peer.mesh(s.min_weight))
-    return row
+class _Peer:
+    """Open3D's `VoxelBlockGrid`, fed frame by frame."""
+
+    def __init__(self, s: IntegrateBenchSettings) -> None:
+        self.fusion = Open3dFusion(s.voxel_size_m, s.truncation_m, s.max_depth_m)
+        self.times: list[float] = []
+
+    def step(self, frame: Frame) -> None:
+        self.times.append(self.fusion.integrate(frame))
+
+    def total_ms(self) -> list[float]:
+        return self.times
+
+    def row(self, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
+        med = {k: 0.0 for k in STAGES}
+        med["total_ms"] = statistics.median(self.times[s.warmup:] or self.times)
+        row = BenchRow(size, "open3d VoxelBlockGrid", med)
+        if scorer is not None:
+            row.fscore, row.precision, row.recall = scorer.score(*self.fusion.mesh(s.min_weight))
+        return row
+
+
+def paired_speed(peer_ms: list[float], ours_ms: list[float], warmup: int) -> float:
+    """The median over frames of the peer's time over ours on the same frame (after `warmup`):
+    the speed ratio that the machine's drift between frames does not move."""
+    pairs = list(zip(peer_ms, ours_ms))[warmup:] or list(zip(peer_ms, ours_ms))
+    return statistics.median(p / o for p, o in pairs if o > 0)
+
+
+def interleave(runners: list, frames: list[Frame]) -> None:
+    """Every runner integrates frame 0, then every runner frame 1, ...; the order of the runners
+    rotates by one each frame, so that none always runs first (or right after the same one)."""
+    n = len(runners)
+    for i, frame in enumerate(frames):
+        for k in range(n):
+            runners[(i + k) % n].step(frame)
 
 
 def run_integrate_bench(s: IntegrateBenchSettings, progress=None) -> list[BenchRow]:  # noqa: ANN001
-    """Every mode (and the peer) at every size, on the same frames."""
+    """Every mode (and the peer) at every size, on the same frames, interleaved frame by frame
+    (`interleave`): the machine's speed, which drifts by tens of percent over minutes on a shared
+    VM, moves every row alike. With the peer, each row's speed ratio is `paired_speed`."""
     rows = []
     for width, height in s.sizes:
         size = f"{width}x{height}"
         scene = render_scene(s.seed, s.n_frames, width, height, s.noise)
         scorer = _Scorer(scene, s) if s.accuracy else None
-        for mode in s.modes:
-            for kernels in ("warp", "eager") if s.eager else ("warp",):
-                rows.append(_run_ours(mode, kernels, scene, s, scorer, size))
-                if progress is not None:
-                    progress(rows[-1])
+        runners: list = [_Ours(mode, kernels, s) for mode in s.modes
+                         for kernels in (("warp", "eager") if s.eager else ("warp",))]
         if s.peer == "open3d":
-            rows.append(_run_open3d(scene, s, scorer, size))
+            runners.append(_Peer(s))
+        interleave(runners, scene.frames)
+        peer_ms = runners[-1].total_ms() if s.peer == "open3d" else None
+        for runner in runners:
+            rows.append(runner.row(s, scorer, size))
+            if peer_ms is not None:
+                rows[-1].speed_vs_peer = paired_speed(peer_ms, runner.total_ms(), s.warmup)
             if progress is not None:
                 progress(rows[-1])
+        del runners
     return rows
 
 
 def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
     """The table of rows, with the speed ratio to the peer at the same size where there is one."""
-    peer = {r.size: r for r in rows if r.mode.startswith("open3d")}
     lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
              f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
-             "F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
+             "modes interleaved frame by frame; speed vs Open3D: the median over frames of Open3D's time over the "
+             "mode's on the same frame; F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
              "| input | mode | prepare | allocate | extract | fuse | integrate | blend | total ms | fps | "
              "speed vs Open3D | F@1cm | F@2cm | P@1cm | R@1cm |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r.stage_ms
-        ratio = f"{peer[r.size].stage_ms['total_ms'] / m['total_ms']:.2f}" if r.size in peer and m["total_ms"] else "-"
+        ratio = f"{r.speed_vs_peer:.2f}" if r.speed_vs_peer is not None else "-"
         f = (f"{r.fscore[0]:.1f} | {r.fscore[1]:.1f} | {r.precision[0]:.1f} | {r.recall[0]:.1f}" if r.fscore
              else "- | - | - | -")
         lines.append(f"| {r.size} | {r.mode} | {m['prepare_ms']:.1f} | {m['allocate_ms']:.1f} | {m['extract_ms']:.1f} | "
