@@ -7,7 +7,6 @@ they differ only in the ray window and in how the per-sample observations are ma
 from __future__ import annotations
 
 import contextlib
-import copy
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -15,6 +14,7 @@ from typing import Protocol
 import torch
 
 from jointfusion_ros.core.config import CLASSIC_MODES, MapperConfig
+from jointfusion_ros.core.inference import InferenceCopy
 
 
 @dataclass(frozen=True)
@@ -207,8 +207,7 @@ class NetworkFusion:
             raise ValueError(f"precision must be torch.float32 or torch.bfloat16, got {precision}")
         half = n_samples // 2
         self.net = net
-        self._fast_net: torch.nn.Module | None = None  # see `_fast`
-        self._fast_versions: tuple[int, ...] = ()
+        self._fast_net = InferenceCopy(net)  # see `_fast`
         self.precision = precision
         self._offsets = torch.arange(-half, half + 1, dtype=torch.float32)
         self._n_tail = n_tail
@@ -238,14 +237,11 @@ class NetworkFusion:
         return 1.0
 
     def _fast(self) -> torch.nn.Module:
-        """The net's weights in channels-last layout, oneDNN's fast one (2-3x on the CPU): a copy,
-        made again whenever the net's tensors changed in place (an optimizer step bumps their
-        version counters), so it never runs stale weights."""
-        versions = tuple(t._version for t in (*self.net.parameters(), *self.net.buffers()))
-        if self._fast_net is None or versions != self._fast_versions:
-            self._fast_net = copy.deepcopy(self.net).to(memory_format=torch.channels_last)
-            self._fast_versions = versions
-        return self._fast_net
+        """The net's inference copy (`inference.InferenceCopy`: channels-last weights, oneDNN's
+        fast layout, 2-3x over the plain net on the CPU; batch norms folded into the convolutions,
+        a few percent more), made again whenever the net's tensors changed in place, so it never
+        runs stale weights."""
+        return self._fast_net.get()
 
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         """(n_rays, n_integrate) observations in metres (`observe` without the confidences)."""

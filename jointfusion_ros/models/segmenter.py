@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from jointfusion_ros.core.frame import Frame
 from jointfusion_ros.core.geometry import resized_intrinsics
+from jointfusion_ros.core.inference import InferenceCopy
 from jointfusion_ros.core.threads import intra_op_threads
 from jointfusion_ros.models.hha import FloorTracker, gravity_geometry, hha_encoding
 from jointfusion_ros.models.seg_checkpoint import load_seg_net, seg_focal_px
@@ -70,6 +71,7 @@ class Segmenter:
                  scales: tuple[float, ...] = DEFAULT_SCALES) -> None:
         self.net = net if net is not None else load_seg_net(source, device)
         self.net.eval()
+        self._fast = InferenceCopy(self.net)  # batch norms folded, channels last (`core.inference`)
         self.device = device
         if focal_px is None and net is None:
             focal_px = seg_focal_px(source)
@@ -159,10 +161,12 @@ class Segmenter:
             if floor_z is None:
                 floor_z = self.floor.observe(z_W, up, float(T[2, 3]))
             d = hha_encoding(depth, valid, z_W, up, floor_z, self.net.config.depth_scale_m)[None]
+        # oneDNN off (`reproducible()`): the plain net, whose native kernels give the reference bits
+        net = self._fast.get() if x.is_cuda or torch.backends.mkldnn.enabled else self.net
         if self.flip:
-            prob = torch.softmax(self.net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
+            prob = torch.softmax(net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
             return 0.5 * (prob[:1] + prob[1:].flip(-1)), floor_z
-        return torch.softmax(self.net(x, d)[0], dim=1), floor_z
+        return torch.softmax(net(x, d)[0], dim=1), floor_z
 
     def label_frame(self, frame: Frame) -> Frame:
         """The frame with the network's labels and confidences (unchanged when it has no colour)."""

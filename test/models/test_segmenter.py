@@ -203,3 +203,24 @@ def test_scales_with_the_same_working_size_run_the_network_once(net):
                             size=(48, 64), mode="bilinear")
     prob = (2 * p1 + p15) / 3
     assert torch.equal(label, prob.max(1)[1][0]) and torch.allclose(conf, prob.max(1)[0][0], atol=1e-6)
+
+
+def test_the_folded_channels_last_copy_segments_as_the_plain_net():
+    """`segment` runs the inference copy (`core.inference`); with oneDNN off (`reproducible()`),
+    the plain net. The shipped weights' batch norms are far from the identity, so this checks
+    the folding on them."""
+    from jointfusion_ros.core.reproducible import reproducible
+
+    seg = Segmenter(source="light")
+    K = torch.as_tensor(pinhole(160, 120, 90.0))
+    rng = np.random.default_rng(2)
+    rgb = torch.from_numpy(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+    depth = torch.from_numpy(rng.uniform(0.5, 4.0, (120, 160)).astype(np.float32))
+    T = torch.eye(4, dtype=torch.float64)
+    T[2, 3] = 1.2
+    label, conf = seg.segment(rgb, depth, fx_px=float(K[0, 0]), K=K, T_W_C=T)
+    seg.reset()
+    with reproducible():
+        ref_label, ref_conf = seg.segment(rgb, depth, fx_px=float(K[0, 0]), K=K, T_W_C=T)
+    assert torch.allclose(conf, ref_conf, atol=1e-4)
+    assert float((label == ref_label).float().mean()) > 0.999
