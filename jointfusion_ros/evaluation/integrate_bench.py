@@ -3,12 +3,13 @@
 A generated test scene (never a training scene) is rendered at each input size with a sensor noise
 preset; every mode integrates the same frames in the same process: our classic fusion
 (voxel-projective with its depth support filter, the same without it, i.e. the algorithm of Open3D,
-and the ray-splat observation of the paper), the learned path with its network
-replaced by a parameter-free stand-in (extraction + integration, the network excluded), optionally
-the eager PyTorch reference of each, and, with `--peer open3d`, Open3D's `VoxelBlockGrid` at the
-same voxel size, truncation and depth range, all interleaved frame by frame (`interleave`), so
-that the drift of a shared machine's speed moves every row alike. Each row gives the median per-stage milliseconds, the
-frames per second, the speed against Open3D frame by frame (`paired_speed`) and, for the classic modes and Open3D, F-scores of the extracted mesh against the
+and the ray-splat observation of the paper), the learned path with its network replaced by a
+parameter-free stand-in (extraction + integration, the network excluded), optionally the eager
+PyTorch reference of each, and, with `--peer open3d`, Open3D's `VoxelBlockGrid` at the same voxel
+size, truncation and depth range: each mode interleaved frame by frame with a grid of Open3D's own
+(`interleave`), so that the drift of a shared machine's speed moves both alike. Each row gives the
+median per-stage milliseconds, the frames per second, the speed against Open3D frame by frame
+(`paired_speed`) and, for the classic modes and Open3D, F-scores of the extracted mesh against the
 ground truth on the seen surface (DESIGN.md §4.4).
 """
 
@@ -210,27 +211,37 @@ def interleave(runners: list, frames: list[Frame]) -> None:
 
 
 def run_integrate_bench(s: IntegrateBenchSettings, progress=None) -> list[BenchRow]:  # noqa: ANN001
-    """Every mode (and the peer) at every size, on the same frames, interleaved frame by frame
-    (`interleave`): the machine's speed, which drifts by tens of percent over minutes on a shared
-    VM, moves every row alike. With the peer, each row's speed ratio is `paired_speed`."""
+    """Every mode (and the peer) at every size, on the same frames. With the peer, each mode runs
+    interleaved frame by frame with a fresh Open3D grid of its own (`interleave`), so the
+    machine's speed, which drifts by tens of percent over minutes on a shared VM, moves both
+    alike, and its speed ratio is `paired_speed`; one map and one grid are alive at a time. The
+    Open3D row gives the median over all its runs and the mesh of its last."""
     rows = []
     for width, height in s.sizes:
         size = f"{width}x{height}"
         scene = render_scene(s.seed, s.n_frames, width, height, s.noise)
         scorer = _Scorer(scene, s) if s.accuracy else None
-        runners: list = [_Ours(mode, kernels, s) for mode in s.modes
-                         for kernels in (("warp", "eager") if s.eager else ("warp",))]
-        if s.peer == "open3d":
-            runners.append(_Peer(s))
-        interleave(runners, scene.frames)
-        peer_ms = runners[-1].total_ms() if s.peer == "open3d" else None
-        for runner in runners:
-            rows.append(runner.row(s, scorer, size))
-            if peer_ms is not None:
-                rows[-1].speed_vs_peer = paired_speed(peer_ms, runner.total_ms(), s.warmup)
+        peer_timed: list[float] = []
+        peer: _Peer | None = None
+        for mode in s.modes:
+            for kernels in ("warp", "eager") if s.eager else ("warp",):
+                ours = _Ours(mode, kernels, s)
+                peer = _Peer(s) if s.peer == "open3d" else None
+                interleave([ours] if peer is None else [ours, peer], scene.frames)
+                rows.append(ours.row(s, scorer, size))
+                if peer is not None:
+                    rows[-1].speed_vs_peer = paired_speed(peer.total_ms(), ours.total_ms(), s.warmup)
+                    peer_timed += peer.total_ms()[s.warmup:] or peer.total_ms()
+                del ours
+                if progress is not None:
+                    progress(rows[-1])
+        if peer is not None:
+            rows.append(peer.row(s, scorer, size))
+            rows[-1].stage_ms["total_ms"] = statistics.median(peer_timed)
+            rows[-1].speed_vs_peer = 1.0
             if progress is not None:
                 progress(rows[-1])
-        del runners
+        del peer
     return rows
 
 
@@ -238,8 +249,8 @@ def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
     """The table of rows, with the speed ratio to the peer at the same size where there is one."""
     lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
              f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
-             "modes interleaved frame by frame; speed vs Open3D: the median over frames of Open3D's time over the "
-             "mode's on the same frame; F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
+             "each mode interleaved frame by frame with Open3D; speed vs Open3D: the median over frames of "
+             "Open3D's time over the mode's on the same frame; F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
              "| input | mode | prepare | allocate | extract | fuse | integrate | blend | total ms | fps | "
              "speed vs Open3D | F@1cm | F@2cm | P@1cm | R@1cm |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
