@@ -207,7 +207,7 @@ class NetworkFusion:
             raise ValueError(f"precision must be torch.float32 or torch.bfloat16, got {precision}")
         half = n_samples // 2
         self.net = net
-        self._fast_net = InferenceCopy(net)  # see `_fast`
+        self._fast_net = InferenceCopy(net)  # see `observe`
         self.precision = precision
         self._offsets = torch.arange(-half, half + 1, dtype=torch.float32)
         self._n_tail = n_tail
@@ -236,13 +236,6 @@ class NetworkFusion:
     def observation_weight(self) -> float:
         return 1.0
 
-    def _fast(self) -> torch.nn.Module:
-        """The net's inference copy (`inference.InferenceCopy`: channels-last weights, oneDNN's
-        fast layout, 2-3x over the plain net on the CPU; batch norms folded into the convolutions,
-        a few percent more), made again whenever the net's tensors changed in place, so it never
-        runs stale weights."""
-        return self._fast_net.get()
-
     def observations(self, n_rays: int, inputs: FusionInputs | None, cos_incidence: torch.Tensor | None) -> torch.Tensor:
         """(n_rays, n_integrate) observations in metres (`observe` without the confidences)."""
         return self.observe(n_rays, inputs, cos_incidence).values
@@ -251,8 +244,9 @@ class NetworkFusion:
         if inputs is None:
             raise ValueError("network fusion needs extracted inputs")
         cuda = inputs.depth_m.is_cuda
-        # oneDNN off (`reproducible()`): the native kernels, which are fastest in the plain layout
-        net = self._fast() if cuda or torch.backends.mkldnn.enabled else self.net
+        # the inference copy (`inference.InferenceCopy`: channels-last weights, 2-3x over the plain
+        # net on the CPU, batch norms folded, a few percent more); the plain net with oneDNN off
+        net = self._fast_net.for_device(cuda)
         autocast = (torch.autocast("cuda" if cuda else "cpu", dtype=torch.bfloat16)
                     if self.precision == torch.bfloat16 else contextlib.nullcontext())
         with torch.no_grad(), autocast:

@@ -60,6 +60,11 @@ class InferenceCopy:
     def _state_key(self) -> tuple:
         return (self.net.training, *(t._version for t in (*self.net.parameters(), *self.net.buffers())))
 
+    def for_device(self, cuda: bool) -> nn.Module:
+        """The net to run: the copy (`get`) on CUDA or where oneDNN is on; the plain net with
+        oneDNN off on the CPU (`reproducible()`), whose native kernels give the reference bits."""
+        return self.get() if cuda or torch.backends.mkldnn.enabled else self.net
+
     def get(self) -> nn.Module:
         """The copy, made again where the net changed since the last call."""
         key = self._state_key()

@@ -161,8 +161,7 @@ class Segmenter:
             if floor_z is None:
                 floor_z = self.floor.observe(z_W, up, float(T[2, 3]))
             d = hha_encoding(depth, valid, z_W, up, floor_z, self.net.config.depth_scale_m)[None]
-        # oneDNN off (`reproducible()`): the plain net, whose native kernels give the reference bits
-        net = self._fast.get() if x.is_cuda or torch.backends.mkldnn.enabled else self.net
+        net = self._fast.for_device(x.is_cuda)
         if self.flip:
             prob = torch.softmax(net(torch.cat([x, x.flip(-1)]), torch.cat([d, d.flip(-1)]))[0], dim=1)
             return 0.5 * (prob[:1] + prob[1:].flip(-1)), floor_z
