@@ -185,10 +185,16 @@ class _Peer:
     def total_ms(self) -> list[float]:
         return self.times
 
-    def row(self, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
+    def timed_ms(self, warmup: int) -> list[float]:
+        """The frames' milliseconds after `warmup` (all where there are no more)."""
+        return self.times[warmup:] or self.times
+
+    def row(self, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str, timed_ms: list[float]) -> BenchRow:
+        """The peer's row: the median of `timed_ms` (its timed frames over every run) and this
+        grid's mesh."""
         med = {k: 0.0 for k in STAGES}
-        med["total_ms"] = statistics.median(self.times[s.warmup:] or self.times)
-        row = BenchRow(size, "open3d VoxelBlockGrid", med)
+        med["total_ms"] = statistics.median(timed_ms)
+        row = BenchRow(size, "open3d VoxelBlockGrid", med, speed_vs_peer=1.0)
         if scorer is not None:
             row.fscore, row.precision, row.recall = scorer.score(*self.fusion.mesh(s.min_weight))
         return row
@@ -231,14 +237,12 @@ def run_integrate_bench(s: IntegrateBenchSettings, progress=None) -> list[BenchR
                 rows.append(ours.row(s, scorer, size))
                 if peer is not None:
                     rows[-1].speed_vs_peer = paired_speed(peer.total_ms(), ours.total_ms(), s.warmup)
-                    peer_timed += peer.total_ms()[s.warmup:] or peer.total_ms()
+                    peer_timed += peer.timed_ms(s.warmup)
                 del ours
                 if progress is not None:
                     progress(rows[-1])
         if peer is not None:
-            rows.append(peer.row(s, scorer, size))
-            rows[-1].stage_ms["total_ms"] = statistics.median(peer_timed)
-            rows[-1].speed_vs_peer = 1.0
+            rows.append(peer.row(s, scorer, size, peer_timed))
             if progress is not None:
                 progress(rows[-1])
         del peer
@@ -249,8 +253,9 @@ def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
     """The table of rows, with the speed ratio to the peer at the same size where there is one."""
     lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
              f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
-             "each mode interleaved frame by frame with Open3D; speed vs Open3D: the median over frames of "
-             "Open3D's time over the mode's on the same frame; F-scores on the seen surface, outlier threshold {:g}".format(s.min_weight), "",
+             + ("each mode interleaved frame by frame with Open3D; speed vs Open3D: the median over frames of "
+                "Open3D's time over the mode's on the same frame; " if s.peer else "")
+             + f"F-scores on the seen surface, outlier threshold {s.min_weight:g}", "",
              "| input | mode | prepare | allocate | extract | fuse | integrate | blend | total ms | fps | "
              "speed vs Open3D | F@1cm | F@2cm | P@1cm | R@1cm |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
