@@ -161,6 +161,28 @@ class BlockMap:
         self._key_slots = torch.zeros(0, dtype=torch.int64, device=dev)
         self._free = torch.zeros(0, dtype=torch.int64, device=dev)
         self.evicted_coords: list[torch.Tensor] = []
+        if self.storage_device.type == "cpu" and not self._pin:
+            self._reserve()
+
+    def _reserve(self) -> None:
+        """Unpinned host storage: take the whole budget's address space at once, so that the map
+        never grows by copying. The operating system maps a page of it at its first write (a
+        block's first allocation, `_init_slots`, as before); the pages never written cost no
+        memory. Growing by doubling copied every block each time: 68 ms at 32k blocks on this
+        project's CPU, about 0.5 s inside the node, one frame's stall and a transient second copy
+        of the map. Pinned and device memory cannot be reserved so; there, and where the system
+        refuses the reservation (a strict overcommit policy, a small address space), the
+        storage grows by doubling."""
+        try:
+            self._grow(self.config.max_blocks)
+        except RuntimeError as exc:  # torch's allocator: "can't allocate memory"
+            _LOG.info("map storage grows on demand (reserving %d blocks failed: %s)", self.config.max_blocks,
+                      str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+
+    @property
+    def capacity(self) -> int:
+        """Slots the storage holds now (allocated or free), at most `max_blocks` once reserved."""
+        return self._capacity
 
     def _storage_empty(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         return torch.empty(shape, dtype=dtype, device=self.storage_device, pin_memory=self._pin)
@@ -244,12 +266,14 @@ class BlockMap:
         return taken
 
     def _grow(self, capacity: int) -> None:
+        """Storage for `capacity` slots; all of it is allocated before any field changes, so an
+        allocation failure leaves the map as it was."""
         old = self._capacity
-        for name in FIELDS:  # slots keep their numbers: the device cache's lines stay valid
-            tensor = getattr(self, "_" + name)
-            bigger = self._storage_empty((capacity,) + tuple(tensor.shape[1:]), tensor.dtype)
-            bigger[:old] = tensor
-            setattr(self, "_" + name, bigger)
+        bigger = {name: self._storage_empty((capacity,) + tuple(getattr(self, "_" + name).shape[1:]),
+                                            getattr(self, "_" + name).dtype) for name in FIELDS}
+        for name, tensor in bigger.items():  # slots keep their numbers: the device cache's lines stay valid
+            tensor[:old] = getattr(self, "_" + name)
+            setattr(self, "_" + name, tensor)
         dev = self.compute_device
         pad = capacity - old
         self.block_coords = torch.cat([self.block_coords, torch.zeros((pad, 3), dtype=torch.int64, device=dev)])
@@ -353,7 +377,7 @@ class BlockMap:
         self.evicted_coords.append(self.block_coords[slots].clone())
         self.active[slots] = False
         self.dirty[slots] = False
-        self._free = torch.cat([self._free, slots])
+        self._free = torch.cat([slots, self._free])  # written slots first: fresh pages stay unmapped
         if self.cache is not None:
             self.cache.drop(slots)
 

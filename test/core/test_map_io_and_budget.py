@@ -2,6 +2,8 @@
 
 import json
 import logging
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -298,7 +300,7 @@ def test_a_reused_slot_starts_empty():
     from jointfusion_ros.core import MapConfig
     from jointfusion_ros.core.block_map import BlockMap
 
-    m = BlockMap(MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=8))
+    m = BlockMap(MapConfig(voxel_size_m=0.02, truncation_m=0.08, block_size=8, max_blocks=1024))
     camera = torch.zeros(3)
     first = m.allocate(torch.stack(torch.meshgrid(*[torch.arange(n) for n in (16, 8, 8)], indexing="ij"),
                                    dim=-1).reshape(-1, 3), camera).slots
@@ -312,3 +314,73 @@ def test_a_reused_slot_starts_empty():
     for name in ("weights", "labels", "scores", "colors"):
         assert torch.all(getattr(m, name)[again] == 0), name
     assert torch.all(m.colors[first[10:]] == 7)  # the others are untouched
+
+
+def _resident_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def _cubes(n: int, z0: int = 0) -> torch.Tensor:
+    return torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), torch.arange(z0, z0 + n), indexing="ij"),
+                       dim=-1).reshape(-1, 3)
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs /proc (Linux)")
+def test_host_storage_is_reserved_once_and_costs_memory_only_where_written():
+    """CPU storage takes the whole budget's address space at once: allocating never moves it
+    (no copy as the map grows) and the unwritten part holds no memory."""
+    from jointfusion_ros.core import MapConfig
+    from jointfusion_ros.core.block_map import BlockMap
+
+    before = _resident_mb()
+    m = BlockMap(MapConfig(voxel_size_m=0.02, truncation_m=0.08, max_blocks=400_000))  # 2.6 GB of storage
+    assert m.capacity == 400_000
+    reserved_mb = 400_000 * m.config.voxels_per_block * m.bytes_per_voxel / 1e6
+    assert _resident_mb() - before < 0.05 * reserved_mb  # the bookkeeping (coordinates, flags), not the voxels
+    pointers = {name: getattr(m, name).data_ptr() for name in ("values", "weights", "labels", "scores", "colors")}
+    for z0 in range(0, 40, 8):  # 2560 blocks, 8 frames' worth: past the first doublings of a growing map
+        m.allocate(_cubes(8, z0), torch.zeros(3))
+    assert {name: getattr(m, name).data_ptr() for name in pointers} == pointers
+    assert m.n_blocks == 2560 and m.capacity == 400_000
+    slots = m.lookup(_cubes(8, 16))
+    assert torch.all(m.values[slots] == m.config.truncation_m) and torch.all(m.weights[slots] == 0)
+    written_mb = m.storage_bytes / 1e6
+    assert _resident_mb() - before < written_mb + 0.05 * reserved_mb
+
+
+def test_storage_grows_on_demand_where_the_reservation_is_refused(monkeypatch):
+    """Where the system refuses the budget's address space, the map grows by doubling and keeps
+    every block's voxels across the copies."""
+    from jointfusion_ros.core import MapConfig
+    from jointfusion_ros.core import block_map as bm
+
+    real = bm.BlockMap._storage_empty
+
+    def refuse_large(self, shape, dtype):
+        if shape[0] >= 100_000:
+            raise RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate 2 GB")
+        return real(self, shape, dtype)
+
+    monkeypatch.setattr(bm.BlockMap, "_storage_empty", refuse_large)
+    m = bm.BlockMap(MapConfig(voxel_size_m=0.02, truncation_m=0.08, max_blocks=100_000))
+    assert m.capacity == 0
+    first = m.allocate(_cubes(8), torch.zeros(3)).slots
+    m.values[first] = 0.01 * torch.arange(first.numel(), dtype=torch.float32).unsqueeze(1).to(m.values.dtype)
+    m.allocate(_cubes(8, 8), torch.zeros(3))
+    m.allocate(_cubes(12, 16), torch.zeros(3))  # 2752 blocks: two doublings past 1024
+    assert 2752 <= m.capacity < 100_000 and m.n_blocks == 2752
+    expected = (0.01 * torch.arange(first.numel(), dtype=torch.float32)).to(m.values.dtype)
+    assert torch.equal(m.values[m.lookup(_cubes(8))][:, 0], expected)
+
+
+def test_freed_slots_are_taken_before_fresh_ones():
+    """A new block takes a freed slot (already written memory) before an untouched one."""
+    from jointfusion_ros.core import MapConfig
+    from jointfusion_ros.core.block_map import BlockMap
+
+    m = BlockMap(MapConfig(voxel_size_m=0.02, truncation_m=0.08))
+    first = m.allocate(_cubes(4), torch.zeros(3)).slots
+    m.remove(first[:5])
+    again = m.allocate(torch.tensor([[100, 0, k] for k in range(5)]), torch.zeros(3)).slots
+    assert sorted(again.tolist()) == sorted(first[:5].tolist())
