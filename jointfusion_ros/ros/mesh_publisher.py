@@ -11,6 +11,12 @@ from typing import Any
 from jointfusion_ros.core.mapper import Mapper
 from jointfusion_ros.ros import cdr, encode
 
+# The CPU time per chunk assumed before the first measurement: about three times what a refresh
+# costs on this project's 2-core CPU (0.23-0.3 ms a chunk), so that the first refresh of a map
+# already holding thousands of chunks keeps to the budget too (taking them all held the mapper
+# lock for 0.8 s in the node, and frames were dropped behind it).
+PRIOR_MS_PER_CHUNK = 1.0
+
 
 class MeshPublisher:
     """Publishes the chunks changed since the last publish as one MarkerArray (raw CDR).
@@ -19,9 +25,9 @@ class MeshPublisher:
         publisher: an rclpy publisher of visualization_msgs/MarkerArray.
         frame_id: the markers' frame.
         budget_ms: CPU time one refresh may spend copying chunks and on their marching cubes (0:
-            unbounded). The chunks it can afford, from the measured cost per chunk, go first
-            (changed longest ago first); the rest stay in the mesh layer's backlog for the next
-            refreshes.
+            unbounded). The chunks it can afford, from the measured cost per chunk (before the
+            first measurement `PRIOR_MS_PER_CHUNK`), go first (changed longest ago first); the
+            rest stay in the mesh layer's backlog for the next refreshes.
     """
 
     def __init__(self, publisher: Any, frame_id: str, budget_ms: float = 0.0) -> None:
@@ -40,18 +46,21 @@ class MeshPublisher:
 
     def chunk_limit(self) -> int | None:
         """How many chunks the next refresh may mesh within the budget (None: all)."""
-        if self.budget_ms <= 0 or self.ms_per_chunk <= 0:
+        if self.budget_ms <= 0:
             return None
-        return max(1, int(self.budget_ms / self.ms_per_chunk))
+        per_chunk = self.ms_per_chunk if self.ms_per_chunk > 0 else PRIOR_MS_PER_CHUNK
+        return max(1, int(self.budget_ms / per_chunk))
 
     def refresh(self, mapper: Mapper, lock: threading.Lock) -> None:
         """Re-mesh touched chunks (within the budget), holding the mapper lock only to copy and to
         install."""
         t0 = time.thread_time()  # CPU time (copy and marching cubes): what the refresh takes from integration
+        limit = self.chunk_limit()
         with lock:
-            job = mapper.mesh.copy_dirty(mapper.map, self.chunk_limit())
+            job = mapper.mesh.copy_dirty(mapper.map, limit)
         meshes = mapper.mesh.build(job)
-        if len(job.volumes) >= 8:
+        # measured over 8 chunks or more, or over all a small budget affords
+        if len(job.volumes) >= (8 if limit is None else min(8, limit)):
             per = (time.thread_time() - t0) * 1000.0 / len(job.volumes)
             self.ms_per_chunk = per if self.ms_per_chunk <= 0 else 0.7 * self.ms_per_chunk + 0.3 * per
         with lock:

@@ -177,7 +177,7 @@ def test_the_marker_stream_keeps_each_refresh_within_its_budget():
     budget affords; everything still reaches the subscribers over the next refreshes."""
     import threading
 
-    from jointfusion_ros.ros.mesh_publisher import MeshPublisher
+    from jointfusion_ros.ros.mesh_publisher import PRIOR_MS_PER_CHUNK, MeshPublisher
 
     class Pub:
         sent: list = []
@@ -194,11 +194,15 @@ def test_the_marker_stream_keeps_each_refresh_within_its_budget():
     stream = MeshPublisher(Pub(), "map", budget_ms=1e-9)
     frames = _frames(n=3)
     m.integrate(frames[0])
-    assert stream.chunk_limit() is None  # no measurement yet: the first refresh takes all
-    stream.publish(m, lock, 1)
-    assert stream.ms_per_chunk > 0 and stream.chunk_limit() == 1 and unbounded.chunk_limit() is None
+    # no measurement yet: the prior cost bounds the first refresh (it would take all, however many)
+    assert stream.chunk_limit() == 1 and unbounded.chunk_limit() is None
+    assert MeshPublisher(Pub(), "map", budget_ms=250.0).chunk_limit() == int(250.0 / PRIOR_MS_PER_CHUNK)
     sizes, build = [], m.mesh.build
     m.mesh.build = lambda job: (sizes.append(len(job.volumes)), build(job))[1]
+    stream.publish(m, lock, 1)
+    assert sizes == [1] and m.mesh.backlog > 0
+    assert stream.ms_per_chunk > 0 and stream.chunk_limit() == 1 and unbounded.chunk_limit() is None
+    sizes.clear()
     m.integrate(frames[1])
     stream.publish(m, lock, 2)
     assert sizes == [1] and m.mesh.backlog > 0  # one chunk meshed, the rest wait
