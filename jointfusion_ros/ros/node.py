@@ -33,8 +33,8 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from jointfusion_ros.core.frame import Frame, FrameArrays
-from jointfusion_ros.core.mapper import points_of, weld_chunks
 from jointfusion_ros.core.occupancy import occupancy_grid_from, occupancy_snapshot
+from jointfusion_ros.core.surface_points import SurfacePoints
 from jointfusion_ros.outputs import check_output_dir, write_outputs
 from jointfusion_ros.pipeline import PipelineError, build_pipeline
 from jointfusion_ros.ros import encode
@@ -153,6 +153,7 @@ class MapperNode(Node):
 
         self.mesh_pub = self.create_publisher(MarkerArray, "~/mesh", MESH_QOS)
         self.mesh_stream = MeshPublisher(self.mesh_pub, self.p.world_frame, self.p.mesh_budget_ms)
+        self.surface_points = SurfacePoints(self.mapper.mesh.mesher.chunk_voxels, self.mapper.config.map.voxel_size_m)
         self.points_pub = self.create_publisher(PointCloud2, "~/points", LATCHED)
         self.occupancy_pub = self.create_publisher(OccupancyGrid, "~/occupancy", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -343,7 +344,11 @@ class MapperNode(Node):
         self.mesh_stream.refresh(self.mapper, self.lock)
         with self.lock:  # a snapshot of the chunk meshes; welding runs outside the lock
             chunks = self.mapper.mesh.chunks()
-        points = points_of(weld_chunks(chunks, self.mapper.config.map.voxel_size_m))
+            chunk_voxels = self.mapper.mesh.mesher.chunk_voxels
+        if chunk_voxels != self.surface_points.chunk_voxels:  # a new mesh configuration
+            self.surface_points = SurfacePoints(chunk_voxels, self.mapper.config.map.voxel_size_m)
+        # the welded mesh's vertices, each chunk's split kept from the last publish
+        points = self.surface_points.of(chunks)
         self.points_pub.publish(encode.pointcloud2_msg(points, self._stamp(), self.p.world_frame,
                                                        self.mapper.origin_m))
 
