@@ -36,7 +36,7 @@ class OccupancySnapshot:
     the caller's lock so that the grid itself can be computed without it."""
 
     coords: torch.Tensor  # (n, 3) int64 block coordinates
-    values: torch.Tensor  # (n, b, b, b) float32, x-major like the storage
+    values: torch.Tensor  # (n, b, b, b) x-major like the storage, in its dtype (float32 where blended)
     weights: torch.Tensor  # (n, b, b, b) float32
     voxel_size_m: float
     z_min_m: float
@@ -46,7 +46,9 @@ class OccupancySnapshot:
 def occupancy_snapshot(block_map: BlockMap, z_min_m: float, z_max_m: float,
                        classic: ClassicLayer | None = None) -> OccupancySnapshot:
     """Copy the blocks that reach into [z_min_m, z_max_m] (fast; the part that reads the map),
-    blended with the `classic` layer where one is given (`Mapper.classic_layer`)."""
+    blended with the `classic` layer where one is given (`Mapper.classic_layer`). The values keep
+    the storage dtype (float16 by default) unless blended: the copy a caller holds its lock for
+    is then half the size, and `occupancy_grid_from` compares them in float32."""
     if not z_max_m > z_min_m:
         raise ValueError(f"need z_max_m > z_min_m, got {z_min_m}..{z_max_m}")
     cfg = block_map.config
@@ -58,10 +60,10 @@ def occupancy_snapshot(block_map: BlockMap, z_min_m: float, z_max_m: float,
     slots, coords = slots[in_band], coords[in_band].clone()
     dev, n = block_map.compute_device, int(slots.shape[0])
     idx = slots.to(block_map.storage_device)
-    values = block_map.values.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
+    values = block_map.values.index_select(0, idx).to(dev).reshape(n, b, b, b)
     weights = block_map.weights.index_select(0, idx).to(dev, torch.float32).reshape(n, b, b, b)
     if classic is not None:
-        values, weights = (t.reshape(n, b, b, b) for t in classic.blend(coords, values.reshape(n, -1),
+        values, weights = (t.reshape(n, b, b, b) for t in classic.blend(coords, values.reshape(n, -1).float(),
                                                                          weights.reshape(n, -1)))
     return OccupancySnapshot(coords, values, weights, vs, z_min_m, z_max_m)
 
@@ -93,7 +95,7 @@ def occupancy_grid_from(snap: OccupancySnapshot, resolution_m: float, min_weight
     z_ok = ((z >= z_min_m) & (z <= z_max_m))[:, None, None, :]
     keep = (weights > 0) & (weights >= min_weight) & z_ok
     seen_col = keep.any(dim=3).reshape(-1)  # (n * b * b,) columns
-    hit_col = (keep & (values <= 0.5 * vs)).any(dim=3).reshape(-1)
+    hit_col = (keep & (values.to(torch.float32) <= 0.5 * vs)).any(dim=3).reshape(-1)
     if not bool(seen_col.any()):
         return empty
     g = torch.arange(b, device=dev)

@@ -134,6 +134,23 @@ def test_the_occupancy_grid_equals_the_voxel_by_voxel_reference(band):
     assert (fast.cells == 100).sum() > 10 and (fast.cells == 0).sum() > 10
 
 
+def test_the_occupancy_snapshot_copies_values_in_the_storage_dtype():
+    """The copy taken under the node's lock keeps float16 values (half the bytes); the grid from
+    it equals the grid from float32 copies, the voxel-by-voxel reference's."""
+    import torch
+
+    from jointfusion_ros.core.occupancy import OccupancySnapshot, occupancy_grid_from, occupancy_snapshot
+
+    m = _mapper("warp")
+    for f in _frames(n=3):
+        m.integrate(f)
+    snap = occupancy_snapshot(m.map, 0.1, 1.8)
+    assert m.map.values.dtype == torch.float16 and snap.values.dtype == torch.float16
+    wide = OccupancySnapshot(snap.coords, snap.values.float(), snap.weights, snap.voxel_size_m, 0.1, 1.8)
+    a, b = occupancy_grid_from(snap, 0.05, 0.5), occupancy_grid_from(wide, 0.05, 0.5)
+    assert np.array_equal(a.cells, b.cells) and (a.cells == 100).sum() > 10
+
+
 def test_a_chunk_limit_meshes_the_oldest_changes_first_and_catches_up():
     """`copy_dirty(max_chunks)` bounds a refresh; the chunks left wait in the backlog, changed
     longest ago first, and later refreshes reach the mesh a full refresh makes."""
