@@ -123,6 +123,8 @@ class MapperNode(Node):
         self.frame_times: collections.deque[float] = collections.deque(maxlen=50)
         self.latencies_ms: collections.deque[float] = collections.deque(maxlen=50)
         self.stage_ms: collections.deque[tuple[float, ...]] = collections.deque(maxlen=50)  # see STAGES
+        self.output_cpu_s: dict[str, float] = {}  # CPU seconds of each timer callback (meshing, points, ...)
+        self.worst_ms = {"frame_ms_max": 0.0, "lock_wait_ms_max": 0.0}  # over the whole run (the shutdown line)
 
         # one group per input and per output: a burst of depth images never starves the pose
         # stream (each callback runs in order with itself), a slow mesh update never the others
@@ -298,6 +300,9 @@ class MapperNode(Node):
                                       t.allocate_ms, t.extract_ms, t.fuse_ms, t.integrate_ms, t.blend_ms))
                 # the pipeline's pace: its slower stage
                 self.frame_times.append(max(done - t0, item.label_s))
+                worst = self.worst_ms
+                worst["frame_ms_max"] = max(worst["frame_ms_max"], 1000.0 * self.frame_times[-1])
+                worst["lock_wait_ms_max"] = max(worst["lock_wait_ms_max"], self.pipeline.last_lock_wait_ms)
                 self.latencies_ms.append((done - item.received) * 1000.0)
             finally:
                 self._done("integrate")
@@ -323,7 +328,12 @@ class MapperNode(Node):
                 # the outputs' torch operations (meshing, welding) on this executor thread alone:
                 # no OpenMP team of its own to slow down the integration thread's (see core/threads.py)
                 torch.set_num_threads(1)
-                fn()
+                t0 = time.thread_time()
+                try:
+                    fn()
+                finally:  # the CPU each output takes from integration (`output_cpu_s_<name>`)
+                    name = fn.__name__.removeprefix("_publish_").removeprefix("_")
+                    self.output_cpu_s[name] = self.output_cpu_s.get(name, 0.0) + time.thread_time() - t0
             except Exception as exc:
                 if self.context.ok():
                     self.dispatch.ignore(fn.__name__, f"{fn.__name__} failed: {exc}")
@@ -369,6 +379,13 @@ class MapperNode(Node):
         with self.sync_lock:
             return self.dispatch.all_drops()
 
+    def _stalls(self) -> dict[str, str]:
+        """The slowest of the last 50 frames (its pace, as `processing_fps` counts it) and the
+        longest wait for the mapper lock among them: the stalls a median hides."""
+        lock_wait = [row[STAGES.index("lock_wait")] for row in self.stage_ms]
+        return {"frame_ms_max": f"{1000.0 * max(self.frame_times, default=0.0):.1f}",
+                "lock_wait_ms_max": f"{max(lock_wait, default=0.0):.1f}"}
+
     def _publish_diagnostics(self) -> None:
         elapsed = max(time.monotonic() - self.started_wall, 1e-6)
         drops = self.all_drops()
@@ -390,6 +407,8 @@ class MapperNode(Node):
         if self.stage_ms:  # medians over the last 50 frames: where a frame's time goes
             columns = list(zip(*self.stage_ms))
             values.update({f"stage_ms_{name}": f"{statistics.median(c):.1f}" for name, c in zip(STAGES, columns)})
+            values.update(self._stalls())
+        values.update({f"output_cpu_s_{k}": f"{v:.2f}" for k, v in sorted(dict(self.output_cpu_s).items())})
         values.update({f"dropped_{k}": v for k, v in sorted(drops.items())})
         with self.sync_lock:
             values.update({f"errors_{k}": v for k, v in sorted(self.dispatch.all_errors().items())})
@@ -471,6 +490,11 @@ class MapperNode(Node):
             columns = list(zip(*self.stage_ms))
             print("[mapper] median stage ms: " + ", ".join(f"{name} {statistics.median(c):.1f}"
                                                          for name, c in zip(STAGES, columns)), file=sys.stderr)
+            print("[mapper] stalls ms (whole run): " + ", ".join(f"{k} {v:.1f}" for k, v in self.worst_ms.items()),
+                  file=sys.stderr)
+        if self.output_cpu_s:
+            cpu = ", ".join(f"{k} {v:.2f}" for k, v in sorted(dict(self.output_cpu_s).items()))
+            print(f"[mapper] output CPU s: {cpu}", file=sys.stderr)
         if self.latencies_ms:  # receipt of a frame to the end of its integration
             print(f"[mapper] median latency ms: {statistics.median(self.latencies_ms):.1f} "
                   f"(last {len(self.latencies_ms)} frames)", file=sys.stderr)

@@ -141,6 +141,10 @@ def realtime(args: argparse.Namespace) -> int:
           f"in {t_play + 8.0:.0f} s (bag and wind-down)")
     stages = re.search(r"\[mapper\] median stage ms: (.*)", log)
     print(f"node stages (median ms): {stages.group(1) if stages else '-'}")
+    for label, pattern in (("node stalls (ms, whole run)", r"\[mapper\] stalls ms \(whole run\): (.*)"),
+                           ("node outputs (CPU s)", r"\[mapper\] output CPU s: (.*)")):
+        found = re.search(pattern, log)
+        print(f"{label}: {found.group(1) if found else '-'}")
     if args.gt:
         return score_saved_mesh(tmp / "map" / "mesh.ply", Path(args.gt))
     return 0

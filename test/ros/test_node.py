@@ -82,6 +82,12 @@ def test_the_node_integrates_every_frame_of_the_bag(played):
     d = played["diagnostics"]
     assert played["alive"] and d["frames_integrated"] == "12" and d["frames_dropped"] == "0", d
     assert float(d["processing_fps"]) > 0 and "Traceback" not in played["log"]
+    # the stalls and the outputs' CPU: the slowest frame took at least the median integration, and
+    # meshing (at 2 Hz over 12 frames) and the point cloud have taken CPU time
+    assert float(d["frame_ms_max"]) >= float(d["stage_ms_integrate"]) > 0
+    assert 0 <= float(d["lock_wait_ms_max"]) <= float(d["frame_ms_max"])
+    assert float(d["output_cpu_s_mesh"]) > 0 and float(d["output_cpu_s_points"]) > 0, d
+    assert re.search(r"\[mapper\] output CPU s: .*mesh \d", played["log"]), played["log"]
 
 
 def test_the_mesh_markers_lie_on_the_scene_surface(room, played):
