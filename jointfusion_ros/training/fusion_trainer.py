@@ -19,6 +19,7 @@ import contextlib
 import csv
 import hashlib
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,7 +37,7 @@ from jointfusion_ros.models.fusion_nets import FusionNet, FusionNetConfig, count
 from jointfusion_ros.resources import load_label_map
 from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import SceneStream
-from jointfusion_ros.training.state_file import load_training_state
+from jointfusion_ros.training.state_file import load_training_state, open_training_log
 
 
 @dataclass(frozen=True)
@@ -270,11 +271,9 @@ def train_fusion(config: FusionTrainConfig, out_dir: str | Path, device: str = "
                          semantics=config.net.semantics != "none", families=config.families)
     reset_rng = np.random.default_rng([config.seed, rank, step, 7])
     log_path = out / "log.csv"
-    new_log = not (resume and log_path.is_file() and step > 0)
-    log_file = log_path.open("w" if new_log else "a", newline="")
+    log_file = open_training_log(log_path, ["step", "loss", "l1", "l2", "l1_classic", "lr", "rays", "seconds"],
+                                 step if resume else None) if rank == 0 else open(os.devnull, "w")
     log = csv.writer(log_file)
-    if new_log:
-        log.writerow(["step", "loss", "l1", "l2", "l1_classic", "lr", "rays", "seconds"])
 
     def save_state() -> None:
         if rank != 0:

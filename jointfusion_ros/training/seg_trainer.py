@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ from jointfusion_ros.models.segmentation import SIZES, SegNet, SegNetConfig, enc
     transfer_weights
 from jointfusion_ros.training import distributed as distributed_run
 from jointfusion_ros.training.scene_stream import TEST_SEEDS_START
-from jointfusion_ros.training.state_file import load_training_state
+from jointfusion_ros.training.state_file import load_training_state, open_training_log
 
 
 @dataclass(frozen=True)
@@ -391,11 +392,9 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
                 {"frequency": freq, "loss_weight": weights.tolist()}, indent=1))
     val = validation_images(config) if rank == 0 else []
     log_path = out / "log.csv"
-    fresh = not (resume and log_path.is_file() and step > 0)
-    log_file = log_path.open("w" if fresh else "a", newline="")
+    log_file = open_training_log(log_path, ["step", "loss", "lr", "val_miou", "seconds"],
+                                 step if resume else None) if rank == 0 else open(os.devnull, "w")
     log = csv.writer(log_file)
-    if fresh:
-        log.writerow(["step", "loss", "lr", "val_miou", "seconds"])
 
     def save_state() -> None:
         if rank == 0:

@@ -107,7 +107,10 @@ def test_a_short_run_learns_and_resumes(tmp_path):
     assert (out / "loss.png").stat().st_size > 1000
     net = load_fusion_net(out / "fusion_v1.safetensors", variant="v1")
     assert not net.training
-    # resume to 32 frames: the log continues where it stopped
+    # resume to 32 frames: the log continues where it stopped, without the rows a run stopped
+    # between two checkpoints wrote after its saved state (here 25-27 and a row cut off mid-write)
+    with (out / "log.csv").open("a") as f:
+        f.write("25,1,1,1,1,0.001,100,9.0\n26,1,1,1,1,0.001,100,9.1\n27,1,1,1,1,0.001,100,9.2\n28,0.5")
     r = _cli("train-fusion", "--out", str(out), "--steps", "32", "--lr", "3e-3", "--resume", *TINY)
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader((out / "log.csv").open()))

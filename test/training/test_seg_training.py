@@ -176,6 +176,21 @@ def test_a_fine_tuning_stage_starts_from_the_whole_earlier_network(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "differs" in r.stderr
 
 
+def test_a_resumed_run_continues_its_log_from_the_saved_step(tmp_path):
+    out = tmp_path / "run"
+    r = _cli("train-seg", "--out", out, *TINY)
+    assert r.returncode == 0, r.stderr
+    # as if the run had gone on past its last checkpoint (step 3) and been killed mid-row
+    with (out / "log.csv").open("a") as f:
+        f.write("4,1.0,0.001,,9.0\n5,1.0,0.001,12.5,9.5\n6,1.")
+    r = _cli("train-seg", "--out", out, *TINY, "--steps", "5", "--resume")  # (the last --steps counts)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((out / "log.csv").open()))
+    assert [int(x["step"]) for x in rows] == [1, 2, 3, 4, 5]
+    assert rows[3]["loss"] != "1.0" and rows[4]["val_miou"] not in ("", "12.5")  # the resumed run's own rows
+    assert torch.load(out / "state.pt", weights_only=True)["step"] == 5
+
+
 class _Payload:
     """Unpickling this would run a command: weights_only loading must refuse it."""
 
