@@ -21,6 +21,7 @@ from jointfusion_ros.core.transforms import quaternion_from_matrix
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POSE = "geometry_msgs/msg/PoseStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -64,6 +65,13 @@ def image(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str):  # n
         step=w * channels * data.itemsize, data=data.view(np.uint8).reshape(-1))
 
 
+def compressed_image(fmt_data: tuple[str, bytes], stamp_ns: int, frame_id: str):  # noqa: ANN201
+    """A rosbags sensor_msgs/CompressedImage from `(format, data)` (`ros.compressed`'s encoders)."""
+    fmt, data = fmt_data
+    return TYPESTORE.types[COMPRESSED_IMAGE](header=_header(stamp_ns, frame_id), format=fmt,
+                                             data=np.frombuffer(data, dtype=np.uint8))
+
+
 def camera_info(K: np.ndarray, width: int, height: int, stamp_ns: int, frame_id: str):  # noqa: ANN201
     Info = TYPESTORE.types[CAMERA_INFO]
     ROI = TYPESTORE.types["sensor_msgs/msg/RegionOfInterest"]
@@ -100,7 +108,7 @@ def tf_message(links: Iterable[tuple[str, str, np.ndarray]], stamp_ns: int):  # 
 
 def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics = BagTopics(),
               depth_encoding: str = "16UC1", storage: str = "mcap", camera_frame: str = "camera_optical",
-              world_frame: str = "map", tf_link: str | None = None) -> Path:
+              world_frame: str = "map", tf_link: str | None = None, compression: str | None = None) -> Path:
     """Write a rosbag2 directory with depth, colour, camera info, pose and semantic topics.
 
     Args:
@@ -114,9 +122,18 @@ def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics
         tf_link: also write `/tf` (`world_frame -> tf_link`, per frame) and `/tf_static`
             (`tf_link -> camera_frame`, the REP 103 optical rotation), as a robot's driver
             publishes them; None writes no TF.
+        compression: None (raw sensor_msgs/Image), or "png" / "jpeg": the images as
+            image_transport's plugins publish them (sensor_msgs/CompressedImage on the topics
+            with their transport's suffix: depth `<depth>/compressedDepth` (PNG), colour
+            `<color>/compressed` in this codec, labels `<labels>/compressed` (PNG); confidence
+            stays raw, no plugin carries 32FC1 but compressedDepth).
     """
     if depth_encoding not in ("16UC1", "32FC1"):
         raise ValueError(f"depth_encoding must be 16UC1 or 32FC1, got {depth_encoding!r}")
+    if compression not in (None, "png", "jpeg"):
+        raise ValueError(f"compression must be None, png or jpeg, got {compression!r}")
+    if compression is not None:
+        from jointfusion_ros.ros.compressed import compressed_depth_data, compressed_image_data
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     path = Path(path)
     conns: dict[str, object] = {}
@@ -141,11 +158,22 @@ def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics
                 depth = f.depth_m.astype(np.float32)
             put(topics.info, CAMERA_INFO, camera_info(f.K, w, h, f.stamp_ns, camera_frame), f.stamp_ns)
             put(topics.pose, POSE, pose_stamped(f.T_W_C, f.stamp_ns, world_frame), f.stamp_ns)
-            put(topics.depth, IMAGE, image(depth, depth_encoding, f.stamp_ns, camera_frame), f.stamp_ns)
-            if f.rgb is not None:
+            if compression is None:
+                put(topics.depth, IMAGE, image(depth, depth_encoding, f.stamp_ns, camera_frame), f.stamp_ns)
+            else:
+                packed = compressed_image(compressed_depth_data(depth, depth_encoding), f.stamp_ns, camera_frame)
+                put(f"{topics.depth}/compressedDepth", COMPRESSED_IMAGE, packed, f.stamp_ns)
+            if f.rgb is not None and compression is None:
                 put(topics.color, IMAGE, image(f.rgb.astype(np.uint8), "rgb8", f.stamp_ns, camera_frame), f.stamp_ns)
-            if f.labels is not None:
+            elif f.rgb is not None:
+                put(f"{topics.color}/compressed", COMPRESSED_IMAGE, compressed_image(
+                    compressed_image_data(f.rgb.astype(np.uint8), compression), f.stamp_ns, camera_frame), f.stamp_ns)
+            if f.labels is not None and compression is None:
                 put(topics.labels, IMAGE, image(f.labels.astype(np.uint16), "16UC1", f.stamp_ns, camera_frame),
+                    f.stamp_ns)
+            elif f.labels is not None:
+                put(f"{topics.labels}/compressed", COMPRESSED_IMAGE, compressed_image(
+                    compressed_image_data(f.labels.astype(np.uint16), "png", "16UC1"), f.stamp_ns, camera_frame),
                     f.stamp_ns)
             if f.confidence is not None:
                 put(topics.confidence, IMAGE, image(f.confidence.astype(np.float32), "32FC1", f.stamp_ns,

@@ -1,5 +1,7 @@
 """Message -> numpy conversions, duck-typed so they serve rclpy messages (the node) and rosbags
-messages (offline replay) alike. No ROS import here.
+messages (offline replay) alike. No ROS import here. The image conversions also take
+sensor_msgs/CompressedImage (image_transport's `compressed` and `compressedDepth`; see
+`jointfusion_ros.ros.compressed`).
 
 Every function raises `ConversionError` (a `ValueError`) with a one-line reason on bad input.
 """
@@ -19,6 +21,11 @@ LABEL_ENCODINGS = ("mono8", "8UC1", "16UC1", "mono16")
 
 class ConversionError(ValueError):
     """A message that cannot be converted."""
+
+
+def is_compressed(msg: object) -> bool:
+    """Whether `msg` is a CompressedImage (it has `format` where an Image has `encoding`)."""
+    return hasattr(msg, "format") and not hasattr(msg, "encoding")
 
 
 def stamp_ns(header: object) -> int:
@@ -47,6 +54,10 @@ def _pixels(msg: object, dtype: np.dtype, channels: int) -> np.ndarray:
 
 def depth_from_image(msg: object) -> np.ndarray:
     """16UC1 (millimetres) or 32FC1 (metres) -> (H, W) float32 metres; NaN/inf/0 become 0."""
+    if is_compressed(msg):
+        from jointfusion_ros.ros import compressed  # (it imports this module)
+
+        return compressed.depth_from_compressed(msg)
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc in ("16UC1", "mono16"):
         depth = _pixels(msg, np.uint16, 1)[..., 0].astype(np.float32) / 1000.0
@@ -60,6 +71,10 @@ def depth_from_image(msg: object) -> np.ndarray:
 
 def rgb_from_image(msg: object) -> np.ndarray:
     """rgb8 / bgr8 / rgba8 / bgra8 / mono8 -> (H, W, 3) uint8 RGB."""
+    if is_compressed(msg):
+        from jointfusion_ros.ros import compressed
+
+        return compressed.rgb_from_compressed(msg)
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc == "rgb8":
         return _pixels(msg, np.uint8, 3).copy()
@@ -76,6 +91,10 @@ def rgb_from_image(msg: object) -> np.ndarray:
 
 def labels_from_image(msg: object) -> np.ndarray:
     """mono8 / 8UC1 / 16UC1 / mono16 class ids -> (H, W) int64."""
+    if is_compressed(msg):
+        from jointfusion_ros.ros import compressed
+
+        return compressed.labels_from_compressed(msg)
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc in ("mono8", "8UC1"):
         return _pixels(msg, np.uint8, 1)[..., 0].astype(np.int64)
@@ -86,6 +105,8 @@ def labels_from_image(msg: object) -> np.ndarray:
 
 def confidence_from_image(msg: object) -> np.ndarray:
     """32FC1 confidence -> (H, W) float32 in [0, 1] (NaN -> 0)."""
+    if is_compressed(msg):
+        raise ConversionError("a compressed confidence image cannot hold 32FC1; publish it raw")
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc != "32FC1":
         raise ConversionError(f"unsupported confidence encoding {enc!r} (expected 32FC1)")

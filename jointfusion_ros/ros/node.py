@@ -28,7 +28,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
@@ -55,6 +55,12 @@ MESH_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE, durabili
 # mapper lock, then `StageTimings` (`blend`: the classic pass of `classic_blend`, 0 without one)
 STAGES = ("label", "lock_wait", "prepare", "allocate", "extract", "fuse", "integrate", "blend")
 LOSSLESS_QUEUE = 1000  # synchroniser buffers with queue_policy all [messages per input]
+
+
+def image_type(topic: str) -> type:
+    """The message type of an image topic: sensor_msgs/CompressedImage where the name ends in one
+    of image_transport's transports (`.../compressed`, `.../compressedDepth`), else Image."""
+    return CompressedImage if topic.rstrip("/").rsplit("/", 1)[-1] in ("compressed", "compressedDepth") else Image
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,17 +142,18 @@ class MapperNode(Node):
         else:
             qos = QoSProfile(depth=max(10, self.p.queue_size), reliability=ReliabilityPolicy.RELIABLE,
                              history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Image, self.p.depth_topic, self._on_depth, qos, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(image_type(self.p.depth_topic), self.p.depth_topic, self._on_depth, qos,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(CameraInfo, self.p.info_topic, self._on_info, qos, callback_group=MutuallyExclusiveCallbackGroup())
         if self.p.pose_type == "odometry":
             self.create_subscription(Odometry, self.p.pose_topic, self._on_odometry, qos, callback_group=MutuallyExclusiveCallbackGroup())
         else:
             self.create_subscription(PoseStamped, self.p.pose_topic, self._on_pose, qos, callback_group=MutuallyExclusiveCallbackGroup())
         if "color" in want:
-            self.create_subscription(Image, self.p.color_topic, self._image_cb("color"), qos,
+            self.create_subscription(image_type(self.p.color_topic), self.p.color_topic, self._image_cb("color"), qos,
                                      callback_group=MutuallyExclusiveCallbackGroup())
         if "labels" in want:
-            self.create_subscription(Image, self.p.label_topic, self._image_cb("labels"),
+            self.create_subscription(image_type(self.p.label_topic), self.p.label_topic, self._image_cb("labels"),
                                      qos, callback_group=MutuallyExclusiveCallbackGroup())
         if "confidence" in want:
             self.create_subscription(Image, self.p.confidence_topic,

@@ -107,12 +107,14 @@ class NodeParams:
     occupancy_z_min_m: float = _param(0.1, "lowest height of the occupancy band [m]")
     occupancy_z_max_m: float = _param(1.8, "highest height of the occupancy band [m]")
     # inputs
-    depth_topic: str = _param("/camera/depth/image_raw", "depth image (16UC1 mm or 32FC1 m)", True)
-    color_topic: str = _param("/camera/color/image_raw", "colour image (rgb8, bgr8, rgba8, bgra8); empty = none", True)
+    depth_topic: str = _param("/camera/depth/image_raw", "depth image (16UC1 mm or 32FC1 m); a name ending in "
+                              "/compressedDepth or /compressed: CompressedImage", True)
+    color_topic: str = _param("/camera/color/image_raw", "colour image (rgb8, bgr8, rgba8, bgra8; /compressed: JPEG or "
+                              "PNG); empty = none", True)
     info_topic: str = _param("/camera/depth/camera_info", "camera info of the depth image", True)
     pose_topic: str = _param("/camera/pose", "pose T_W_C of the optical frame", True)
     pose_type: str = _param("pose", "pose message: pose (PoseStamped) | odometry (nav_msgs/Odometry)", True)
-    label_topic: str = _param("/camera/semantic/image_raw", "label image (mono8 or 16UC1 ids)", True)
+    label_topic: str = _param("/camera/semantic/image_raw", "label image (mono8 or 16UC1 ids; /compressed: PNG)", True)
     confidence_topic: str = _param("/camera/semantic/confidence", "label confidence (32FC1); empty = 1", True)
     input_qos: str = _param("sensor", "input QoS: sensor (best effort, matches both) | reliable", True)
     sync_tolerance_s: float = _param(0.02, "largest stamp difference of one frame's messages [s]")

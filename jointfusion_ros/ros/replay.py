@@ -16,8 +16,8 @@ import numpy as np
 
 from jointfusion_ros.core.frame import FrameArrays
 from jointfusion_ros.core.mapper import Mapper
-from jointfusion_ros.data.bags import (CAMERA_INFO, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagDamage, BagError,
-                                       bag_message_count, bag_topics, read_bag)
+from jointfusion_ros.data.bags import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, ODOMETRY, POSE, TF_MESSAGE, BagDamage,
+                                       BagError, bag_message_count, bag_topics, read_bag)
 from jointfusion_ros.data.tf_buffer import TfBuffer, TfError, TfTimeError
 from jointfusion_ros.outputs import RunStats
 from jointfusion_ros.pipeline import MappingPipeline
@@ -59,7 +59,9 @@ def _pick(role: str, candidates: list[str], all_topics: dict[str, str], keywords
 def detect_topics(bag: str, depth: str | None = None, color: str | None = None, info: str | None = None,
                   pose: str | None = None, semantics: str = "none", pose_source: str = "auto",
                   world_frame: str | None = None, camera_frame: str | None = None) -> ReplayTopics:
-    """Topics by message type (images disambiguated by name) unless given.
+    """Topics by message type (images disambiguated by name) unless given. Images are
+    sensor_msgs/Image, or CompressedImage (image_transport's `compressed` and `compressedDepth`)
+    for a role with no raw topic.
 
     `pose_source`: "topic" (a PoseStamped or Odometry topic), "tf" (the bag's /tf and /tf_static),
     or "auto": a pose topic when the bag has one, else TF when it has /tf.
@@ -69,8 +71,20 @@ def detect_topics(bag: str, depth: str | None = None, color: str | None = None, 
     for given, role in ((depth, "depth"), (color, "rgb"), (info, "info"), (pose, "pose")):
         if given is not None and given not in types:
             raise TopicError(f"--{role}-topic {given} is not in the bag. Bag topics: {listing}")
-    images = [t for t, ty in types.items() if ty == IMAGE]
-    depth = depth or _pick("depth", images, types, ("depth",))
+    # raw images first; image_transport's CompressedImage topics where a role has no raw one
+    raw = [t for t, ty in types.items() if ty == IMAGE]
+    packed = [t for t, ty in types.items() if ty == COMPRESSED_IMAGE]
+
+    def pick_image(role: str, pools: tuple[list[str], ...], keywords: tuple[str, ...],
+                   exclude: tuple[str, ...] = ()) -> str | None:
+        for pool in pools:
+            found = _pick(role, [t for t in pool if t != depth], types, keywords, exclude)
+            if found is not None:
+                return found
+        return None
+
+    if depth is None:
+        depth = pick_image("depth", (raw, [t for t in packed if t.endswith("/compressedDepth")], packed), ("depth",))
     if depth is None:
         raise TopicError(f"no depth image topic found; pass --depth-topic. Bag topics: {listing}")
     infos = [t for t, ty in types.items() if ty == CAMERA_INFO]
@@ -95,12 +109,12 @@ def detect_topics(bag: str, depth: str | None = None, color: str | None = None, 
         pose = poses[0]
     if pose is not None and types[pose] not in (POSE, ODOMETRY):
         raise TopicError(f"{pose} is {types[pose]}, not a PoseStamped or Odometry")
-    others = [t for t in images if t != depth]
-    color = color or _pick("rgb", others, types, ("color", "colour", "rgb"))
+    flat = [t for t in packed if not t.endswith("/compressedDepth")]  # compressedDepth carries depth only
+    color = color or pick_image("rgb", (raw, flat), ("color", "colour", "rgb"))
     labels = confidence = None
     if semantics == "topic":
-        labels = _pick("labels", others, types, ("semantic", "label"), exclude=("confidence",))
-        confidence = _pick("confidence", others, types, ("confidence",))
+        labels = pick_image("labels", (raw, flat), ("semantic", "label"), exclude=("confidence",))
+        confidence = pick_image("confidence", (raw,), ("confidence",))
         if labels is None:
             raise TopicError(f"--semantics topic needs a label image topic. Bag topics: {listing}")
     if semantics == "net" and color is None:

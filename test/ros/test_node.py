@@ -371,3 +371,29 @@ def test_a_converted_dataset_bag_feeds_the_node(room, tmp_path):
             assert node.alive()
     finally:
         listener.close()
+
+
+def test_the_node_maps_image_transport_compressed_topics(tmp_path):
+    """A bag recorded with image_transport's plugins (depth `compressedDepth`, colour JPEG, labels
+    PNG): topic names ending in the transport subscribe to CompressedImage, and the map gets the
+    true labels."""
+    from jointfusion_ros.data.bags import write_bag
+    from jointfusion_ros.ros.encode import points_from_pointcloud2
+    from ros_helpers import room_frames
+
+    bag = write_bag(tmp_path / "bag", room_frames(n=12, size=96), compression="jpeg")
+    params = dict(BASE, fusion="tsdf", queue_policy="all", semantics="topic", sync_timeout_s=5.0,
+                  depth_topic="/camera/depth/image_raw/compressedDepth",
+                  color_topic="/camera/color/image_raw/compressed",
+                  label_topic="/camera/semantic/image_raw/compressed")
+    with _node_playing(tmp_path, params, bag, 1.0) as (domain, node, listener):
+        assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
+        assert listener.spin_until(lambda: listener.points is not None, 20)
+        d = dict(listener.diagnostics)
+        assert node.alive() and d["frames_dropped"] == "0", d
+        assert not any(k.startswith(("errors_bad", "dropped_bad")) and v != "0" for k, v in d.items()), d
+        cloud = points_from_pointcloud2(listener.points)
+        xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
+        assert len(cloud) > 1000 and np.mean(demo_room().label_at(xyz) == cloud["label"]) > 0.95
+        log = node.stop()
+    assert "Traceback" not in log

@@ -1,0 +1,165 @@
+"""sensor_msgs/CompressedImage as image_transport's plugins write it: colour (`compressed`, JPEG or
+PNG) and depth (`compressedDepth`, PNG). No ROS import: the decoders serve rclpy messages (the
+node) and rosbags messages (replay) alike, the encoders write test and converted bags.
+
+Formats (facts of `image_transport_plugins`, not its code):
+- `compressed`: `format` is "<encoding>; <jpeg|png> compressed <target>" (older drivers write only
+  "jpeg" or "png"); `data` is the image file. OpenCV decodes it to BGR.
+- `compressedDepth`: `format` is "<encoding>; compressedDepth[ png| rvl]"; `data` is a 12-byte
+  header (int32 format, float32 depthQuantA, float32 depthQuantB, little-endian) followed by a
+  16-bit PNG. For 16UC1 the PNG holds the millimetres; for 32FC1 it holds quantised inverse
+  depth `v = A / d + B` (0 = no depth), so `d = A / (v - B)`. RVL (Humble and later, not the
+  default) is refused with its own message: no maintained Python library decodes it, and a
+  per-pixel Python decoder would cost the node more than a frame's integration.
+
+Every decoder raises `ConversionError` (a `ValueError`) with a one-line reason.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+
+from jointfusion_ros.ros.decode import ConversionError
+
+HEADER_BYTES = 12  # compressedDepth's ConfigHeader: int32 format, float32 depthParam[2]
+INV_DEPTH = 0  # its only format value
+# the publisher's defaults (compressed_depth_image_transport: depth_max 10 m, depth_quantization 100)
+DEPTH_MAX_M = 10.0
+DEPTH_QUANTIZATION = 100.0
+
+
+def _split_format(fmt: str) -> tuple[str, str]:
+    """(source encoding, the rest in lower case) of a `format` field; the encoding is "" where the
+    format names only the codec ("jpeg", "png")."""
+    head, _, tail = fmt.partition(";")
+    head = head.strip()
+    if not tail and head.lower() in ("jpeg", "jpg", "png"):
+        return "", head.lower()
+    return head, tail.strip().lower()
+
+
+def _data(msg: object) -> np.ndarray:
+    data = np.frombuffer(msg.data, dtype=np.uint8)  # type: ignore[attr-defined]
+    if data.size == 0:
+        raise ConversionError("compressed image has no data")
+    return data
+
+
+def _imdecode(data: np.ndarray, flags: int, what: str) -> np.ndarray:
+    try:
+        img = cv2.imdecode(data, flags)
+    except cv2.error as exc:
+        raise ConversionError(f"{what}: undecodable ({' '.join(str(exc).split())[:120]})") from None
+    if img is None or img.size == 0:
+        raise ConversionError(f"{what}: not a readable JPEG or PNG ({data.size} bytes)")
+    return img
+
+
+def rgb_from_compressed(msg: object) -> np.ndarray:
+    """A `compressed` colour image (JPEG or PNG, colour or grey) -> (H, W, 3) uint8 RGB."""
+    img = _imdecode(_data(msg), cv2.IMREAD_COLOR, "compressed colour image")
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+def labels_from_compressed(msg: object) -> np.ndarray:
+    """A `compressed` label image -> (H, W) int64 class ids. PNG only: JPEG blurs ids."""
+    _, codec = _split_format(str(msg.format))  # type: ignore[attr-defined]
+    if "png" not in codec:
+        raise ConversionError(f"compressed label image in format {msg.format!r}: labels need a lossless PNG")  # type: ignore[attr-defined]
+    img = _imdecode(_data(msg), cv2.IMREAD_UNCHANGED, "compressed label image")
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        raise ConversionError(f"compressed label image is {img.dtype} with shape {img.shape}, expected one "
+                              "8- or 16-bit channel")
+    return img.astype(np.int64)
+
+
+def depth_from_compressed(msg: object) -> np.ndarray:
+    """A `compressedDepth` image (or a `compressed` 16-bit PNG in millimetres) -> (H, W) float32
+    metres, 0 where there is no depth."""
+    fmt = str(msg.format)  # type: ignore[attr-defined]
+    encoding, codec = _split_format(fmt)
+    data = _data(msg)
+    if "compresseddepth" not in codec:  # image_transport's `compressed` plugin: the PNG of a 16UC1 image
+        if "png" not in codec:
+            raise ConversionError(f"compressed depth image in format {fmt!r}: expected compressedDepth or a 16-bit PNG")
+        img = _imdecode(data, cv2.IMREAD_UNCHANGED, "compressed depth image")
+        if img.ndim != 2 or img.dtype != np.uint16:
+            raise ConversionError(f"compressed depth image is {img.dtype} with shape {img.shape}, expected 16-bit "
+                                  "millimetres")
+        return img.astype(np.float32) / 1000.0
+    if "rvl" in codec:
+        raise ConversionError(f"compressedDepth in format {fmt!r}: RVL is not supported, publish it with "
+                              "format png (the plugin's default)")
+    if data.size <= HEADER_BYTES:
+        raise ConversionError(f"compressedDepth image of {data.size} bytes has no image after its header")
+    _, quant_a, quant_b = struct.unpack("<iff", data[:HEADER_BYTES].tobytes())
+    img = _imdecode(data[HEADER_BYTES:], cv2.IMREAD_UNCHANGED, "compressedDepth image")
+    if img.ndim != 2 or img.dtype != np.uint16:
+        raise ConversionError(f"compressedDepth image is {img.dtype} with shape {img.shape}, expected 16-bit")
+    if encoding in ("16UC1", "mono16"):
+        return img.astype(np.float32) / 1000.0
+    if encoding != "32FC1":
+        raise ConversionError(f"compressedDepth of a {encoding!r} image (expected 16UC1 or 32FC1)")
+    if not (np.isfinite(quant_a) and np.isfinite(quant_b)) or quant_a <= 0:
+        raise ConversionError(f"compressedDepth header has invalid quantisation ({quant_a}, {quant_b})")
+    inv = img.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.float32(quant_a) / (inv - np.float32(quant_b))
+    depth[(img == 0) | ~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def compressed_depth_data(depth: np.ndarray, encoding: str, depth_max_m: float = DEPTH_MAX_M,
+                          depth_quantization: float = DEPTH_QUANTIZATION) -> tuple[str, bytes]:
+    """(format, data) of a depth image as the `compressedDepth` plugin publishes it (PNG).
+
+    Args:
+        depth: (H, W) uint16 millimetres ("16UC1") or float32 metres ("32FC1", NaN or 0: none).
+        encoding: "16UC1" or "32FC1".
+        depth_max_m: depths at or beyond this are dropped (both encodings, as the plugin does).
+        depth_quantization: the plugin's `depth_quantization` (32FC1 only).
+    """
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {depth.shape}")
+    quant_a = quant_b = 0.0
+    if encoding == "16UC1":
+        inv = depth.astype(np.uint16).copy()
+        inv[inv > np.uint16(min(65535, int(depth_max_m * 1000.0)))] = 0
+    elif encoding == "32FC1":
+        quant_a = float(np.float32(depth_quantization * (depth_quantization + 1.0)))
+        quant_b = float(np.float32(1.0 - quant_a / depth_max_m))
+        d = np.nan_to_num(depth.astype(np.float32), nan=np.inf)
+        valid = (d > 0) & (d < depth_max_m)
+        inv = np.zeros(d.shape, np.uint16)
+        with np.errstate(divide="ignore"):
+            inv[valid] = (np.float32(quant_a) / d[valid] + np.float32(quant_b)).astype(np.uint16)  # truncation, as in C
+    else:
+        raise ValueError(f"compressedDepth takes 16UC1 or 32FC1, got {encoding!r}")
+    ok, png = cv2.imencode(".png", inv)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return f"{encoding}; compressedDepth png", struct.pack("<iff", INV_DEPTH, quant_a, quant_b) + png.tobytes()
+
+
+def compressed_image_data(pixels: np.ndarray, codec: str = "jpeg", encoding: str = "rgb8",
+                          quality: int = 95) -> tuple[str, bytes]:
+    """(format, data) of an image as the `compressed` plugin publishes it.
+
+    Args:
+        pixels: (H, W, 3) uint8 RGB, or (H, W) uint8 / uint16 (grey, labels, millimetres).
+        codec: "jpeg" or "png".
+        encoding: the source encoding the format names ("rgb8", "mono8", "16UC1", ...).
+        quality: JPEG quality.
+    """
+    if codec not in ("jpeg", "png"):
+        raise ValueError(f"codec must be jpeg or png, got {codec!r}")
+    img = pixels[..., ::-1] if pixels.ndim == 3 else pixels  # OpenCV writes BGR
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if codec == "jpeg" else []
+    ok, buf = cv2.imencode(".jpg" if codec == "jpeg" else ".png", np.ascontiguousarray(img), params)
+    if not ok:
+        raise ValueError(f"{codec} encoding failed")
+    target = "bgr8" if pixels.ndim == 3 else encoding
+    return f"{encoding}; {codec} compressed {target}", buf.tobytes()
