@@ -58,6 +58,46 @@ def test_compressed_depth_decodes_as_the_plugin_encodes(make):
     assert err.max() <= 1.05 * float(np.max(metres[valid] ** 2 / a)) and np.median(err) < 0.001
 
 
+def test_rvl_decodes_the_codec_by_hand_and_round_trips_its_reference_encoder():
+    # [0, 0, 5, 7, 0]: zeros 2, non-zeros 2, deltas +5 (zigzag 10: nibbles 0xA, 0x1) and +2 (4),
+    # zeros 1, non-zeros 0; nibbles 2 2 A 1 4 1 0 and a pad nibble, most significant first
+    by_hand = struct.pack("<I", 0x22A14100)
+    assert compressed.rvl_encode(np.array([0, 0, 5, 7, 0], np.uint16)) == by_hand
+    assert compressed.rvl_decode(by_hand, 5).tolist() == [0, 0, 5, 7, 0]
+    for trial in range(30):  # runs of random lengths and values, as the codec's own test; big jumps too
+        n = int(rng.integers(1, 2000))
+        x = np.zeros(n, np.uint16)
+        i = 0
+        while i < n:
+            length = min(int(rng.integers(1, 10)), n - i)
+            x[i:i + length] = rng.integers(0, 10) if rng.random() < 0.5 else rng.integers(0, 65536)
+            i += length
+        assert np.array_equal(compressed.rvl_decode(compressed.rvl_encode(x), n), x), trial
+    assert not compressed.rvl_decode(compressed.rvl_encode(np.zeros(100, np.uint16)), 100).any()
+    stream = compressed.rvl_encode(np.arange(1, 50, dtype=np.uint16))
+    with pytest.raises(decode.ConversionError, match="ends within a run"):
+        compressed.rvl_decode(stream[:4], 49)
+    with pytest.raises(decode.ConversionError, match="ends after 49"):
+        compressed.rvl_decode(stream, 60)
+    with pytest.raises(decode.ConversionError, match="overruns"):
+        compressed.rvl_decode(stream, 20)
+    with pytest.raises(decode.ConversionError, match="nibbles"):
+        compressed.rvl_decode(struct.pack("<II", 0xFFFFFFFF, 0xFFFF0000), 10)  # 12 continued nibbles
+
+
+@pytest.mark.parametrize("make", ["rclpy", "rosbags"])
+def test_compressed_depth_with_rvl(make):
+    mm = rng.integers(300, 9000, (12, 17)).astype(np.uint16)
+    mm[rng.random(mm.shape) < 0.1] = 0
+    msg = _msg(make, compressed.compressed_depth_data(mm, "16UC1", codec="rvl"))
+    assert msg.format == "16UC1; compressedDepth rvl"
+    assert np.array_equal(decode.depth_from_image(msg), mm / np.float32(1000.0))
+    metres = mm.astype(np.float32) / 1000.0
+    png = decode.depth_from_image(_msg(make, compressed.compressed_depth_data(metres, "32FC1")))
+    rvl = decode.depth_from_image(_msg(make, compressed.compressed_depth_data(metres, "32FC1", codec="rvl")))
+    assert np.array_equal(png, rvl) and np.array_equal(rvl == 0, mm == 0)  # the same quantised values
+
+
 @pytest.mark.parametrize("make", ["rclpy", "rosbags"])
 def test_compressed_colour_and_labels(make):
     yy, xx = np.mgrid[0:24, 0:32]
@@ -84,7 +124,11 @@ def test_bad_compressed_images_are_one_line_errors(make):
     cases = [
         (decode.depth_from_image, (fmt, data[:12]), "no image after its header"),
         (decode.depth_from_image, (fmt, data[:12] + b"not a png at all"), "not a readable"),
-        (decode.depth_from_image, ("16UC1; compressedDepth rvl", data), "RVL is not supported"),
+        (decode.depth_from_image, ("16UC1; compressedDepth rvl", data[:12] + b"\x01\x00"), "no size"),
+        (decode.depth_from_image, ("16UC1; compressedDepth rvl", data[:12] + struct.pack("<II", 9000, 9000)
+                                   + b"\x00" * 8), "claims a size"),
+        (decode.depth_from_image, ("16UC1; compressedDepth rvl", data[:12] + struct.pack("<II", 8, 8)
+                                   + b"\xff" * 16), "RVL stream"),
         (decode.depth_from_image, ("8UC1; compressedDepth png", data), "expected 16UC1 or 32FC1"),
         (decode.depth_from_image, ("32FC1; compressedDepth png", struct.pack("<iff", 0, float("nan"), 0.0)
                                    + data[12:]), "invalid quantisation"),
@@ -155,3 +199,24 @@ def test_a_bag_with_both_transports_replays_the_raw_images(tmp_path):
     assert (topics.depth, topics.color) == ("/camera/depth/image_raw", "/camera/color/image_raw")
     only_depth = detect_topics(str(packed), color="/camera/color/image_raw/compressed")
     assert only_depth.depth == "/camera/depth/image_raw/compressedDepth"
+
+
+def test_random_bytes_are_conversion_errors_never_crashes():
+    """Damaged payloads behind valid-looking headers: every decoder answers with a ConversionError
+    (the dispatcher's counted bad message) or an image, never another exception."""
+    fuzz = np.random.default_rng(11)
+    header = struct.pack("<iff", 0, 10100.0, -1009.0)
+    for trial in range(300):
+        junk = fuzz.integers(0, 256, int(fuzz.integers(0, 64)), dtype=np.uint8).tobytes()
+        size = struct.pack("<II", int(fuzz.integers(1, 40)), int(fuzz.integers(1, 40)))
+        for fmt, data, fn in (("16UC1; compressedDepth rvl", header + size + junk, decode.depth_from_image),
+                              ("32FC1; compressedDepth rvl", header + size + junk, decode.depth_from_image),
+                              ("32FC1; compressedDepth png", header + junk, decode.depth_from_image),
+                              ("rgb8; jpeg compressed bgr8", junk, decode.rgb_from_image),
+                              ("16UC1; png compressed 16UC1", junk, decode.labels_from_image)):
+            try:
+                out = fn(bags.compressed_image((fmt, data), 0, "c"))
+            except decode.ConversionError as exc:
+                assert "\n" not in str(exc)
+            else:
+                assert out.ndim >= 2 and (fn is not decode.depth_from_image or np.isfinite(out).all()), (trial, fmt)
