@@ -125,6 +125,13 @@ def intrinsics_from_camera_info(msg: object) -> tuple[np.ndarray, int, int]:
     return K, int(msg.width), int(msg.height)  # type: ignore[attr-defined]
 
 
+def distortion_of(msg: object) -> tuple[str, float]:
+    """(distortion model, largest |coefficient|) of a CameraInfo; 0 for a rectified image's."""
+    d = np.asarray(getattr(msg, "d", ()), dtype=np.float64).reshape(-1)
+    largest = float(np.max(np.abs(d))) if d.size and np.isfinite(d).all() else (0.0 if not d.size else float("inf"))
+    return str(getattr(msg, "distortion_model", "")), largest
+
+
 def matrix_from_pose(pose: object) -> np.ndarray:
     """geometry_msgs/Pose -> (4, 4) float64 T_W_C."""
     p, q = pose.position, pose.orientation  # type: ignore[attr-defined]

@@ -67,6 +67,7 @@ class FrameDispatcher:
         self.integrated = 0
         self.camera_frame: str | None = None  # the first image's frame_id: all images should share it
         self._frame_warned: set[tuple[str, str]] = set()
+        self._distortion_warned = False
         self._last_warn: dict[str, float] = {}
 
     # ------------------------------------------------------------------ accounting
@@ -158,10 +159,16 @@ class FrameDispatcher:
         self.received["camera_info"] += 1
         self.check_frame("camera_info", msg.header.frame_id)
         try:
-            return decode.intrinsics_from_camera_info(msg)
+            decoded = decode.intrinsics_from_camera_info(msg)
         except decode.ConversionError as exc:
             self.ignore("bad_camera_info", f"ignored camera info: {exc}")
             return None
+        model, largest = decode.distortion_of(msg)
+        if largest > 0 and not self._distortion_warned:  # the pinhole model the map assumes
+            self._distortion_warned = True
+            self._emit(f"camera info has lens distortion ({model or 'no model'}, largest |d| = {largest:.3g}): the "
+                       "images are used as if rectified; use a rectified stream (image_proc) for exact geometry")
+        return decoded
 
     def add_camera_info(self, decoded: tuple[np.ndarray, int, int]) -> None:
         self.sync.add_info(*decoded)

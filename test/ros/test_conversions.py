@@ -358,3 +358,23 @@ def test_live_a_depth_image_waits_for_a_lagging_pose_stream():
     s.add_depth(300, depth)  # a depth image that comes in after the pose stream went quiet
     now[0] = 9600 + 1100  # expired; the pose stream was already silent for 2 timeouts at its arrival
     assert s.poll() == [] and s.drops == {"no_pose": 2}
+
+
+def test_a_distorted_camera_info_is_used_as_rectified_with_one_warning():
+    from jointfusion_ros.ros.dispatch import FrameDispatcher
+
+    lines = []
+    dispatch = FrameDispatcher(None, FrameSynchronizer(10_000_000, 1_000_000_000, 8), PoseJumpFilter(1.0),
+                               warn=lines.append)
+    K = np.array([[100.0, 0, 31.5], [0, 110.0, 23.5], [0, 0, 1]])
+    rectified = bags.camera_info(K, 64, 48, 0, "cam")
+    assert decode.distortion_of(rectified) == ("plumb_bob", 0.0)
+    assert dispatch.decode_camera_info(rectified) is not None and lines == []
+    distorted = bags.camera_info(K, 64, 48, 1, "cam")
+    distorted.d = np.array([0.12, -0.3, 0.0, 0.001, 0.05])
+    for _ in range(3):
+        K2, w, h = dispatch.decode_camera_info(distorted)
+        assert np.allclose(K2, K) and (w, h) == (64, 48)  # still used
+    assert len(lines) == 1 and "lens distortion (plumb_bob, largest |d| = 0.3)" in lines[0], lines
+    distorted.d = np.array([np.nan, 0.0, 0.0, 0.0, 0.0])
+    assert decode.distortion_of(distorted)[1] == float("inf")
