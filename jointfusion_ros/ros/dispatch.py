@@ -113,7 +113,8 @@ class FrameDispatcher:
 
     def all_errors(self) -> collections.Counter[str]:
         """Messages left out by reason, stamp jumps of the non-depth streams included."""
-        return self.errors + collections.Counter({f"stamp_jump_{k}": v for k, v in self.sync.rejected.items()})
+        return (self.errors + collections.Counter({f"stamp_jump_{k}": v for k, v in self.sync.rejected.items()})
+                + collections.Counter({f"size_mismatch_{k}": v for k, v in self.sync.unregistered.items()}))
 
     def check_frame(self, stream: str, frame_id: str) -> None:
         """Warn once per stream and frame when a message's frame_id is not the one the map assumes
@@ -225,6 +226,7 @@ class FrameDispatcher:
         """Frames the synchroniser completed and the pose filter accepts (new synchroniser drops are
         logged, throttled)."""
         before, rejected = dict(self.sync.drops), dict(self.sync.rejected)
+        resized, unregistered = dict(self.sync.resized), dict(self.sync.unregistered)
         out = []
         for s in self.sync.poll(flush=flush):
             if self.pose_filter.accept(s.stamp_ns, s.T_W_C):
@@ -238,6 +240,15 @@ class FrameDispatcher:
             if n > rejected.get(stream, 0):
                 self.warn(f"rejected_{stream}", f"ignored a {stream} message stamped far from its stream "
                           "(max_stamp_jump_s)", n)
+        for stream, n in self.sync.unregistered.items():
+            if n > unregistered.get(stream, 0):
+                self.warn(f"size_mismatch_{stream}", f"left the {stream} image out of its frame: its aspect ratio "
+                          "is not the depth image's, so it is not registered to it (publish it registered to the "
+                          "depth image, e.g. depth aligned to colour)", n)
+        for stream, n in self.sync.resized.items():
+            if n > resized.get(stream, 0) and not resized.get(stream):
+                self._emit(f"{stream} images differ in size from the depth images (same aspect ratio): scaled to "
+                           "the depth image's size")
         return out
 
     def frame_of(self, s: FrameArrays) -> Frame | None:

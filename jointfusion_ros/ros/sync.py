@@ -127,6 +127,10 @@ class FrameSynchronizer:
         self.max_stamp_jump_ns = int(max_stamp_jump_ns)
         self.guards = {name: StampGuard(max_stamp_jump_ns) for name in ("depth",) + STREAMS}
         self.rejected: Counter[str] = Counter()  # non-depth messages with a stamp far from their stream
+        # optional images of another size than the depth image: scaled to it (same aspect ratio), or
+        # left out of their frame (another aspect ratio: not registered to the depth image)
+        self.resized: Counter[str] = Counter()
+        self.unregistered: Counter[str] = Counter()
         self.timeline_changes: Counter[str] = Counter()
 
     def reset(self) -> None:
@@ -281,8 +285,13 @@ class FrameSynchronizer:
         for name in ("color", "labels", "confidence"):
             img = matched.get(name)
             if img is not None and img.shape[:2] != depth.shape:
-                self.drops["size_mismatch"] += 1
-                return "drop", None
+                fitted = fit_to_depth(img, depth.shape, nearest=name != "color")
+                if fitted is None:
+                    self.unregistered[name] += 1
+                    matched.pop(name)
+                else:
+                    self.resized[name] += 1
+                    matched[name] = fitted
         if "confidence" in matched and "labels" not in matched:
             matched.pop("confidence")
         return "ok", FrameArrays(
@@ -294,6 +303,31 @@ class FrameSynchronizer:
             labels=matched.get("labels"),
             confidence=matched.get("confidence"),
         )
+
+
+def fit_to_depth(img: np.ndarray, shape: tuple[int, int], nearest: bool) -> np.ndarray | None:
+    """An optional image of another size than the depth image, scaled to `shape` (H, W) when it
+    has exactly the same aspect ratio (`w * H == h * W`: the same view at another resolution, as
+    a segmenter run at half size); None otherwise: another camera's view, not registered to the
+    depth image, so no pixel of it can be matched. (A RealSense's unaligned 1280x720 colour and
+    848x480 depth differ by 0.6 % in aspect and in field of view: refused, not scaled.)
+
+    Args:
+        img: (h, w) or (h, w, C) colour, labels or confidence.
+        nearest: nearest-neighbour scaling (labels, confidence), else area / linear (colour).
+    """
+    import cv2
+
+    (h, w), (H, W) = img.shape[:2], shape
+    if w * H != h * W:
+        return None
+    if nearest:
+        interp = cv2.INTER_NEAREST
+    else:
+        interp = cv2.INTER_AREA if w > W else cv2.INTER_LINEAR
+    src = img.astype(np.int32) if img.dtype == np.int64 else img  # OpenCV has no int64
+    out = cv2.resize(src, (W, H), interpolation=interp)
+    return out.astype(img.dtype, copy=False)
 
 
 class PoseJumpFilter:

@@ -166,13 +166,23 @@ def test_synchroniser_optional_streams():
     s.add("color", 120, np.full((3, 4, 3), 9, np.uint8))
     out = s.poll()
     assert len(out) == 1 and np.array_equal(out[0].rgb, np.full((3, 4, 3), 7, np.uint8))  # the nearest image
-    # a colour image of the wrong size drops the frame
+    # a colour image of another aspect ratio (not registered to the depth image): left out, the
+    # frame goes on without it
     s.add("pose", 200, np.eye(4))
     s.add("pose", 205, np.eye(4))
     s.add("color", 201, np.zeros((9, 9, 3), np.uint8))
     s.add("color", 230, np.zeros((3, 4, 3), np.uint8))
     s.add_depth(200, depth)
-    assert s.poll() == [] and s.drops["size_mismatch"] == 1
+    out = s.poll()
+    assert len(out) == 1 and out[0].rgb is None and s.unregistered["color"] == 1 and not s.drops
+    # the same aspect ratio at twice the size: scaled to the depth image
+    s.add("pose", 300, np.eye(4))
+    s.add("pose", 305, np.eye(4))
+    s.add("color", 301, np.full((6, 8, 3), 5, np.uint8))
+    s.add("color", 330, np.zeros((3, 4, 3), np.uint8))
+    s.add_depth(300, depth)
+    out = s.poll()
+    assert len(out) == 1 and np.array_equal(out[0].rgb, np.full((3, 4, 3), 5, np.uint8)) and s.resized["color"] == 1
     # a dead colour stream does not hold frames back forever
     s.add("pose", 5000, np.eye(4))
     s.add("pose", 5001, np.eye(4))
@@ -378,3 +388,44 @@ def test_a_distorted_camera_info_is_used_as_rectified_with_one_warning():
     assert len(lines) == 1 and "lens distortion (plumb_bob, largest |d| = 0.3)" in lines[0], lines
     distorted.d = np.array([np.nan, 0.0, 0.0, 0.0, 0.0])
     assert decode.distortion_of(distorted)[1] == float("inf")
+
+
+def test_optional_images_at_another_resolution_are_scaled_to_the_depth_image():
+    from jointfusion_ros.ros.sync import fit_to_depth
+
+    labels = np.kron(np.arange(12).reshape(3, 4), np.ones((2, 2), np.int64))  # (6, 8): each id a 2x2 block
+    half = fit_to_depth(labels, (3, 4), nearest=True)
+    assert half.dtype == np.int64 and np.array_equal(half, np.arange(12).reshape(3, 4))  # ids, never blends
+    twice = fit_to_depth(np.arange(12).reshape(3, 4), (6, 8), nearest=True)
+    assert np.array_equal(twice, labels)
+    conf = fit_to_depth(np.full((6, 8), 0.5, np.float32), (3, 4), nearest=True)
+    assert conf.shape == (3, 4) and conf.dtype == np.float32
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    rgb[:, 4:] = 200
+    small = fit_to_depth(rgb, (3, 4), nearest=False)  # area averaging of each 2x2 block
+    assert small.shape == (3, 4, 3) and (small[:, :2] == 0).all() and (small[:, 2:] == 200).all()
+    assert fit_to_depth(rgb, (480, 640), nearest=False).shape == (480, 640, 3)
+    assert fit_to_depth(np.zeros((720, 1280, 3), np.uint8), (480, 848), nearest=False) is None  # 16:9 vs 53:30
+    assert fit_to_depth(np.zeros((480, 640, 3), np.uint8), (480, 848), nearest=False) is None
+
+
+def test_the_dispatcher_warns_once_about_scaled_and_unregistered_images():
+    from jointfusion_ros.ros.dispatch import FrameDispatcher
+
+    lines = []
+    sync = FrameSynchronizer(10, 1000, 8, want=("color",))
+    sync.add_info(np.eye(3), 4, 3)
+    dispatch = FrameDispatcher(None, sync, PoseJumpFilter(1.0), warn=lines.append, throttle_s=0.0)
+    depth = np.ones((3, 4), np.float32)
+    for i, shape in enumerate([(6, 8), (6, 8), (5, 5), (5, 5)]):
+        t = 100 * (i + 1)
+        sync.add("pose", t, np.eye(4))
+        sync.add("pose", t + 5, np.eye(4))
+        sync.add("color", t + 1, np.zeros((*shape, 3), np.uint8))
+        sync.add("color", t + 30, np.zeros((3, 4, 3), np.uint8))
+        sync.add_depth(t, depth)
+        assert len(dispatch.poll()) == 1
+    scaled = [line for line in lines if "scaled to the depth image's size" in line]
+    left_out = [line for line in lines if "left the color image out" in line]
+    assert len(scaled) == 1 and len(left_out) == 2, lines
+    assert dispatch.all_errors()["size_mismatch_color"] == 2 and not dispatch.all_drops()

@@ -283,13 +283,15 @@ def test_bad_input_is_counted_and_the_map_survives(tmp_path):
         pub_p.publish(pose_msg(far, stamp))
         pub_d.publish(image_msg(np.ones((64, 64), np.float32), "32FC1", stamp, "cam"))
         stamp += 200_000_000
-        pub_c.publish(image_msg(np.zeros((10, 10, 3), np.uint8), "rgb8", stamp, "cam"))
-        pub_p.publish(pose_msg(poses[1], stamp))
-        pub_d.publish(image_msg(np.ones((64, 64), np.float32), "32FC1", stamp, "cam"))
+        # a colour image of another aspect ratio (not registered to the depth image): the frame goes
+        # on without it
+        pub_c.publish(image_msg(np.zeros((10, 16, 3), np.uint8), "rgb8", stamp, "cam"))
+        pub_p.publish(pose_msg(poses[-1], stamp))  # (the last accepted pose: no jump)
+        pub_d.publish(image_msg(scene.render(K, poses[-1], 64, 64)[0], "32FC1", stamp, "cam"))
         stamp += 200_000_000
         pub_p.publish(pose_msg(poses[1], stamp))  # pushes time on so pending frames resolve
 
-        expected = {"bad_depth": 1, "size_mismatch": 2, "out_of_order": 1, "pose_jump": 1, "no_camera_info": 1}
+        expected = {"bad_depth": 1, "size_mismatch": 1, "out_of_order": 1, "pose_jump": 1, "no_camera_info": 1}
 
         def settled():
             d = listener.diagnostics
@@ -297,10 +299,11 @@ def test_bad_input_is_counted_and_the_map_survives(tmp_path):
 
         assert listener.spin_until(settled, 30), str({k: v for k, v in listener.diagnostics.items() if "drop" in k or "integr" in k})
         assert node.alive()
-        assert listener.spin_until(lambda: listener.diagnostics.get("frames_integrated") == "8"
+        assert listener.spin_until(lambda: listener.diagnostics.get("frames_integrated") == "9"
                                    and listener.diagnostics.get("queue_length") == "0", 30), listener.diagnostics
         listener.spin_until(lambda: False, 1.0)
-        assert listener.diagnostics["frames_integrated"] == "8"
+        assert listener.diagnostics["frames_integrated"] == "9"
+        assert listener.diagnostics.get("errors_size_mismatch_color") == "1", listener.diagnostics
         assert int(listener.diagnostics["frames_dropped"]) == sum(expected.values())
         assert listener.spin_until(lambda: len(listener.markers) > 0, 10)
         from jointfusion_ros.ros.encode import mesh_from_markers
