@@ -149,7 +149,8 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
             yield f
 
     out.mkdir(parents=True, exist_ok=True)
-    write_bag(out / "bag", frames(), depth_encoding=args.depth_encoding, storage=args.storage)
+    write_bag(out / "bag", frames(), depth_encoding=args.depth_encoding, storage=args.storage,
+              compression=args.compression)
     mesh = scene_gt_mesh(scene, args.gt_step, label_map.palette())
     write_ply(out / "gt_mesh.ply", mesh)
     extra = {}
@@ -166,6 +167,7 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     manifest = {"family": args.family, "seed": args.seed, "frames": args.frames, "size": args.size, "width": width,
                 "height": height, "hfov_deg": args.hfov,
                 "noise": args.noise, "fps": args.fps, "depth_encoding": args.depth_encoding,
+                "compression": args.compression,
                 "room": [list(map(list, b)) for b in scene.room.boxes], "parts": len(scene.geometry.primitives),
                 "gt_mesh": "gt_mesh.ply (vertex label = class, confidence = 1 on parts thinner than 5 cm)",
                 "gt_step_m": args.gt_step, "K": K.tolist(), **extra}
@@ -383,6 +385,10 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--noise", default="harsh", help="noise preset: clean, kinect, tof, routedfusion, harsh, material")
     ms.add_argument("--depth-encoding", default="16UC1", choices=["16UC1", "32FC1"], help="depth encoding")
     ms.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="bag storage (default: mcap)")
+    ms.add_argument("--compression", default=None, choices=["png", "jpeg"],
+                    help="images as image_transport publishes them (sensor_msgs/CompressedImage): depth on "
+                         "<depth>/compressedDepth (PNG), colour on <color>/compressed in this codec, labels on "
+                         "<labels>/compressed (PNG); default: raw sensor_msgs/Image")
     ms.add_argument("--gt-step", type=float, default=0.02, help="ground-truth mesh step in metres (default: 0.02)")
     ms.add_argument("--dataset", action="store_true",
                     help="also write the training dataset folder: frames/ PNGs and poses, intrinsics.txt, gt_sdf.npz")

@@ -98,6 +98,20 @@ def test_make_scene_writes_a_bag_that_replays(tmp_path):
     assert metrics["frames_processed"] == 8 and metrics["mesh_faces"] > 100
     r = subprocess.run(cmd + ["make-scene", str(tmp_path / "s")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "exists" in r.stderr
+    # the same scene with image_transport's compressed topics: PNG is lossless, so the same map
+    r = subprocess.run(cmd + ["make-scene", str(tmp_path / "c"), "--frames", "8", "--size", "64", "--gt-step", "0.06",
+                              "--noise", "kinect", "--compression", "png"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    from jointfusion_ros.data.bags import COMPRESSED_IMAGE, bag_topics
+
+    types = bag_topics(tmp_path / "c" / "bag")
+    assert types["/camera/depth/image_raw/compressedDepth"] == COMPRESSED_IMAGE
+    assert json.loads((tmp_path / "c" / "manifest.json").read_text())["compression"] == "png"
+    r = subprocess.run(cmd + ["replay", str(tmp_path / "c" / "bag"), "--out", str(tmp_path / "oc"), "--voxel-size",
+                              "0.04", "--truncation", "0.12", "--min-weight", "0.2", "--semantics", "topic", "--fusion",
+                              "tsdf", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "oc" / "mesh.ply").read_bytes() == (tmp_path / "o" / "mesh.ply").read_bytes()
 
 
 def test_the_floor_is_floor_in_every_wing(scenes):
