@@ -95,3 +95,45 @@ def test_a_new_mesh_object_for_a_chunk_is_split_again():
     points = cloud.of(relabelled)
     assert cloud.splits == len(chunks) + 1
     assert np.array_equal(_rows(points), _welded_points(relabelled, m.config.map.voxel_size_m))
+
+
+def test_records_are_the_encoded_cloud_with_unchanged_chunks_encoded_once():
+    m = _mapper("warp")
+    vs, c = m.config.map.voxel_size_m, m.mesh.mesher.chunk_voxels
+    frames = _frames(n=5)
+    for f in frames[:3]:
+        m.integrate(f)
+    m.refresh_mesh()
+    encoded: list[int] = []
+
+    def to_records(points: Mesh) -> np.ndarray:  # a stand-in wire layout: the row bits of `_rows`
+        encoded.append(points.n_vertices)
+        rows = np.concatenate([points.vertices.astype(np.float32).view(np.int32),
+                               points.labels[:, None].astype(np.int32)], axis=1)
+        return np.ascontiguousarray(rows).view([("x", "<i4"), ("y", "<i4"), ("z", "<i4"), ("label", "<i4")])[:, 0]
+
+    def as_rows(records: np.ndarray) -> np.ndarray:
+        a = records.view("<i4").reshape(-1, 4)
+        return a[np.lexsort(a.T[::-1])]
+
+    cloud = SurfacePoints(c, vs)
+    chunks = m.mesh.chunks()
+    records = np.concatenate(cloud.records(chunks, to_records, "origin 0"))
+    assert np.array_equal(records, to_records(cloud.of(chunks)))  # the same rows, in the same order
+    assert len(encoded) == len(chunks) + 2  # every chunk's alone points, the welded border, and the check
+    encoded.clear()
+    assert np.array_equal(np.concatenate(cloud.records(chunks, to_records, "origin 0")), records)
+    assert len(encoded) == 1  # the border only
+    for f in frames[3:]:
+        m.integrate(f)
+    m.refresh_mesh()
+    later = m.mesh.chunks()
+    changed = [k for k in later if chunks.get(k) is not later[k]]
+    encoded.clear()
+    again = np.concatenate(cloud.records(later, to_records, "origin 0"))
+    assert len(encoded) == len(changed) + 1 and np.array_equal(again, to_records(cloud.of(later)))
+    expected = _welded_points(later, vs)
+    assert np.array_equal(as_rows(again), expected[:, [0, 1, 2, 6]][np.lexsort(expected[:, [0, 1, 2, 6]].T[::-1])])
+    encoded.clear()
+    cloud.records(later, to_records, "origin 1")  # another codec: everything encoded again
+    assert len(encoded) == len(later) + 1
