@@ -16,7 +16,6 @@ only their order differs.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,54 +66,21 @@ class SurfacePoints:
         self.chunk_voxels = chunk_voxels
         self.voxel_size_m = voxel_size_m
         self._chunks: dict[ChunkKey, _ChunkPoints] = {}
-        self._records: dict[ChunkKey, np.ndarray] = {}  # `records`' encoded alone points per chunk
-        self._codec: Hashable = None
         self.splits = 0  # chunks split so far (the cache's misses)
 
-    def _update(self, chunks: dict[ChunkKey, Mesh]) -> list[ChunkKey]:
-        """Split the chunks new or changed since the last call; the keys in order."""
+    def of(self, chunks: dict[ChunkKey, Mesh]) -> Mesh:
+        """The points of these chunk meshes (a snapshot of `MeshLayer.chunks()`), welded."""
         kept: dict[ChunkKey, _ChunkPoints] = {}
         for key, mesh in chunks.items():
             cached = self._chunks.get(key)
             if cached is None or cached.mesh is not mesh:
                 cached = _ChunkPoints(mesh, *split_chunk_vertices(key, mesh, self.chunk_voxels, self.voxel_size_m))
                 self.splits += 1
-                self._records.pop(key, None)
             kept[key] = cached
         self._chunks = kept  # chunks gone from the map leave the cache
-        return sorted(kept)
-
-    def _border(self, order: list[ChunkKey]) -> Mesh:
-        return Mesh.concatenate([self._chunks[k].border for k in order]).welded(WELD_QUANTUM_VOX * self.voxel_size_m)
-
-    def of(self, chunks: dict[ChunkKey, Mesh]) -> Mesh:
-        """The points of these chunk meshes (a snapshot of `MeshLayer.chunks()`), welded."""
-        order = self._update(chunks)
-        return Mesh.concatenate([*(self._chunks[k].alone for k in order), self._border(order)])
-
-    def records(self, chunks: dict[ChunkKey, Mesh], to_records: Callable[[Mesh], np.ndarray],
-                codec: Hashable) -> list[np.ndarray]:
-        """`to_records(self.of(chunks))` in parts (their concatenation is it, row for row), with
-        each chunk's records of its points without a partner kept between calls: only the
-        changed chunks and the welded border are encoded again. The parts are not concatenated
-        here: a message's bytes are written from them in one copy (`cdr.pointcloud2_cdr`).
-
-        Args:
-            to_records: points -> (N,) records, row by row (a message's wire layout).
-            codec: what `to_records` depends on (a map origin, say); another one drops the kept
-                records.
-        """
-        if codec != self._codec:
-            self._records, self._codec = {}, codec
-        order = self._update(chunks)
-        parts = []
-        for key in order:
-            rec = self._records.get(key)
-            if rec is None:
-                rec = self._records[key] = to_records(self._chunks[key].alone)
-            parts.append(rec)
-        parts.append(to_records(self._border(order)))
-        return parts
+        order = sorted(kept)
+        border = Mesh.concatenate([kept[k].border for k in order]).welded(WELD_QUANTUM_VOX * self.voxel_size_m)
+        return Mesh.concatenate([*(kept[k].alone for k in order), border])
 
     def clear(self) -> None:
-        self._chunks, self._records = {}, {}
+        self._chunks = {}

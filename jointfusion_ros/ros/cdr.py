@@ -1,12 +1,10 @@
-"""Fast CDR serialisation of mesh MarkerArrays and point clouds with numpy.
+"""Fast CDR serialisation of mesh MarkerArrays with numpy.
 
 rclpy builds a `geometry_msgs/Point` object per vertex for `Marker.points` (about 4 s for a
 370k-triangle map here) and has no numpy path for sequences of messages. The node therefore
 writes the CDR bytes of its TRIANGLE_LIST markers directly (little-endian CDR, the encoding
 rmw_fastrtps uses) and publishes them as a serialised message; a test checks the bytes against
-`rclpy.serialization.serialize_message` and that they deserialise to the same message. The point
-cloud's data goes into its bytes in one copy (rclpy took 0.1 s to convert the 46 MB of a
-1.9 M-point cloud, and as long again to build the message).
+`rclpy.serialization.serialize_message` and that they deserialise to the same message.
 """
 
 from __future__ import annotations
@@ -119,34 +117,3 @@ def mesh_marker_array_cdr(updated: dict[ChunkKey, Mesh], removed: list[ChunkKey]
     for key in sorted(removed):
         _marker(w, None, ids[key], stamp_ns, frame_id, ns, origin)
     return bytes(w.buf)
-
-
-def pointcloud2_cdr(records: np.ndarray | list[np.ndarray], fields: list[tuple[str, int, int]], stamp_ns: int,
-                    frame_id: str) -> bytes:
-    """Serialised sensor_msgs/PointCloud2 of (N,) records (one row, dense, little-endian).
-
-    Args:
-        records: the points in their wire layout (a structured array: `encode.point_records`), or
-            parts of it to be concatenated (all of one layout: `SurfacePoints.records`).
-        fields: (name, offset, PointField datatype) of each field (`encode.point_fields`).
-    """
-    parts = [records] if isinstance(records, np.ndarray) else list(records)
-    if not parts or any(p.dtype != parts[0].dtype for p in parts):
-        raise ValueError("the point records must be given in one layout")
-    n, step = sum(int(p.shape[0]) for p in parts), int(parts[0].dtype.itemsize)
-    w = CdrWriter()
-    w.header(stamp_ns, frame_id)
-    w.u32(1)  # height
-    w.u32(n)  # width
-    w.u32(len(fields))
-    for name, offset, datatype in fields:
-        w.string(name)
-        w.u32(offset)
-        w.u8(datatype)
-        w.u32(1)  # count
-    w.u8(0)  # is_bigendian
-    w.u32(step)  # point_step
-    w.u32(step * n)  # row_step
-    w.u32(step * n)  # data's length, then its bytes (uint8: no alignment)
-    data = [memoryview(np.ascontiguousarray(p)).cast("B") for p in parts if p.shape[0]]
-    return b"".join((bytes(w.buf), *data, b"\x01"))  # is_dense

@@ -55,12 +55,8 @@ def image_msg(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -
     return msg
 
 
-POINT_FIELD_TYPES = {"<f4": PointField.FLOAT32, "<f8": PointField.FLOAT64, "<u2": PointField.UINT16}
-
-
-def point_records(points: Mesh, origin_m: np.ndarray | None = None) -> np.ndarray:
-    """Surface points -> the (N,) records of `~/points` (`POINT_DTYPE`): x, y, z, rgb (packed
-    float), confidence, label (uint16).
+def pointcloud2_msg(points: Mesh, stamp_ns: int, frame_id: str, origin_m: np.ndarray | None = None) -> PointCloud2:
+    """Surface points -> PointCloud2 with x, y, z, rgb (packed float), confidence, label (uint16).
 
     With a map origin away from zero (`origin_m`), the points (map coordinates) are moved to
     world coordinates and x, y, z are float64 (`POINT_DTYPE_F64`), exact far from the origin.
@@ -75,21 +71,9 @@ def point_records(points: Mesh, origin_m: np.ndarray | None = None) -> np.ndarra
     cloud["rgb"] = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).view(np.float32) if n else np.zeros(0, np.float32)
     cloud["confidence"] = points.confidence
     cloud["label"] = np.clip(points.labels, 0, 65535)
-    return cloud
-
-
-def point_fields(layout: np.dtype) -> list[tuple[str, int, int]]:
-    """(name, offset, PointField datatype) of each field of a record layout."""
-    return [(name, layout.fields[name][1], POINT_FIELD_TYPES[layout.fields[name][0].str]) for name in layout.names]
-
-
-def pointcloud2_msg(points: Mesh, stamp_ns: int, frame_id: str, origin_m: np.ndarray | None = None) -> PointCloud2:
-    """Surface points -> PointCloud2 (`point_records`). The node publishes the same message as
-    CDR bytes (`cdr.pointcloud2_cdr`), without rclpy's per-message conversion of the data."""
-    cloud = point_records(points, origin_m)
-    layout, n = cloud.dtype, cloud.shape[0]
-    fields = [PointField(name=name, offset=offset, datatype=kind, count=1)
-              for name, offset, kind in point_fields(layout)]
+    kinds = {"<f4": PointField.FLOAT32, "<f8": PointField.FLOAT64, "<u2": PointField.UINT16}
+    fields = [PointField(name=name, offset=layout.fields[name][1], datatype=kinds[layout.fields[name][0].str], count=1)
+              for name in layout.names]
     msg = PointCloud2(header=header(stamp_ns, frame_id), height=1, width=n, fields=fields, is_bigendian=False,
                       point_step=layout.itemsize, row_step=layout.itemsize * n, is_dense=True)
     msg.data = cloud.tobytes()

@@ -37,7 +37,7 @@ from jointfusion_ros.core.occupancy import occupancy_grid_from, occupancy_snapsh
 from jointfusion_ros.core.surface_points import SurfacePoints
 from jointfusion_ros.outputs import check_output_dir, write_outputs
 from jointfusion_ros.pipeline import PipelineError, build_pipeline
-from jointfusion_ros.ros import cdr, encode
+from jointfusion_ros.ros import encode
 from jointfusion_ros.ros.dispatch import FrameDispatcher
 from jointfusion_ros.ros.mesh_publisher import MeshPublisher
 from jointfusion_ros.ros.params import PARAMS, NodeParams, coerce, help_text, unknown_names, validate
@@ -365,11 +365,9 @@ class MapperNode(Node):
         if chunk_voxels != self.surface_points.chunk_voxels:  # a new mesh configuration
             self.surface_points = SurfacePoints(chunk_voxels, self.mapper.config.map.voxel_size_m)
         # the welded mesh's vertices, each chunk's split kept from the last publish
-        origin = self.mapper.origin_m.copy()  # the records' coordinates (world = map + origin)
-        records = self.surface_points.records(chunks, lambda pts: encode.point_records(pts, origin),
-                                              tuple(origin.tolist()))
-        self.points_pub.publish(cdr.pointcloud2_cdr(records, encode.point_fields(records[0].dtype), self._stamp(),
-                                                    self.p.world_frame))
+        points = self.surface_points.of(chunks)
+        self.points_pub.publish(encode.pointcloud2_msg(points, self._stamp(), self.p.world_frame,
+                                                       self.mapper.origin_m))
 
     def _publish_occupancy(self) -> None:
         oz = float(self.mapper.origin_m[2])  # the band is in world heights, the map relative to its origin

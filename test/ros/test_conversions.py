@@ -429,30 +429,3 @@ def test_the_dispatcher_warns_once_about_scaled_and_unregistered_images():
     left_out = [line for line in lines if "left the color image out" in line]
     assert len(scaled) == 1 and len(left_out) == 2, lines
     assert dispatch.all_errors()["size_mismatch_color"] == 2 and not dispatch.all_drops()
-
-
-@pytest.mark.parametrize("origin", [None, np.array([500_000.5, -20.25, 3.0])])
-def test_fast_pointcloud_serialisation_matches_rclpy(origin):
-    from rclpy.serialization import deserialize_message, serialize_message
-    from sensor_msgs.msg import PointCloud2
-
-    from jointfusion_ros.ros.cdr import pointcloud2_cdr
-
-    points = _mesh()
-    slow = serialize_message(encode.pointcloud2_msg(points, 1_700_000_000_123_456_789, "map", origin))
-    records = encode.point_records(points, origin)
-    fast = pointcloud2_cdr(records, encode.point_fields(records.dtype), 1_700_000_000_123_456_789, "map")
-    assert len(fast) == len(slow)
-    back = deserialize_message(fast, PointCloud2)
-    assert back == deserialize_message(slow, PointCloud2)
-    cloud = encode.points_from_pointcloud2(back)
-    assert np.allclose(np.stack([cloud["x"], cloud["y"], cloud["z"]], 1) - (0 if origin is None else origin),
-                       points.vertices, atol=1e-6) and np.array_equal(cloud["label"], points.labels)
-    empty = records[:0]
-    assert deserialize_message(pointcloud2_cdr(empty, encode.point_fields(empty.dtype), 0, "map"),
-                               PointCloud2).width == 0
-    parts = [records[:7], records[7:7], records[7:]]  # parts, as `SurfacePoints.records` gives them
-    assert pointcloud2_cdr(parts, encode.point_fields(records.dtype), 1_700_000_000_123_456_789, "map") == fast
-    with pytest.raises(ValueError, match="one layout"):
-        pointcloud2_cdr([encode.point_records(points), encode.point_records(points, np.array([1.0, 0, 0]))], [], 0,
-                        "map")
