@@ -1,5 +1,5 @@
-"""sensor_msgs/CompressedImage as image_transport's plugins write it: colour (`compressed`, JPEG or
-PNG) and depth (`compressedDepth`, PNG). No ROS import: the decoders serve rclpy messages (the
+"""sensor_msgs/CompressedImage as image_transport's plugins write it: colour and labels
+(`compressed`, JPEG or PNG) and depth (`compressedDepth`, PNG or RVL). No ROS import: the decoders serve rclpy messages (the
 node) and rosbags messages (replay) alike, the encoders write test and converted bags.
 
 Formats (facts of `image_transport_plugins`, not its code):
