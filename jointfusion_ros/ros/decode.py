@@ -125,6 +125,18 @@ def intrinsics_from_camera_info(msg: object) -> tuple[np.ndarray, int, int]:
     return K, int(msg.width), int(msg.height)  # type: ignore[attr-defined]
 
 
+def rectified_intrinsics(msg: object) -> np.ndarray | None:
+    """(3, 3) intrinsics of the rectified image from CameraInfo.p (its left 3x3), or None where p
+    is not a valid pinhole projection (all zeros, as some drivers leave it)."""
+    p = np.asarray(getattr(msg, "p", ()), dtype=np.float64).reshape(-1)
+    if p.size != 12:
+        return None
+    P = p.reshape(3, 4)[:, :3]
+    if not np.isfinite(P).all() or P[0, 0] <= 0 or P[1, 1] <= 0 or P[2, 2] != 1.0 or P[2, :2].any():
+        return None
+    return P.copy()
+
+
 def distortion_of(msg: object) -> tuple[str, float]:
     """(distortion model, largest |coefficient|) of a CameraInfo; 0 for a rectified image's."""
     d = np.asarray(getattr(msg, "d", ()), dtype=np.float64).reshape(-1)

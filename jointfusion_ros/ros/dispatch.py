@@ -165,11 +165,19 @@ class FrameDispatcher:
             self.ignore("bad_camera_info", f"ignored camera info: {exc}")
             return None
         model, largest = decode.distortion_of(msg)
-        if largest > 0 and not self._distortion_warned:  # the pinhole model the map assumes
+        if largest == 0:
+            return decoded
+        # ROS shares one CameraInfo between image_raw and image_rect: with distortion, the images
+        # are taken as rectified (the pinhole model the map assumes), whose intrinsics are P's,
+        # as image_geometry and depth_image_proc take them
+        P = decode.rectified_intrinsics(msg)
+        if not self._distortion_warned:
             self._distortion_warned = True
+            source = "P" if P is not None else "K (P is not a valid projection)"
             self._emit(f"camera info has lens distortion ({model or 'no model'}, largest |d| = {largest:.3g}): the "
-                       "images are used as if rectified; use a rectified stream (image_proc) for exact geometry")
-        return decoded
+                       f"images are taken as rectified, with the intrinsics of {source}; raw, distorted images must "
+                       "be rectified first (image_proc)")
+        return decoded if P is None else (P, decoded[1], decoded[2])
 
     def add_camera_info(self, decoded: tuple[np.ndarray, int, int]) -> None:
         self.sync.add_info(*decoded)

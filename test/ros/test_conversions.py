@@ -386,6 +386,17 @@ def test_a_distorted_camera_info_is_used_as_rectified_with_one_warning():
         K2, w, h = dispatch.decode_camera_info(distorted)
         assert np.allclose(K2, K) and (w, h) == (64, 48)  # still used
     assert len(lines) == 1 and "lens distortion (plumb_bob, largest |d| = 0.3)" in lines[0], lines
+    assert "with the intrinsics of P" in lines[0]
+    # the rectified image's intrinsics are P's (image_rect shares image_raw's CameraInfo)
+    P = np.array([[95.0, 0, 30.0, 0], [0, 104.0, 22.0, 0], [0, 0, 1, 0]])
+    distorted.p = P.reshape(-1)
+    K2, _, _ = dispatch.decode_camera_info(distorted)
+    assert np.allclose(K2, P[:, :3])
+    rectified.p = P.reshape(-1)  # without distortion K is the image's (P may carry a rectification)
+    assert np.allclose(dispatch.decode_camera_info(rectified)[0], K)
+    distorted.p = np.zeros(12)  # a driver that leaves P empty: K
+    assert np.allclose(dispatch.decode_camera_info(distorted)[0], K)
+    assert decode.rectified_intrinsics(distorted) is None
     distorted.d = np.array([np.nan, 0.0, 0.0, 0.0, 0.0])
     assert decode.distortion_of(distorted)[1] == float("inf")
 
