@@ -66,7 +66,7 @@ def image(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str):  # n
 
 
 def compressed_image(fmt_data: tuple[str, bytes], stamp_ns: int, frame_id: str):  # noqa: ANN201
-    """A rosbags sensor_msgs/CompressedImage from `(format, data)` (`ros.compressed`'s encoders)."""
+    """A rosbags sensor_msgs/CompressedImage from `(format, data)` (`data.compressed_images`' encoders)."""
     fmt, data = fmt_data
     return TYPESTORE.types[COMPRESSED_IMAGE](header=_header(stamp_ns, frame_id), format=fmt,
                                              data=np.frombuffer(data, dtype=np.uint8))
@@ -133,7 +133,7 @@ def write_bag(path: str | Path, frames: Iterable[FrameArrays], topics: BagTopics
     if compression not in (None, "png", "jpeg"):
         raise ValueError(f"compression must be None, png or jpeg, got {compression!r}")
     if compression is not None:
-        from jointfusion_ros.ros.compressed import compressed_depth_data, compressed_image_data
+        from jointfusion_ros.data.compressed_images import compressed_depth_data, compressed_image_data
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     path = Path(path)
     conns: dict[str, object] = {}

@@ -1,7 +1,7 @@
 """Message -> numpy conversions, duck-typed so they serve rclpy messages (the node) and rosbags
 messages (offline replay) alike. No ROS import here. The image conversions also take
 sensor_msgs/CompressedImage (image_transport's `compressed` and `compressedDepth`; see
-`jointfusion_ros.ros.compressed`).
+`jointfusion_ros.data.compressed_images`).
 
 Every function raises `ConversionError` (a `ValueError`) with a one-line reason on bad input.
 """
@@ -9,10 +9,12 @@ Every function raises `ConversionError` (a `ValueError`) with a one-line reason 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
 from jointfusion_ros.core.transforms import matrix_from_quaternion
+from jointfusion_ros.data import compressed_images
 
 DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
 COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
@@ -26,6 +28,14 @@ class ConversionError(ValueError):
 def is_compressed(msg: object) -> bool:
     """Whether `msg` is a CompressedImage (it has `format` where an Image has `encoding`)."""
     return hasattr(msg, "format") and not hasattr(msg, "encoding")
+
+
+def _compressed(decoder: Callable[[object], np.ndarray], msg: object) -> np.ndarray:
+    """A CompressedImage decoded, its `CodecError` as a `ConversionError`."""
+    try:
+        return decoder(msg)
+    except compressed_images.CodecError as exc:
+        raise ConversionError(str(exc)) from None
 
 
 def stamp_ns(header: object) -> int:
@@ -55,9 +65,7 @@ def _pixels(msg: object, dtype: np.dtype, channels: int) -> np.ndarray:
 def depth_from_image(msg: object) -> np.ndarray:
     """16UC1 (millimetres) or 32FC1 (metres) -> (H, W) float32 metres; NaN/inf/0 become 0."""
     if is_compressed(msg):
-        from jointfusion_ros.ros import compressed  # (it imports this module)
-
-        return compressed.depth_from_compressed(msg)
+        return _compressed(compressed_images.depth_from_compressed, msg)
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc in ("16UC1", "mono16"):
         depth = _pixels(msg, np.uint16, 1)[..., 0].astype(np.float32) / 1000.0
@@ -72,9 +80,7 @@ def depth_from_image(msg: object) -> np.ndarray:
 def rgb_from_image(msg: object) -> np.ndarray:
     """rgb8 / bgr8 / rgba8 / bgra8 / mono8 -> (H, W, 3) uint8 RGB."""
     if is_compressed(msg):
-        from jointfusion_ros.ros import compressed
-
-        return compressed.rgb_from_compressed(msg)
+        return _compressed(compressed_images.rgb_from_compressed, msg)
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc == "rgb8":
         return _pixels(msg, np.uint8, 3).copy()
@@ -92,9 +98,7 @@ def rgb_from_image(msg: object) -> np.ndarray:
 def labels_from_image(msg: object) -> np.ndarray:
     """mono8 / 8UC1 / 16UC1 / mono16 class ids -> (H, W) int64."""
     if is_compressed(msg):
-        from jointfusion_ros.ros import compressed
-
-        return compressed.labels_from_compressed(msg)
+        return _compressed(compressed_images.labels_from_compressed, msg)
     enc = str(msg.encoding)  # type: ignore[attr-defined]
     if enc in ("mono8", "8UC1"):
         return _pixels(msg, np.uint8, 1)[..., 0].astype(np.int64)

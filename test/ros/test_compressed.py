@@ -13,7 +13,8 @@ from ros_helpers import room_frames
 
 from jointfusion_ros.data import bags
 from jointfusion_ros.evaluation.io import read_labelled_ply
-from jointfusion_ros.ros import compressed, decode
+from jointfusion_ros.data import compressed_images as compressed
+from jointfusion_ros.ros import decode
 from jointfusion_ros.ros.replay import detect_topics
 
 rng = np.random.default_rng(3)
@@ -75,13 +76,13 @@ def test_rvl_decodes_the_codec_by_hand_and_round_trips_its_reference_encoder():
         assert np.array_equal(compressed.rvl_decode(compressed.rvl_encode(x), n), x), trial
     assert not compressed.rvl_decode(compressed.rvl_encode(np.zeros(100, np.uint16)), 100).any()
     stream = compressed.rvl_encode(np.arange(1, 50, dtype=np.uint16))
-    with pytest.raises(decode.ConversionError, match="ends within a run"):
+    with pytest.raises(compressed.CodecError, match="ends within a run"):
         compressed.rvl_decode(stream[:4], 49)
-    with pytest.raises(decode.ConversionError, match="ends after 49"):
+    with pytest.raises(compressed.CodecError, match="ends after 49"):
         compressed.rvl_decode(stream, 60)
-    with pytest.raises(decode.ConversionError, match="overruns"):
+    with pytest.raises(compressed.CodecError, match="overruns"):
         compressed.rvl_decode(stream, 20)
-    with pytest.raises(decode.ConversionError, match="nibbles"):
+    with pytest.raises(compressed.CodecError, match="nibbles"):
         compressed.rvl_decode(struct.pack("<II", 0xFFFFFFFF, 0xFFFF0000), 10)  # 12 continued nibbles
 
 

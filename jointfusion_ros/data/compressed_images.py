@@ -1,6 +1,7 @@
 """sensor_msgs/CompressedImage as image_transport's plugins write it: colour and labels
-(`compressed`, JPEG or PNG) and depth (`compressedDepth`, PNG or RVL). No ROS import: the decoders serve rclpy messages (the
-node) and rosbags messages (replay) alike, the encoders write test and converted bags.
+(`compressed`, JPEG or PNG) and depth (`compressedDepth`, PNG or RVL). No ROS import: the
+decoders serve rclpy messages (the node) and rosbags messages (replay) alike, the encoders write
+test and converted bags.
 
 Formats (facts of `image_transport_plugins`, not its code):
 - `compressed`: `format` is "<encoding>; <jpeg|png> compressed <target>" (older drivers write only
@@ -16,7 +17,9 @@ RVL is decoded here (`rvl_decode`, vectorised with numpy but for one Python step
 or non-zero pixels) because no maintained Python library does it; `rvl_encode` is the plain
 per-pixel reference the tests check it against.
 
-Every decoder raises `ConversionError` (a `ValueError`) with a one-line reason.
+Every decoder raises `CodecError` (a `ValueError`) with a one-line reason; `ros.decode` turns it
+into its `ConversionError`, the dispatcher's counted bad message. Data, not ROS: `data.bags`
+writes such messages, `ros.decode` reads them.
 """
 
 from __future__ import annotations
@@ -26,7 +29,10 @@ import struct
 import cv2
 import numpy as np
 
-from jointfusion_ros.ros.decode import ConversionError
+
+
+class CodecError(ValueError):
+    """A compressed image that cannot be decoded (one line)."""
 
 HEADER_BYTES = 12  # compressedDepth's ConfigHeader: int32 format, float32 depthParam[2]
 INV_DEPTH = 0  # its only format value
@@ -48,7 +54,7 @@ def _split_format(fmt: str) -> tuple[str, str]:
 def _data(msg: object) -> np.ndarray:
     data = np.frombuffer(msg.data, dtype=np.uint8)  # type: ignore[attr-defined]
     if data.size == 0:
-        raise ConversionError("compressed image has no data")
+        raise CodecError("compressed image has no data")
     return data
 
 
@@ -56,9 +62,9 @@ def _imdecode(data: np.ndarray, flags: int, what: str) -> np.ndarray:
     try:
         img = cv2.imdecode(data, flags)
     except cv2.error as exc:
-        raise ConversionError(f"{what}: undecodable ({' '.join(str(exc).split())[:120]})") from None
+        raise CodecError(f"{what}: undecodable ({' '.join(str(exc).split())[:120]})") from None
     if img is None or img.size == 0:
-        raise ConversionError(f"{what}: not a readable JPEG or PNG ({data.size} bytes)")
+        raise CodecError(f"{what}: not a readable JPEG or PNG ({data.size} bytes)")
     return img
 
 
@@ -72,10 +78,10 @@ def labels_from_compressed(msg: object) -> np.ndarray:
     """A `compressed` label image -> (H, W) int64 class ids. PNG only: JPEG blurs ids."""
     _, codec = _split_format(str(msg.format))  # type: ignore[attr-defined]
     if "png" not in codec:
-        raise ConversionError(f"compressed label image in format {msg.format!r}: labels need a lossless PNG")  # type: ignore[attr-defined]
+        raise CodecError(f"compressed label image in format {msg.format!r}: labels need a lossless PNG")  # type: ignore[attr-defined]
     img = _imdecode(_data(msg), cv2.IMREAD_UNCHANGED, "compressed label image")
     if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
-        raise ConversionError(f"compressed label image is {img.dtype} with shape {img.shape}, expected one "
+        raise CodecError(f"compressed label image is {img.dtype} with shape {img.shape}, expected one "
                               "8- or 16-bit channel")
     return img.astype(np.int64)
 
@@ -88,27 +94,27 @@ def depth_from_compressed(msg: object) -> np.ndarray:
     data = _data(msg)
     if "compresseddepth" not in codec:  # image_transport's `compressed` plugin: the PNG of a 16UC1 image
         if "png" not in codec:
-            raise ConversionError(f"compressed depth image in format {fmt!r}: expected compressedDepth or a 16-bit PNG")
+            raise CodecError(f"compressed depth image in format {fmt!r}: expected compressedDepth or a 16-bit PNG")
         img = _imdecode(data, cv2.IMREAD_UNCHANGED, "compressed depth image")
         if img.ndim != 2 or img.dtype != np.uint16:
-            raise ConversionError(f"compressed depth image is {img.dtype} with shape {img.shape}, expected 16-bit "
+            raise CodecError(f"compressed depth image is {img.dtype} with shape {img.shape}, expected 16-bit "
                                   "millimetres")
         return img.astype(np.float32) / 1000.0
     if data.size <= HEADER_BYTES:
-        raise ConversionError(f"compressedDepth image of {data.size} bytes has no image after its header")
+        raise CodecError(f"compressedDepth image of {data.size} bytes has no image after its header")
     _, quant_a, quant_b = struct.unpack("<iff", data[:HEADER_BYTES].tobytes())
     if "rvl" in codec:
         img = _rvl_image(data[HEADER_BYTES:])
     else:
         img = _imdecode(data[HEADER_BYTES:], cv2.IMREAD_UNCHANGED, "compressedDepth image")
     if img.ndim != 2 or img.dtype != np.uint16:
-        raise ConversionError(f"compressedDepth image is {img.dtype} with shape {img.shape}, expected 16-bit")
+        raise CodecError(f"compressedDepth image is {img.dtype} with shape {img.shape}, expected 16-bit")
     if encoding in ("16UC1", "mono16"):
         return img.astype(np.float32) / 1000.0
     if encoding != "32FC1":
-        raise ConversionError(f"compressedDepth of a {encoding!r} image (expected 16UC1 or 32FC1)")
+        raise CodecError(f"compressedDepth of a {encoding!r} image (expected 16UC1 or 32FC1)")
     if not (np.isfinite(quant_a) and np.isfinite(quant_b)) or quant_a <= 0:
-        raise ConversionError(f"compressedDepth header has invalid quantisation ({quant_a}, {quant_b})")
+        raise CodecError(f"compressedDepth header has invalid quantisation ({quant_a}, {quant_b})")
     inv = img.astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.float32(quant_a) / (inv - np.float32(quant_b))
@@ -123,10 +129,10 @@ MAX_VLE_NIBBLES = 9  # 27 bits: a run of at most MAX_RVL_PIXELS (2**24) or a zig
 def _rvl_image(payload: np.ndarray) -> np.ndarray:
     """(H, W) uint16 of a compressedDepth RVL payload: uint32 width, uint32 height, the stream."""
     if payload.size < 8:
-        raise ConversionError(f"compressedDepth rvl payload of {payload.size} bytes has no size")
+        raise CodecError(f"compressedDepth rvl payload of {payload.size} bytes has no size")
     width, height = struct.unpack("<II", payload[:8].tobytes())
     if width == 0 or height == 0 or width * height > MAX_RVL_PIXELS:
-        raise ConversionError(f"compressedDepth rvl image claims a size of {width}x{height}")
+        raise CodecError(f"compressedDepth rvl image claims a size of {width}x{height}")
     return rvl_decode(payload[8:].tobytes(), width * height).reshape(height, width)
 
 
@@ -138,12 +144,12 @@ def _vle_values(stream: bytes) -> np.ndarray:
     nibbles = np.stack([raw >> 4, raw & 0xF], axis=-1).reshape(-1)
     ends = np.flatnonzero(nibbles < 8)
     if ends.size == 0:
-        raise ConversionError("RVL stream holds no complete value")
+        raise CodecError("RVL stream holds no complete value")
     nibbles = nibbles[: ends[-1] + 1]  # the stream's last word is padded with zero nibbles: values 0
     starts = np.concatenate(([0], ends[:-1] + 1))
     lengths = ends - starts + 1
     if int(lengths.max()) > MAX_VLE_NIBBLES:
-        raise ConversionError(f"RVL stream has a value of {int(lengths.max())} nibbles (at most {MAX_VLE_NIBBLES})")
+        raise CodecError(f"RVL stream has a value of {int(lengths.max())} nibbles (at most {MAX_VLE_NIBBLES})")
     k = np.arange(nibbles.size, dtype=np.int32) - np.repeat(starts.astype(np.int32), lengths)
     return np.add.reduceat((nibbles & 7).astype(np.int32) << (3 * k), starts).astype(np.int64)
 
@@ -155,7 +161,7 @@ def rvl_decode(stream: bytes, n_pixels: int) -> np.ndarray:
     zigzag-coded differences to the previous non-zero value (0 at the start).
 
     Raises:
-        ConversionError: a stream that is truncated, overruns `n_pixels`, or is not RVL.
+        CodecError: a stream that is truncated, overruns `n_pixels`, or is not RVL.
     """
     values = _vle_values(stream)
     vals = values.tolist()
@@ -163,16 +169,16 @@ def rvl_decode(stream: bytes, n_pixels: int) -> np.ndarray:
     i = pos = 0
     while pos < n_pixels:  # one Python step per run: the counts decide where the differences are
         if i + 1 >= len(vals):
-            raise ConversionError(f"RVL stream ends after {pos} of {n_pixels} pixels")
+            raise CodecError(f"RVL stream ends after {pos} of {n_pixels} pixels")
         zeros, nonzeros = vals[i], vals[i + 1]
         i, pos = i + 2, pos + zeros
         if nonzeros:
             runs.append((pos, nonzeros, i))
             i, pos = i + nonzeros, pos + nonzeros
         if pos > n_pixels:
-            raise ConversionError(f"RVL stream overruns its {n_pixels} pixels")
+            raise CodecError(f"RVL stream overruns its {n_pixels} pixels")
         if i > len(vals):
-            raise ConversionError(f"RVL stream ends within a run, before pixel {pos} of {n_pixels}")
+            raise CodecError(f"RVL stream ends within a run, before pixel {pos} of {n_pixels}")
     out = np.zeros(n_pixels, np.uint16)
     if not runs:
         return out
