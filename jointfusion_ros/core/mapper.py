@@ -19,7 +19,7 @@ from jointfusion_ros.core.fusion import Fusion, classic_fusion_of
 from jointfusion_ros.core.integrator import Integrator
 from jointfusion_ros.core.labels import LabelMap
 from jointfusion_ros.core.mesh_layer import MeshJob, MeshLayer, MeshUpdate
-from jointfusion_ros.core.meshing import ChunkKey, ChunkMesher, Mesh
+from jointfusion_ros.core.meshing import WELD_QUANTUM_VOX, ChunkKey, ChunkMesher, Mesh
 
 MAP_FORMAT_VERSION = 1
 
@@ -34,7 +34,7 @@ class MapRangeError(ValueError):
 
 def weld_chunks(chunks: dict[ChunkKey, Mesh], voxel_size_m: float) -> Mesh:
     """Chunk meshes as one mesh with the vertices that chunk borders duplicate merged."""
-    return Mesh.concatenate([chunks[k] for k in sorted(chunks)]).welded(1e-3 * voxel_size_m)
+    return Mesh.concatenate([chunks[k] for k in sorted(chunks)]).welded(WELD_QUANTUM_VOX * voxel_size_m)
 
 
 def points_of(mesh: Mesh) -> Mesh:

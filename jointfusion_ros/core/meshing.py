@@ -24,6 +24,9 @@ if TYPE_CHECKING:
 
 ChunkKey = tuple[int, int, int]
 _CHUNK_BATCH = 64
+# chunk meshes are welded at this fraction of a voxel (`Mapper.extract_mesh`, `SurfacePoints`): the
+# copies two chunks compute of a vertex on their shared plane have the same bits
+WELD_QUANTUM_VOX = 1e-3
 
 
 @dataclass

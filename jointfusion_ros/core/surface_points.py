@@ -20,12 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jointfusion_ros.core.meshing import ChunkKey, Mesh
+from jointfusion_ros.core.meshing import WELD_QUANTUM_VOX, ChunkKey, Mesh
 
 # a vertex closer than this (voxels) to its chunk's boundary or to a voxel corner may have a partner;
-# 10x the welding quantum (1e-3 voxels), and well above float32's rounding of world positions
+# 10x the welding quantum (WELD_QUANTUM_VOX), and well above float32's rounding of world positions
 MARGIN_VOX = 0.01
-WELD_QUANTUM_VOX = 1e-3  # as `weld_chunks`
 
 
 @dataclass(frozen=True)

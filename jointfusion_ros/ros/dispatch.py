@@ -254,7 +254,7 @@ class FrameDispatcher:
                           "is not the depth image's, so it is not registered to it (publish it registered to the "
                           "depth image, e.g. depth aligned to colour)", n)
         for stream, n in self.sync.resized.items():
-            if n > resized.get(stream, 0) and not resized.get(stream):
+            if n and not resized.get(stream):  # the first scaled image of the stream
                 self._emit(f"{stream} images differ in size from the depth images (same aspect ratio): scaled to "
                            "the depth image's size")
         return out
