@@ -82,7 +82,7 @@ def labels_from_compressed(msg: object) -> np.ndarray:
     img = _imdecode(_data(msg), cv2.IMREAD_UNCHANGED, "compressed label image")
     if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
         raise CodecError(f"compressed label image is {img.dtype} with shape {img.shape}, expected one "
-                              "8- or 16-bit channel")
+                         "8- or 16-bit channel")
     return img.astype(np.int64)
 
 
@@ -98,7 +98,7 @@ def depth_from_compressed(msg: object) -> np.ndarray:
         img = _imdecode(data, cv2.IMREAD_UNCHANGED, "compressed depth image")
         if img.ndim != 2 or img.dtype != np.uint16:
             raise CodecError(f"compressed depth image is {img.dtype} with shape {img.shape}, expected 16-bit "
-                                  "millimetres")
+                             "millimetres")
         return img.astype(np.float32) / 1000.0
     if data.size <= HEADER_BYTES:
         raise CodecError(f"compressedDepth image of {data.size} bytes has no image after its header")
