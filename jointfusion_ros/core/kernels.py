@@ -124,6 +124,39 @@ def corner_index(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, 
     return wp.vec2i(table_row(table, lo, dims, bx, by, bz), (lx * block_size + ly) * block_size + lz)
 
 
+CornerBases = wp.types.vector(length=8, dtype=wp.int32)
+
+
+@wp.func
+def wrap_local(local: int, block_size: int):
+    """A corner's local coordinate along one axis and its block offset (0, or 1 where it lies in
+    the +1 neighbour: `local` is then `block_size`)."""
+    if local == block_size:
+        return 0, 1
+    return local, 0
+
+
+@wp.func
+def corner_bases(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, row_slot: wp.array(dtype=wp.int32),
+                 nv: int, b0: wp.vec3i, base0: int, ex: int, ey: int, ez: int) -> CornerBases:
+    """Storage offsets (`slot * B**3`) of the blocks holding a cell's corners, indexed by their
+    block offset `(dx * 2 + dy) * 2 + dz` from block `b0` (offset `base0`); a cell on the block's
+    last layer along the axes with `e*` 1 reaches the neighbours there. -1 where the frame has no
+    block (and for offsets the cell does not reach). Each neighbour is looked up once, where the
+    corner-by-corner `corner_index` looked it up for every corner in it."""
+    out = CornerBases(-1)
+    out[0] = base0
+    for n in range(1, 8):
+        dx = (n >> 2) & 1
+        dy = (n >> 1) & 1
+        dz = n & 1
+        if dx <= ex and dy <= ey and dz <= ez:
+            row = table_row(table, lo, dims, b0[0] + dx, b0[1] + dy, b0[2] + dz)
+            if row >= 0:
+                out[n] = int(row_slot[row]) * nv
+    return out
+
+
 @wp.func
 def bin_rows(q: int, row0: int, b0: wp.vec3i, ex: int, ey: int, ez: int, table: wp.array(dtype=wp.int32),
              lo: wp.vec3i, dims: wp.vec3i, fill: int, n_rows: int, run: int, counts: wp.array(dtype=wp.int32),
@@ -264,12 +297,9 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, run: int, ce
                 bin_rows((ray << t_bits) | (s - 1), row0, b0, last_layer(l0[0], block_size),
                          last_layer(l0[1], block_size), last_layer(l0[2], block_size), table, lo, dims, 1, n_rows,
                          run, cursors, bins)
-            n_corners = 8
             if row0 < 0:  # the lowest corner's block was refused (memory budget): unobserved
-                n_corners = 0
                 v = truncation_m
-            if inner and row0 >= 0:  # all 8 corners in one block: one slot, the weights per axis
-                n_corners = 0
+            elif inner:  # all 8 corners in one block: one slot, the weights per axis
                 base = int(row_slot[row0]) * nv + corner_local(l0, block_size, 0)
                 for cx in range(2):
                     wx = axis_weight(fx, cx)
@@ -280,19 +310,28 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, run: int, ce
                             idx = base + (cx * block_size + cy) * block_size + cz
                             v = v + cw * float(values[idx])
                             w = w + cw * weights[idx]
-            for c in range(n_corners):
-                ri = wp.vec2i(row0, corner_local(l0, block_size, c))
-                if not inner:  # some corners lie in a neighbour block
-                    ri = corner_index(table, lo, dims, block_size, b0, l0, c)
-                cw = corner_weight(c, fx, fy, fz)
-                val = truncation_m
-                wt = float(0.0)
-                if ri[0] >= 0:
-                    idx = int(row_slot[ri[0]]) * nv + ri[1]
-                    val = float(values[idx])
-                    wt = weights[idx]
-                v = v + cw * val
-                w = w + cw * wt
+            else:  # some corners lie in neighbour blocks: each one's storage offset looked up once
+                bases = corner_bases(table, lo, dims, row_slot, nv, b0, int(row_slot[row0]) * nv,
+                                     last_layer(l0[0], block_size), last_layer(l0[1], block_size),
+                                     last_layer(l0[2], block_size))
+                for cx in range(2):  # the corners in `corner_weight`'s order and arithmetic, as above
+                    lx, dx = wrap_local(l0[0] + cx, block_size)
+                    wx = axis_weight(fx, cx)
+                    for cy in range(2):
+                        ly, dy = wrap_local(l0[1] + cy, block_size)
+                        wxy = wx * axis_weight(fy, cy)
+                        for cz in range(2):
+                            lz, dz = wrap_local(l0[2] + cz, block_size)
+                            cw = wxy * axis_weight(fz, cz)
+                            b = bases[(dx * 2 + dy) * 2 + dz]
+                            val = truncation_m
+                            wt = float(0.0)
+                            if b >= 0:
+                                idx = b + (lx * block_size + ly) * block_size + lz
+                                val = float(values[idx])
+                                wt = weights[idx]
+                            v = v + cw * val
+                            w = w + cw * wt
             o = out_pixel[ray] * n_samples + s - 1  # s is already the next sample's index
             out_values[o] = v
             out_weights[o] = w
