@@ -4,7 +4,8 @@ Every kernel walks a flat range of work items, `first_item + tid * per_thread + 
 `k < per_thread`, below `n_items`. On the CPU (Warp's CPU backend runs one thread at a time) a thread takes one ray's samples
 or a run of voxels, so the loop overhead is paid once per ray; on CUDA a thread takes one item.
 The launch helpers in `jointfusion_ros.core.kernel_runtime` choose `per_thread`. The kernels that read the
-frame's images (support filter, rays, projective integration) are in `projective_kernels`.
+frame's images (support filter, rays, projective integration) are in `projective_kernels`; the
+per-voxel update that every apply pass shares (running averages, label rule) in `voxel_update`.
 
 Block sizes are powers of two (`MapConfig` checks it): the kernels shift where they would divide,
 which keeps the per-voxel loops free of integer division (tens of cycles each).
@@ -31,11 +32,10 @@ from typing import Any
 
 import warp as wp
 
-from jointfusion_ros.core.integration_parts import LABEL_TOUCH_MIN_WEIGHT, SCORE_SCALE
+from jointfusion_ros.core.integration_parts import LABEL_TOUCH_MIN_WEIGHT
+from jointfusion_ros.core.voxel_update import apply_voxel
 
 wp.set_module_options({"enable_backward": False})
-
-# Label keys (`integration_parts.label_keys`): round(confidence * SCORE_SCALE) * 65536 + (65535 - label).
 
 
 @wp.func
@@ -399,89 +399,6 @@ def splat_samples(first_item: int, n_items: int, per_thread: int, part: int, n_p
                             wp.atomic_add(acc_c, a, wp.vec4(sw * rgb[i * 3], sw * rgb[i * 3 + 1], sw * rgb[i * 3 + 2], sw))
                         if has_labels == 1 and cw > LABEL_TOUCH_MIN_WEIGHT:
                             wp.atomic_max(acc_key, a, label_key[i])
-
-
-@wp.func
-def update_label(stored_score: float, stored_label: int, key: wp.int64, vote: int, score_max: float) -> wp.vec2:
-    """The label rule: (new label, new score) from the stored pair and the frame's best key."""
-    frame_score = float(key >> wp.int64(16)) / SCORE_SCALE
-    frame_label = 65535 - int(key & wp.int64(65535))
-    if vote == 1:
-        signed = stored_score - frame_score
-        if frame_label == stored_label:
-            signed = stored_score + frame_score
-        label = stored_label
-        if signed < 0.0:
-            label = frame_label
-        return wp.vec2(float(label), wp.min(wp.abs(signed), score_max))
-    label = stored_label
-    if frame_score >= stored_score:
-        label = frame_label
-    return wp.vec2(float(label), wp.max(stored_score, frame_score))
-
-
-@wp.func
-def store_color(colors: wp.array(dtype=wp.uint8), idx: int, value: float) -> int:
-    """Store one colour channel; 1 where the stored byte changed."""
-    new = wp.uint8(int(wp.clamp(wp.rint(value), 0.0, 255.0)))
-    changed = int(0)
-    if new != colors[idx]:
-        changed = 1
-    colors[idx] = new
-    return changed
-
-
-@wp.func
-def store_label(labels: wp.array(dtype=wp.int16), scores: wp.array(dtype=Any), idx: int, key: wp.int64, vote: int,
-                score_max: float) -> int:
-    """The label rule on one voxel; 1 where its stored label or score changed."""
-    ls = update_label(float(scores[idx]), int(labels[idx]), key, vote, score_max)
-    label = wp.int16(wp.clamp(int(ls[0]), 0, 32767))
-    score = scores.dtype(ls[1])
-    changed = int(0)
-    if label != labels[idx] or score != scores[idx]:
-        changed = 1
-    labels[idx] = label
-    scores[idx] = score
-    return changed
-
-
-@wp.func
-def mesh_relevant(w_old: float, w_new: float, v_old: float, v_new: float, other_changed: int, min_weight: float,
-                  near_m: float) -> int:
-    """1 where a voxel's update can change the mesh: its weight crossed the outlier threshold, or a
-    voxel at or above it, inside the truncation band (not capped free space), changed its value,
-    colour or label (`BlockMap.dirty_rule`, the eager twin)."""
-    if (w_old >= min_weight) != (w_new >= min_weight):
-        return 1
-    if w_new >= min_weight and (wp.abs(v_old) < near_m or wp.abs(v_new) < near_m):
-        if v_old != v_new or other_changed != 0:
-            return 1
-    return 0
-
-
-@wp.func
-def apply_voxel(idx: int, acc: wp.vec2, ac: wp.vec4, key: wp.int64, values: wp.array(dtype=Any),
-                weights: wp.array(dtype=wp.float32), colors: wp.array(dtype=wp.uint8), labels: wp.array(dtype=wp.int16),
-                scores: wp.array(dtype=Any), max_weight: float, vote: int, score_max: float, has_color: int,
-                has_labels: int, min_weight: float, near_m: float) -> int:
-    """One voxel's running averages (weight, weight x observation `acc`; weight x RGB and weight
-    `ac`) and label rule (best key `key`, -1 for none) at storage index `idx`; 1 where the update
-    matters for the mesh (`mesh_relevant`)."""
-    w_old = weights[idx]
-    v_old = float(values[idx])
-    other = int(0)
-    if has_color == 1 and ac[3] > 0.0:
-        den = w_old + ac[3]
-        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
-        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
-        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
-    w_new = w_old + acc[0]
-    values[idx] = values.dtype((w_old * v_old + acc[1]) / w_new)
-    weights[idx] = wp.min(w_new, max_weight)
-    if has_labels == 1 and key >= wp.int64(0):
-        other += store_label(labels, scores, idx, key, vote, score_max)
-    return mesh_relevant(w_old, weights[idx], v_old, float(values[idx]), other, min_weight, near_m)
 
 
 @wp.kernel

@@ -14,7 +14,8 @@ from typing import Any
 
 import warp as wp
 
-from jointfusion_ros.core.kernels import local_ijk, mesh_relevant, store_color, store_label
+from jointfusion_ros.core.kernels import local_ijk
+from jointfusion_ros.core.voxel_update import mesh_relevant, store_color, store_label
 
 wp.set_module_options({"enable_backward": False})
 

@@ -26,8 +26,9 @@ from typing import Any
 import warp as wp
 
 from jointfusion_ros.core.integration_parts import LABEL_TOUCH_MIN_WEIGHT
-from jointfusion_ros.core.kernels import (apply_voxel, axis_weight, bin_rows, last_layer, ray_weight, sample_cell,
-                                          sample_point, table_row)
+from jointfusion_ros.core.kernels import (axis_weight, bin_rows, last_layer, ray_weight, sample_cell, sample_point,
+                                          table_row)
+from jointfusion_ros.core.voxel_update import apply_voxel
 
 wp.set_module_options({"enable_backward": False})
 
