@@ -67,8 +67,13 @@ class MeshPublisher:
             mapper.mesh.install(job, meshes)
 
     def publish(self, mapper: Mapper, lock: threading.Lock, stamp_ns: int) -> int:
-        """Refresh and publish; returns the number of chunks sent (updated + removed)."""
+        """Refresh and publish; returns the number of chunks sent (updated + removed). With no
+        subscriber it does neither (the changed chunks wait in the mesh layer's backlog): the
+        next subscriber gets the whole mesh at the first publish after it is matched."""
         subs = self.publisher.get_subscription_count()
+        if subs == 0:
+            self.subscribers = 0
+            return 0
         resend = self.full_resend or subs > self.subscribers
         self.subscribers, self.full_resend = subs, False
         self.refresh(mapper, lock)

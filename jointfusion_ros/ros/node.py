@@ -356,8 +356,8 @@ class MapperNode(Node):
         self.mesh_stream.publish(self.mapper, self.lock, self._stamp())
 
     def _publish_points(self) -> None:
-        if self.mapper.n_frames == 0:
-            return
+        if self.mapper.n_frames == 0 or self.points_pub.get_subscription_count() == 0:
+            return  # nobody to read it: no welding, no 40-odd MB message (a subscriber gets one next tick)
         self.mesh_stream.refresh(self.mapper, self.lock)
         with self.lock:  # a snapshot of the chunk meshes; welding runs outside the lock
             chunks = self.mapper.mesh.chunks()
@@ -370,6 +370,8 @@ class MapperNode(Node):
                                                        self.mapper.origin_m))
 
     def _publish_occupancy(self) -> None:
+        if self.occupancy_pub.get_subscription_count() == 0:
+            return
         oz = float(self.mapper.origin_m[2])  # the band is in world heights, the map relative to its origin
         with self.lock:  # a copy of the band's blocks; the grid is computed outside the lock
             if self.mapper.n_frames == 0:

@@ -1,7 +1,7 @@
 """Benchmark: the node's end-to-end frames per second on a bag against `jointfusion replay`.
 
     .venv/bin/python test/benchmarks/node_fps.py [--size 256] [--frames 30] [--voxel-size 0.01]
-    .venv/bin/python test/benchmarks/node_fps.py --realtime --bag BAG [--frames N]
+    .venv/bin/python test/benchmarks/node_fps.py --realtime --bag BAG [--frames N] [--outputs mesh points occupancy]
 
 Default: plays a synthetic room bag into the node (queue policy `all`, reliable inputs) as fast as
 the node takes it, and times from the first published message to the last frame integrated
@@ -42,6 +42,9 @@ def main() -> int:
     ap.add_argument("--bag", default=None, help="--realtime: the bag to play (frames = its depth images)")
     ap.add_argument("--gt", default=None, help="--realtime: score the node's saved mesh against this ground truth "
                     "(`jointfusion eval`; the scene's gt_mesh.ply)")
+    ap.add_argument("--outputs", nargs="*", default=["mesh", "points", "occupancy"],
+                    choices=["mesh", "points", "occupancy"],
+                    help="the outputs the benchmark subscribes to (the node computes only those)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="--realtime: a node parameter other than its default (e.g. fusion=tsdf); repeatable")
     args = ap.parse_args()
@@ -51,7 +54,7 @@ def main() -> int:
     bag = make_room_bag(tmp / "bag", n=args.frames, size=args.size, with_semantics=False)
     domain = random_domain()
     listener = Listener(domain)
-    listener.subscribe_outputs()
+    listener.subscribe_outputs(tuple(args.outputs))
     params = {"voxel_size_m": args.voxel_size, "queue_policy": "all", "input_qos": "reliable", "queue_size": 1000,
               "sync_timeout_s": 1000.0, "diagnostics_rate_hz": 10.0, "mesh_rate_hz": args.mesh_rate, "points_rate_hz": 0.0,
               "occupancy_rate_hz": 0.0}
@@ -97,7 +100,7 @@ def realtime(args: argparse.Namespace) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="jf_node_rt_"))
     domain = random_domain()
     listener = Listener(domain)
-    listener.subscribe_outputs()
+    listener.subscribe_outputs(tuple(args.outputs))
     params: dict[str, object] = {"diagnostics_rate_hz": 10.0}
     if args.gt:  # the map as the node holds it at the end, saved on SIGINT
         params.update({"output_dir": str(tmp / "map"), "save_on_shutdown": True})

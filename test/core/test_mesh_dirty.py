@@ -230,6 +230,42 @@ def test_the_marker_stream_keeps_each_refresh_within_its_budget():
     assert m.mesh.backlog == 0
 
 
+def test_the_marker_stream_meshes_nothing_without_subscribers_and_resends_all_to_the_first():
+    import threading
+
+    from jointfusion_ros.ros.mesh_publisher import MeshPublisher
+
+    class Pub:
+        def __init__(self, subscribers: int) -> None:
+            self.subscribers, self.sent = subscribers, []
+
+        def get_subscription_count(self) -> int:
+            return self.subscribers
+
+        def publish(self, raw) -> None:  # noqa: ANN001
+            self.sent.append(raw)
+
+    m = _with_min_weight(_mapper("warp"), 0.5)
+    lock = threading.Lock()
+    idle, watched = MeshPublisher(Pub(0), "map"), MeshPublisher(Pub(1), "map")
+    built = []
+    build = m.mesh.build
+    m.mesh.build = lambda job: (built.append(len(job.volumes)), build(job))[1]
+    frames = _frames(n=3)
+    m.integrate(frames[0])
+    assert idle.publish(m, lock, 1) == 0 and idle.publisher.sent == [] and built == []  # no marching cubes
+    m.integrate(frames[1])
+    sent = watched.publish(m, lock, 2)  # everything so far
+    m.integrate(frames[2])
+    sent_next = watched.publish(m, lock, 3)  # the third frame's chunks only
+    assert 0 < sent_next and built
+    assert idle.publish(m, lock, 4) == 0 and idle.publisher.sent == []
+    idle.publisher.subscribers = 1  # a first subscriber: the whole mesh, as one resend
+    n_all = len(m.mesh.chunks())
+    assert idle.publish(m, lock, 5) == n_all and len(idle.publisher.sent) == 1
+    assert n_all >= sent > 0
+
+
 @pytest.mark.parametrize("extent_m, quantum", [(4.0, 4e-6), (1e9, 1e-3)])  # an int64 key; rows, where keys overflow
 def test_welding_merges_the_vertices_chunk_borders_duplicate(extent_m, quantum):
     from jointfusion_ros.core.meshing import Mesh

@@ -151,7 +151,8 @@ class Listener:
         self.occupancy = None
         self.diagnostics: dict[str, str] = {}
 
-    def subscribe_outputs(self) -> None:
+    def subscribe_outputs(self, outputs: tuple[str, ...] = ("mesh", "points", "occupancy")) -> None:
+        """/diagnostics and the node's `outputs` (of mesh, points, occupancy)."""
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import OccupancyGrid
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -182,9 +183,12 @@ class Listener:
 
         mesh_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.node.create_subscription(MarkerArray, "/mapper/mesh", on_mesh, mesh_qos)
-        self.node.create_subscription(PointCloud2, "/mapper/points", on_points, latched)
-        self.node.create_subscription(OccupancyGrid, "/mapper/occupancy", on_occupancy, latched)
+        if "mesh" in outputs:
+            self.node.create_subscription(MarkerArray, "/mapper/mesh", on_mesh, mesh_qos)
+        if "points" in outputs:
+            self.node.create_subscription(PointCloud2, "/mapper/points", on_points, latched)
+        if "occupancy" in outputs:
+            self.node.create_subscription(OccupancyGrid, "/mapper/occupancy", on_occupancy, latched)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
 
     def spin_until(self, predicate, timeout_s: float) -> bool:

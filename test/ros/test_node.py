@@ -31,12 +31,13 @@ def _wait_integrated(listener, n, timeout=90.0):
 
 
 @contextlib.contextmanager
-def _node_playing(tmp_path, params, bag, rate):
+def _node_playing(tmp_path, params, bag, rate, outputs=("mesh", "points", "occupancy")):
     """The node started with `params` and discovered, then `bag` played into it at `rate`.
-    Yields (domain, node, listener); the listener is closed afterwards."""
+    Yields (domain, node, listener), the listener subscribed to /diagnostics and `outputs`; it
+    is closed afterwards."""
     domain = random_domain()
     listener = Listener(domain)
-    listener.subscribe_outputs()
+    listener.subscribe_outputs(outputs)
     try:
         with NodeProcess(domain, params, tmp_path / "node.log") as node:
             assert listener.spin_until(lambda: bool(listener.diagnostics), 30), f"node not discovered\n{node.stop()}"
@@ -88,6 +89,34 @@ def test_the_node_integrates_every_frame_of_the_bag(played):
     assert 0 <= float(d["lock_wait_ms_max"]) <= float(d["frame_ms_max"])
     assert float(d["output_cpu_s_mesh"]) > 0 and float(d["output_cpu_s_points"]) > 0, d
     assert re.search(r"\[mapper\] output CPU s: .*mesh \d", played["log"]), played["log"]
+
+
+def test_outputs_nobody_subscribes_to_cost_no_cpu_and_a_first_subscriber_gets_them_whole(room, tmp_path):
+    """Meshing, the point cloud's welding and the occupancy grid run only for subscribers (the
+    mitigation of shared/reference/ros_anchors.md: gate on the subscription count); one that
+    subscribes later gets the whole mesh, the points and the grid of the map built meanwhile."""
+    params = dict(BASE, fusion="tsdf", queue_policy="all", sync_timeout_s=5.0)
+    with _node_playing(tmp_path, params, room["bag"], 1.0, outputs=()) as (domain, node, listener):
+        assert _wait_integrated(listener, 12), f"diagnostics: {listener.diagnostics}\n{node.stop()}"
+        listener.spin_until(lambda: False, 2.5)  # several output ticks (mesh 2 Hz, points and grid 1 Hz)
+        idle = dict(listener.diagnostics)
+        late = Listener(domain, "late")
+        late.subscribe_outputs()
+        got = late.spin_until(lambda: len(late.markers) > 0 and late.points is not None
+                              and late.occupancy is not None, 20)
+        late.spin_until(lambda: False, 1.5)  # the rest of the first full resend, if split
+        markers, points, occupancy = dict(late.markers), late.points, late.occupancy
+        late.close()
+        log = node.stop()
+    # the outputs' timers ran, but did nothing: no meshing, no welding, no grid
+    assert idle["frames_integrated"] == "12", idle
+    for name in ("mesh", "points", "occupancy"):
+        assert float(idle.get(f"output_cpu_s_{name}", "0")) < 0.02, (name, idle)
+    assert got and "Traceback" not in log, log
+    from jointfusion_ros.ros.encode import mesh_from_markers
+
+    assert len(mesh_from_markers(markers)) > 1000  # the whole room, not the last increment
+    assert points.width > 1000 and occupancy.info.width > 0
 
 
 def test_the_mesh_markers_lie_on_the_scene_surface(room, played):
