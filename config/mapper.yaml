@@ -42,10 +42,10 @@ mapper:
     mesh_chunk_blocks: 2  # blocks per mesh chunk edge (one marker per chunk) [ro]
     label_vote_radius: 0  # label cleaning at meshing: majority of the (2r+1)^3 neighbours; 0 = off
     world_frame: "map"  # frame id of the published map
-    mesh_rate_hz: 1.0  # mesh marker publishing rate [Hz]; 0 = off [ro]
+    mesh_rate_hz: 1.0  # mesh marker publishing rate [Hz], while subscribed; 0 = off [ro]
     mesh_budget_ms: 250.0  # CPU time one mesh refresh may spend copying and meshing chunks [ms]; the chunks left wait for the next (changed longest ago first); 0 = unbounded [ro]
-    points_rate_hz: 0.5  # point cloud publishing rate [Hz]; 0 = off [ro]
-    occupancy_rate_hz: 0.5  # occupancy grid publishing rate [Hz]; 0 = off [ro]
+    points_rate_hz: 0.5  # point cloud publishing rate [Hz], while subscribed; 0 = off [ro]
+    occupancy_rate_hz: 0.5  # occupancy grid publishing rate [Hz], while subscribed; 0 = off [ro]
     diagnostics_rate_hz: 1.0  # diagnostics publishing rate [Hz]; 0 = off [ro]
     occupancy_resolution_m: 0.05  # occupancy grid cell size [m]
     occupancy_z_min_m: 0.1  # lowest height of the occupancy band [m]
