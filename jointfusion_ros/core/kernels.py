@@ -101,39 +101,28 @@ def corner_local(local0: wp.vec3i, block_size: int, c: int) -> int:
 
 
 @wp.func
-def corner_index(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, block_size: int,
-                 block0: wp.vec3i, local0: wp.vec3i, c: int) -> wp.vec2i:
-    """(row, local voxel index) of corner c of the cube whose lowest voxel lies at `local0` in
-    block `block0`; row -1 where the frame has no block. A corner is in the same block or, from
-    the block's last voxel layer, in the +1 neighbour, so no division is needed."""
-    lx = local0[0] + ((c >> 2) & 1)
-    ly = local0[1] + ((c >> 1) & 1)
-    lz = local0[2] + (c & 1)
-    bx = block0[0]
-    by = block0[1]
-    bz = block0[2]
-    if lx == block_size:
-        lx = 0
-        bx = bx + 1
-    if ly == block_size:
-        ly = 0
-        by = by + 1
-    if lz == block_size:
-        lz = 0
-        bz = bz + 1
-    return wp.vec2i(table_row(table, lo, dims, bx, by, bz), (lx * block_size + ly) * block_size + lz)
-
-
-CornerBases = wp.types.vector(length=8, dtype=wp.int32)
-
-
-@wp.func
 def wrap_local(local: int, block_size: int):
     """A corner's local coordinate along one axis and its block offset (0, or 1 where it lies in
     the +1 neighbour: `local` is then `block_size`)."""
     if local == block_size:
         return 0, 1
     return local, 0
+
+
+@wp.func
+def corner_index(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, block_size: int,
+                 block0: wp.vec3i, local0: wp.vec3i, c: int) -> wp.vec2i:
+    """(row, local voxel index) of corner c of the cube whose lowest voxel lies at `local0` in
+    block `block0`; row -1 where the frame has no block. A corner is in the same block or, from
+    the block's last voxel layer, in the +1 neighbour (`wrap_local`), so no division is needed."""
+    lx, dx = wrap_local(local0[0] + ((c >> 2) & 1), block_size)
+    ly, dy = wrap_local(local0[1] + ((c >> 1) & 1), block_size)
+    lz, dz = wrap_local(local0[2] + (c & 1), block_size)
+    return wp.vec2i(table_row(table, lo, dims, block0[0] + dx, block0[1] + dy, block0[2] + dz),
+                    (lx * block_size + ly) * block_size + lz)
+
+
+CornerBases = wp.types.vector(length=8, dtype=wp.int32)
 
 
 @wp.func
