@@ -30,7 +30,6 @@ import cv2
 import numpy as np
 
 
-
 class CodecError(ValueError):
     """A compressed image that cannot be decoded (one line)."""
 

@@ -69,7 +69,8 @@ class MeshPublisher:
     def publish(self, mapper: Mapper, lock: threading.Lock, stamp_ns: int) -> int:
         """Refresh and publish; returns the number of chunks sent (updated + removed). With no
         subscriber it does neither (the changed chunks wait in the mesh layer's backlog): the
-        next subscriber gets the whole mesh at the first publish after it is matched."""
+        next subscriber gets the whole mesh from the first publish after it is matched on (over
+        several publishes where the backlog exceeds the refresh budget)."""
         subs = self.publisher.get_subscription_count()
         if subs == 0:
             self.subscribers = 0

@@ -189,6 +189,19 @@ def test_a_chunk_limit_meshes_the_oldest_changes_first_and_catches_up():
     assert m.mesh.backlog == 0
 
 
+class _Publisher:
+    """A stand-in for the rclpy publisher of `~/mesh`: its matched subscribers, what it was sent."""
+
+    def __init__(self, subscribers: int = 1) -> None:
+        self.subscribers, self.sent = subscribers, []
+
+    def get_subscription_count(self) -> int:
+        return self.subscribers
+
+    def publish(self, raw) -> None:  # noqa: ANN001
+        self.sent.append(raw)
+
+
 def test_the_marker_stream_keeps_each_refresh_within_its_budget():
     """The node's mesh stream measures the CPU time per chunk and then meshes only the chunks its
     budget affords; everything still reaches the subscribers over the next refreshes."""
@@ -196,24 +209,15 @@ def test_the_marker_stream_keeps_each_refresh_within_its_budget():
 
     from jointfusion_ros.ros.mesh_publisher import PRIOR_MS_PER_CHUNK, MeshPublisher
 
-    class Pub:
-        sent: list = []
-
-        def get_subscription_count(self) -> int:
-            return 1
-
-        def publish(self, raw) -> None:  # noqa: ANN001
-            self.sent.append(raw)
-
     m = _with_min_weight(_mapper("warp"), 0.5)
     lock = threading.Lock()
-    unbounded = MeshPublisher(Pub(), "map")
-    stream = MeshPublisher(Pub(), "map", budget_ms=1e-9)
+    unbounded = MeshPublisher(_Publisher(), "map")
+    stream = MeshPublisher(_Publisher(), "map", budget_ms=1e-9)
     frames = _frames(n=3)
     m.integrate(frames[0])
     # no measurement yet: the prior cost bounds the first refresh (it would take all, however many)
     assert stream.chunk_limit() == 1 and unbounded.chunk_limit() is None
-    assert MeshPublisher(Pub(), "map", budget_ms=250.0).chunk_limit() == int(250.0 / PRIOR_MS_PER_CHUNK)
+    assert MeshPublisher(_Publisher(), "map", budget_ms=250.0).chunk_limit() == int(250.0 / PRIOR_MS_PER_CHUNK)
     sizes, build = [], m.mesh.build
     m.mesh.build = lambda job: (sizes.append(len(job.volumes)), build(job))[1]
     stream.publish(m, lock, 1)
@@ -235,19 +239,9 @@ def test_the_marker_stream_meshes_nothing_without_subscribers_and_resends_all_to
 
     from jointfusion_ros.ros.mesh_publisher import MeshPublisher
 
-    class Pub:
-        def __init__(self, subscribers: int) -> None:
-            self.subscribers, self.sent = subscribers, []
-
-        def get_subscription_count(self) -> int:
-            return self.subscribers
-
-        def publish(self, raw) -> None:  # noqa: ANN001
-            self.sent.append(raw)
-
     m = _with_min_weight(_mapper("warp"), 0.5)
     lock = threading.Lock()
-    idle, watched = MeshPublisher(Pub(0), "map"), MeshPublisher(Pub(1), "map")
+    idle, watched = MeshPublisher(_Publisher(0), "map"), MeshPublisher(_Publisher(1), "map")
     built = []
     build = m.mesh.build
     m.mesh.build = lambda job: (built.append(len(job.volumes)), build(job))[1]
