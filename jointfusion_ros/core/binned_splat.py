@@ -17,9 +17,9 @@ from jointfusion_ros.core import kernel_runtime as kr
 from jointfusion_ros.core.frame_work import Accumulators, FrameBlocks, FrameSamples, FrameStore, WorkBuffers
 
 INDEX_MAX = (1 << 31) - 1  # Warp indexes arrays with int32
-# The runs of `splat_blocks` are balanced by (sample, row) entries plus this many per row (the
-# row's apply pass over B**3 voxels costs about as much as 100 entries, measured at B = 8)
-ROW_WORK = 100
+# The runs of `splat_blocks` are balanced by (ray, row) entries plus this many per row (the
+# row's apply pass over B**3 voxels costs about as much as 30 entries, measured at B = 8)
+ROW_WORK = 30
 
 
 def t_bits(n_int: int) -> int:
@@ -40,13 +40,15 @@ def ray_bounds(n_rays: int, runs: int, per_ray: int) -> list[int]:
 
 @dataclass
 class Bins:
-    """A frame's bins: runs over contiguous rays, the first `n_int` samples of each ray, entries
-    `(ray << t_bits) | sample`.
+    """A frame's bins: runs over contiguous rays, the first `n_int` samples of each ray, one
+    entry `(ray << t_bits) | sample` per ray reaching a row, `sample` its first there.
 
     Attributes:
         start: (R + 1,) int64 first entry of every row's bin.
         cursors: (runs, R) int32 where run r files its next entry of each row.
         entries: (start[-1],) int32 the bins, filled (`filled`) by extraction or by `BinnedSplat`.
+        refused: whether the memory budget refused some of the frame's blocks (the splat then
+            checks every sample's lowest corner's block).
     """
 
     runs: int
@@ -55,6 +57,7 @@ class Bins:
     start: torch.Tensor
     cursors: torch.Tensor
     entries: torch.Tensor
+    refused: bool
     filled: bool = False
 
     def ray_bounds(self, n_rays: int) -> list[int]:
@@ -85,9 +88,9 @@ class BinnedSplat:
         self._scratch.discard()
 
     def bins(self, samples: FrameSamples, n_int: int, table_args: list, n_rows: int,
-             counts: torch.Tensor | None) -> Bins:
+             counts: torch.Tensor | None, refused: bool) -> Bins:
         """The bins of the frame's first `n_int` samples per ray, from the (runs, rows) int32
-        `counts` of the marking, or counted here (`counts` None)."""
+        `counts` of the marking, or counted here (`counts` None); `refused` as in `Bins`."""
         runs, bits = self.runs(samples.n_rays), t_bits(n_int)
         if counts is None:
             counts = self._buffers.get("counts", runs * n_rows, torch.int32).zero_().view(runs, n_rows)
@@ -100,7 +103,8 @@ class BinnedSplat:
         if n_entries > INDEX_MAX:
             raise ValueError(f"a frame's splat has {n_entries} (sample, block) pairs, more than the kernels index")
         cursors = (start[:-1] + counts.cumsum(0) - counts).to(torch.int32)  # run r files after runs < r
-        return Bins(runs, n_int, bits, start, cursors, self._buffers.get("bins", max(1, n_entries), torch.int32))
+        return Bins(runs, n_int, bits, start, cursors, self._buffers.get("bins", max(1, n_entries), torch.int32),
+                    refused)
 
     def splat(self, samples: FrameSamples, table_args: list, blocks: FrameBlocks, bins: Bins, splat_args: list,
               store: FrameStore, label_args: list, dirty_args: list) -> None:
@@ -128,7 +132,8 @@ class BinnedSplat:
         scratch = self._scratch.get(bins.runs * block_size ** 3, bool(splat_args[2]), bool(splat_args[4]))
         kr.launch_runs(self._kernels.splat_blocks, row_bounds, 1,
                        [bins.start.to(torch.int32), bins.entries, wp.from_torch(row_lo, dtype=wp.vec3i),
-                        *samples.args(), bins.n_int, *table_args, bins.t_bits, *splat_args, *scratch,
+                        *samples.args(), bins.n_int, *table_args, bins.t_bits, int(bins.refused), *splat_args,
+                        *scratch,
                         store.row_slot, store.values, store.weights, store.colors, store.labels, store.scores,
                         *label_args, *dirty_args])
 

@@ -11,8 +11,9 @@ row in the frame. Then, by fusion mode:
   step runs `V <- (W V + sum w v) / (W + sum w)`, `W <- min(W + sum w, max_weight)` and the label
   rule on the voxels it touched. On CUDA one kernel splats into per-row accumulators and one pass
   applies them. On the CPU the splat runs binned by block (`splat_kernels.py`): the marking
-  counts every sample into the bins of its blocks, extraction files it there, and one kernel
-  splats and applies block by block in a scratch block that stays in cache (same bits);
+  counts every ray into the bins of the blocks its samples reach, extraction files it there,
+  and one kernel splats and applies block by block in a scratch block that stays in cache (same
+  bits);
 - projective classic: one kernel projects every voxel of the frame's blocks into the depth image
   and updates it in place, each observation of the fusion's `observation_weight` (1, or the
   share of a learned-plus-classic blend, which `Mapper` runs as a second pass of the frame).
@@ -123,8 +124,9 @@ class Integrator:
             return self.eager.integrate(given, fusion)
         alloc = self.map.allocate(blocks.coords, rays.origin_W)
         ok = alloc.slots >= 0
-        if table_counts is not None:  # the bins' sizes by row; a refused block drops samples: recount
-            table_counts = table_counts[:, blocks.lin] if bool(ok.all()) else None
+        refused = not bool(ok.all())
+        if table_counts is not None:  # the bins' sizes by row; a refused block has no row: recount
+            table_counts = None if refused else table_counts[:, blocks.lin]
         blocks.lin, blocks.coords = blocks.lin[ok], blocks.coords[ok]
         blocks.slots = alloc.slots[ok].to(torch.int32)
         if not fusion.projective:  # the samples find their blocks' rows here; projective kernels walk the rows
@@ -144,7 +146,7 @@ class Integrator:
             else:
                 inputs = None
                 bins = (self._bin_splat.bins(samples, fusion.n_integrate, self._table_args(blocks), blocks.n_rows,
-                                             table_counts) if binned else None)
+                                             table_counts, refused) if binned else None)
                 if fusion.needs_extraction:
                     inputs = self._extract(frame, rays, samples, blocks, store, bins)
                 t3 = time.perf_counter()
@@ -206,7 +208,7 @@ class Integrator:
         """Every block holding a trilinear corner of a sample (`apron=False`: a sample, enough
         for projective fusion), in packed-key order (the table index runs x, y, z like the packed
         key), or None when the box exceeds the table limit; with `n_count` > 0 also the binned
-        splat's (runs, table entries) counts of the first `n_count` samples of every ray."""
+        splat's (runs, table entries) bin sizes for the first `n_count` samples of every ray."""
         b = self.map.config.block_size
         centres, dirs, offsets = samples.centres, samples.dirs, samples.offsets
         dev = centres.device

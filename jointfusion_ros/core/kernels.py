@@ -147,24 +147,40 @@ def corner_bases(table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, 
 
 
 @wp.func
-def bin_rows(q: int, row0: int, b0: wp.vec3i, ex: int, ey: int, ez: int, table: wp.array(dtype=wp.int32),
-             lo: wp.vec3i, dims: wp.vec3i, fill: int, n_rows: int, run: int, counts: wp.array(dtype=wp.int32),
-             bins: wp.array(dtype=wp.int32)):
-    """The binned splat's counting sort (`splat_kernels`) for sample q, whose lowest corner lies
-    in row `row0` (block `b0`) and on the block's last voxel layer along the axes with `e*` 1:
-    count (`fill` 0) or file (`fill` 1: `counts` then holds run `run`'s cursors) q in the bin of
-    every row holding one of its corners."""
-    for dx in range(ex + 1):
-        for dy in range(ey + 1):
-            for dz in range(ez + 1):
-                row = row0
-                if dx + dy + dz > 0:
-                    row = table_row(table, lo, dims, b0[0] + dx, b0[1] + dy, b0[2] + dz)
-                if row >= 0:
-                    c = run * n_rows + row
-                    if fill == 1:
-                        bins[counts[c]] = q
-                    counts[c] = counts[c] + 1
+def touched_before(b: wp.vec3i, prev_b0: wp.vec3i, prev_e: wp.vec3i) -> int:
+    """1 where block b holds a corner of the ray's previous sample's cell (its lowest corner's
+    block `prev_b0`, its last-layer flags `prev_e`; `prev_e` (-1, -1, -1) for no previous sample)."""
+    d = b - prev_b0
+    if d[0] >= 0 and d[0] <= prev_e[0] and d[1] >= 0 and d[1] <= prev_e[1] and d[2] >= 0 and d[2] <= prev_e[2]:
+        return 1
+    return 0
+
+
+@wp.func
+def bin_segments(entry: int, b0: wp.vec3i, e: wp.vec3i, prev_b0: wp.vec3i, prev_e: wp.vec3i,
+                 table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, fill: int, n_rows: int, run: int,
+                 counts: wp.array(dtype=wp.int32), bins: wp.array(dtype=wp.int32)):
+    """The binned splat's counting sort (`splat_kernels`) for one sample, whose cell's lowest
+    corner lies in block `b0`, on the block's last voxel layer along the axes with `e` 1: count
+    (`fill` 0) or file (`fill` 1: `counts` then holds run `run`'s cursors) `entry` in the bin of
+    every row holding one of its corners that the ray's previous sample's cell (`prev_b0`,
+    `prev_e`) did not reach. A ray's samples touch each block in one run of consecutive samples
+    (their voxel coordinates are monotonic along the ray), so a row gets one entry per ray: its
+    first sample there."""
+    if b0[0] == prev_b0[0] and b0[1] == prev_b0[1] and b0[2] == prev_b0[2] and e[0] == prev_e[0] and (
+            e[1] == prev_e[1] and e[2] == prev_e[2]):
+        return  # the previous sample's cell reached the same blocks (most samples)
+    for dx in range(e[0] + 1):
+        for dy in range(e[1] + 1):
+            for dz in range(e[2] + 1):
+                b = wp.vec3i(b0[0] + dx, b0[1] + dy, b0[2] + dz)
+                if touched_before(b, prev_b0, prev_e) == 0:
+                    row = table_row(table, lo, dims, b[0], b[1], b[2])
+                    if row >= 0:
+                        c = run * n_rows + row
+                        if fill == 1:
+                            bins[counts[c]] = entry
+                        counts[c] = counts[c] + 1
 
 
 @wp.func
@@ -189,6 +205,12 @@ def last_layer(local: int, block_size: int) -> int:
 
 
 @wp.func
+def last_layers(l0: wp.vec3i, block_size: int) -> wp.vec3i:
+    """`last_layer` along each axis of a cell's lowest corner `l0`."""
+    return wp.vec3i(last_layer(l0[0], block_size), last_layer(l0[1], block_size), last_layer(l0[2], block_size))
+
+
+@wp.func
 def mark(table: wp.array(dtype=wp.int32), idx: int):
     """Set `table[idx]` to 1, writing only where it is not yet: consecutive samples mark the same
     few entries, and threads side by side that write a shared cache line stall each other."""
@@ -207,18 +229,22 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centre
     `geometry.sample_points_vox`, so the same points, without building them).
 
     With `n_count` > 0 (the CPU's binned splat, `splat_kernels`; one launch per `run` over
-    contiguous rays) it also counts the first `n_count` samples of every ray into
-    `counts[run * n_table + entry]` for every block holding one of their corners: the bin sizes,
-    keyed by table entry until the blocks have rows."""
+    contiguous rays) it also counts the bins' entries of the first `n_count` samples of every ray
+    into `counts[run * n_table + entry]`: one per ray and block holding a corner of one of them
+    (`bin_segments`), keyed by table entry until the blocks have rows."""
     tid = wp.tid()
     q0 = first_item + tid * per_thread
     ray = q0 / n_samples  # one division per thread; the loop steps to the next ray
     s = q0 - ray * n_samples
+    prev_b0 = wp.vec3i(0)
+    prev_e = wp.vec3i(-1)  # the previous sample's cell (`touched_before`); none before a ray's first
     for k in range(per_thread):
         q = q0 + k
         if s == n_samples:
             ray += 1
             s = 0
+        if s == 0:
+            prev_e = wp.vec3i(-1)
         if q < n_items:
             p = sample_point(centres, dirs, offsets, ray, s)
             s += 1
@@ -227,9 +253,14 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centre
             edge = v0 - b0 * block_size + wp.vec3i(1, 1, 1)  # == block_size on the last layer
             r = b0 - lo
             e0 = (r[0] * dims[1] + r[1]) * dims[2] + r[2]
-            counted = n_count > 0 and s <= n_count  # s is already the next sample's index
+            el = last_layers(edge - wp.vec3i(1, 1, 1), block_size)
+            # counted: a sample of the splat (s is already the next sample's index) whose cell reaches
+            # a block the previous sample's did not (`bin_segments`; most samples reach the same ones)
+            counted = n_count > 0 and s <= n_count and not (
+                b0[0] == prev_b0[0] and b0[1] == prev_b0[1] and b0[2] == prev_b0[2] and el[0] == prev_e[0] and (
+                    el[1] == prev_e[1] and el[2] == prev_e[2]))
             mark(table, e0)
-            if counted:
+            if counted and touched_before(b0, prev_b0, prev_e) == 0:
                 counts[run * n_table + e0] = counts[run * n_table + e0] + 1
             if apron == 1 and (edge[0] == block_size or edge[1] == block_size or edge[2] == block_size):
                 for c in range(1, 8):  # constant: unrolled (9.3 ms; a loop over the last-layer axes, 11.0)
@@ -240,8 +271,11 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centre
                             dz == 0 or edge[2] == block_size):
                         e = ((r[0] + dx) * dims[1] + r[1] + dy) * dims[2] + r[2] + dz
                         mark(table, e)
-                        if counted:
+                        if counted and touched_before(wp.vec3i(b0[0] + dx, b0[1] + dy, b0[2] + dz), prev_b0,
+                                                      prev_e) == 0:
                             counts[run * n_table + e] = counts[run * n_table + e] + 1
+            prev_b0 = b0
+            prev_e = el
 
 
 @wp.kernel
@@ -258,19 +292,24 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, run: int, ce
     unobserved corners read (+trunc, 0).
 
     With `n_rows` > 0 (the CPU's binned splat, one launch per `run` over the rays of the
-    marking's runs) it also files the first `n_int` samples of every ray into their rows' bins
-    (`bin_rows`, with run `run`'s cursors; entries `(ray << t_bits) | s`), as `splat_kernels.
+    marking's runs, whose threads start at a ray's first sample) it also files the first `n_int`
+    samples of every ray into their rows' bins (`bin_segments`, with run `run`'s cursors; entries
+    `(ray << t_bits) | s`, s the ray's first sample in the row's block), as `splat_kernels.
     bin_samples` would, without redoing the geometry."""
     tid = wp.tid()
     nv = block_size * block_size * block_size
     q0 = first_item + tid * per_thread
     ray = q0 / n_samples  # one division per thread; the loop steps to the next ray
     s = q0 - ray * n_samples
+    prev_b0 = wp.vec3i(0)
+    prev_e = wp.vec3i(-1)  # the previous sample's cell (`touched_before`); none before a ray's first
     for k in range(per_thread):
         q = q0 + k
         if s == n_samples:
             ray += 1
             s = 0
+        if s == 0:
+            prev_e = wp.vec3i(-1)
         if q < n_items:
             p = sample_point(centres, dirs, offsets, ray, s)
             s += 1
@@ -282,10 +321,12 @@ def extract_samples(first_item: int, n_items: int, per_thread: int, run: int, ce
             w = float(0.0)
             inner = l0[0] < block_size - 1 and l0[1] < block_size - 1 and l0[2] < block_size - 1
             row0 = table_row(table, lo, dims, b0[0], b0[1], b0[2])
-            if n_rows > 0 and s <= n_int and row0 >= 0:  # s is already the next sample's index
-                bin_rows((ray << t_bits) | (s - 1), row0, b0, last_layer(l0[0], block_size),
-                         last_layer(l0[1], block_size), last_layer(l0[2], block_size), table, lo, dims, 1, n_rows,
-                         run, cursors, bins)
+            if n_rows > 0 and s <= n_int:  # s is already the next sample's index
+                e = last_layers(l0, block_size)
+                bin_segments((ray << t_bits) | (s - 1), b0, e, prev_b0, prev_e, table, lo, dims, 1, n_rows, run,
+                             cursors, bins)
+                prev_b0 = b0
+                prev_e = e
             if row0 < 0:  # the lowest corner's block was refused (memory budget): unobserved
                 v = truncation_m
             elif inner:  # all 8 corners in one block: one slot, the weights per axis
