@@ -306,7 +306,7 @@ class EagerIntegrator:
             C = ws.colors.view(-1, 3)
             col = torch.nonzero(acc.cw > 0, as_tuple=True)[0]
             w_c = W[col]
-            C[col] = (w_c[:, None] * C[col] + acc.wc[col]) / (w_c + acc.cw[col])[:, None]
+            C[col] = (w_c[:, None] * C[col] + acc.wc[col]) * (1.0 / (w_c + acc.cw[col]))[:, None]
         V[hit] = (w_old * V[hit] + acc.wv[hit]) / w_new
         W[hit] = w_new.clamp_max(max_w)
         if acc.sem_key is not None:
@@ -339,9 +339,9 @@ class EagerIntegrator:
         pc = [(R[r, 0] * x + R[r, 1] * y + R[r, 2] * z) + k.to(torch.float32) * dline[r] for r in range(3)]
         zc = pc[2]
         front = zc > 0
-        zs = torch.where(front, zc, torch.ones_like(zc))
-        u = torch.round((cam.fx * pc[0] + cam.skew * pc[1]) / zs + cam.cx)
-        v = torch.round(cam.fy * pc[1] / zs + cam.cy)
+        inv_z = 1.0 / torch.where(front, zc, torch.ones_like(zc))
+        u = torch.round((cam.fx * pc[0] + cam.skew * pc[1]) * inv_z + cam.cx)
+        v = torch.round(cam.fy * pc[1] * inv_z + cam.cy)
         h, w = frame.height, frame.width
         inside = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
         pix = (v.clamp(0, h - 1) * w + u.clamp(0, w - 1)).to(torch.int64)
@@ -364,7 +364,7 @@ class EagerIntegrator:
         w_new = w_old + weight
         near = sdf.abs() <= self.label_band_vox * vs
         self._pixel_semantics(frame, ws, idx[near], pix[near], w_old[near], w_new[near], weight)
-        V[idx] = (w_old * V[idx] + weight * sdf.clamp_max(trunc)) / w_new
+        V[idx] = (w_old * V[idx] + weight * sdf.clamp_max(trunc)) * (1.0 / w_new)
         W[idx] = w_new.clamp_max(mcfg.max_weight)
         self.map.scatter(_without_void_row(ws))
 
@@ -376,7 +376,7 @@ class EagerIntegrator:
         if frame.rgb is not None:
             C = ws.colors.view(-1, 3)
             rgb = frame.rgb.to(dev).reshape(-1, 3)[pix].to(torch.float32)
-            C[idx] = ((w_old[:, None] * C[idx] + weight * rgb) / w_new[:, None]).round().clamp(0, 255)
+            C[idx] = ((w_old[:, None] * C[idx] + weight * rgb) * (1.0 / w_new)[:, None]).round().clamp(0, 255)
         if frame.labels is not None and frame.confidence is not None:
             key = label_keys(frame.labels.to(dev).reshape(-1)[pix], frame.confidence.to(dev).reshape(-1)[pix])
             L, S = ws.labels.view(-1), ws.scores.view(-1)
@@ -413,7 +413,7 @@ class EagerIntegrator:
         w_new = w_old + 1.0
         near = along.abs() <= self.label_band_vox
         self._pixel_semantics(frame, ws, idx[near], pix[near], w_old[near], w_new[near])
-        V[idx] = (w_old * V[idx] + o) / w_new
+        V[idx] = (w_old * V[idx] + o) * (1.0 / w_new)
         W[idx] = w_new.clamp_max(mcfg.max_weight)
         self.map.scatter(_without_void_row(ws))
 

@@ -87,10 +87,10 @@ def apply_voxel(idx: int, acc: wp.vec2, ac: wp.vec4, key: wp.int64, values: wp.a
     v_old = float(values[idx])
     other = int(0)
     if has_color == 1 and ac[3] > 0.0:
-        den = w_old + ac[3]
-        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) / den)
-        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) / den)
-        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) / den)
+        inv_den = 1.0 / (w_old + ac[3])  # one division for the three channels
+        other += store_color(colors, idx * 3, (w_old * float(colors[idx * 3]) + ac[0]) * inv_den)
+        other += store_color(colors, idx * 3 + 1, (w_old * float(colors[idx * 3 + 1]) + ac[1]) * inv_den)
+        other += store_color(colors, idx * 3 + 2, (w_old * float(colors[idx * 3 + 2]) + ac[2]) * inv_den)
     w_new = w_old + acc[0]
     values[idx] = values.dtype((w_old * v_old + acc[1]) / w_new)
     weights[idx] = wp.min(w_new, max_weight)
