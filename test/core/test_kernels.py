@@ -252,6 +252,55 @@ def test_the_binned_cpu_splat_writes_what_the_accumulator_splat_writes(path, spl
         assert dirty[0].shape[0] > 10 and torch.equal(dirty[0], d)
 
 
+@pytest.mark.parametrize("path", ["ray_splat", "learned"])
+def test_each_bin_holds_every_ray_reaching_its_block_once_at_its_first_sample_there(path):
+    """The binned splat's bins (`kernels.bin_segments`; filed by extraction on the learned path,
+    by `bin_samples` on the ray-splat one): row r's bin lists, in ray order, each ray one of
+    whose first n_int samples has a trilinear corner in r's block, once, with the first such
+    sample; recomputed here in torch from the samples."""
+    from jointfusion_ros.core import binned_splat
+
+    seen = []
+    real = binned_splat.BinnedSplat.splat
+
+    def capture(self, samples, table_args, blocks, bins, *args):
+        real(self, samples, table_args, blocks, bins, *args)
+        seen.append((samples, blocks, bins))
+
+    kw = {"learned": True} if path == "learned" else {"mode": "ray_splat"}
+    m = _mapper("warp", **kw)
+    binned_splat.BinnedSplat.splat = capture
+    try:
+        for f in _frames(n=2):
+            m.integrate(f)
+    finally:
+        binned_splat.BinnedSplat.splat = real
+    samples, blocks, bins = seen[-1]
+    b = m.map.config.block_size
+    p = samples.centres[:, None, :] + samples.offsets[None, : bins.n_int, None] * samples.dirs[:, None, :]
+    v0 = torch.floor(p).to(torch.int64)  # (N, n_int, 3) each sample's cell's lowest corner
+    corners = torch.tensor([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+    blk = torch.div(v0[:, :, None, :] + corners, b, rounding_mode="floor")  # (N, n_int, 8, 3)
+    lo = torch.tensor(blocks.lo)
+    rel = blk - lo
+    row = blocks.table[(rel[..., 0] * blocks.dims[1] + rel[..., 1]) * blocks.dims[2] + rel[..., 2]].to(torch.int64)
+    n_rays, n_int = row.shape[:2]
+    ray = torch.arange(n_rays)[:, None, None].expand_as(row)
+    t = torch.arange(n_int)[None, :, None].expand_as(row)
+    pair = row * n_rays + ray  # (row, ray) of every corner
+    first = torch.full((blocks.n_rows * n_rays,), n_int, dtype=torch.int64)
+    first.scatter_reduce_(0, pair.reshape(-1), t.reshape(-1), reduce="amin")
+    reached = torch.nonzero(first < n_int, as_tuple=True)[0]
+    expected_rows, expected_rays = reached // n_rays, reached % n_rays  # sorted by row, then ray
+    assert int(bins.start[-1]) == reached.numel() > 100
+    counts = torch.bincount(expected_rows, minlength=blocks.n_rows)
+    assert torch.equal(bins.start[1:] - bins.start[:-1], counts)
+    entries = bins.entries[: int(bins.start[-1])].to(torch.int64)
+    assert torch.equal(entries >> bins.t_bits, expected_rays)
+    assert torch.equal(entries & ((1 << bins.t_bits) - 1), first[reached])
+    assert reached.numel() < (n_rays * n_int) // 2  # far fewer entries than (sample, block) pairs
+
+
 def test_support_filter_and_ray_kernels_equal_their_torch_twins():
     """On a noisy depth image with holes, NaN, inf and out-of-range values, a skewed camera and
     a general pose: the same kept pixels and the same ray bits as `geometry`."""
