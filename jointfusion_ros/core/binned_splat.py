@@ -101,7 +101,7 @@ class BinnedSplat:
         torch.cumsum(counts.sum(0), 0, out=start[1:])
         n_entries = int(start[-1])
         if n_entries > INDEX_MAX:
-            raise ValueError(f"a frame's splat has {n_entries} (sample, block) pairs, more than the kernels index")
+            raise ValueError(f"a frame's splat has {n_entries} (ray, block) entries, more than the kernels index")
         cursors = (start[:-1] + counts.cumsum(0) - counts).to(torch.int32)  # run r files after runs < r
         return Bins(runs, n_int, bits, start, cursors, self._buffers.get("bins", max(1, n_entries), torch.int32),
                     refused)

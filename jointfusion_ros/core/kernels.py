@@ -157,6 +157,16 @@ def touched_before(b: wp.vec3i, prev_b0: wp.vec3i, prev_e: wp.vec3i) -> int:
 
 
 @wp.func
+def same_cell_blocks(b0: wp.vec3i, e: wp.vec3i, prev_b0: wp.vec3i, prev_e: wp.vec3i) -> int:
+    """1 where a sample's cell (lowest corner's block `b0`, last-layer flags `e`) reaches the same
+    blocks as the ray's previous sample's (`prev_b0`, `prev_e`): most samples, none new to bin."""
+    if b0[0] == prev_b0[0] and b0[1] == prev_b0[1] and b0[2] == prev_b0[2] and e[0] == prev_e[0] and (
+            e[1] == prev_e[1] and e[2] == prev_e[2]):
+        return 1
+    return 0
+
+
+@wp.func
 def bin_segments(entry: int, b0: wp.vec3i, e: wp.vec3i, prev_b0: wp.vec3i, prev_e: wp.vec3i,
                  table: wp.array(dtype=wp.int32), lo: wp.vec3i, dims: wp.vec3i, fill: int, n_rows: int, run: int,
                  counts: wp.array(dtype=wp.int32), bins: wp.array(dtype=wp.int32)):
@@ -167,9 +177,8 @@ def bin_segments(entry: int, b0: wp.vec3i, e: wp.vec3i, prev_b0: wp.vec3i, prev_
     `prev_e`) did not reach. A ray's samples touch each block in one run of consecutive samples
     (their voxel coordinates are monotonic along the ray), so a row gets one entry per ray: its
     first sample there."""
-    if b0[0] == prev_b0[0] and b0[1] == prev_b0[1] and b0[2] == prev_b0[2] and e[0] == prev_e[0] and (
-            e[1] == prev_e[1] and e[2] == prev_e[2]):
-        return  # the previous sample's cell reached the same blocks (most samples)
+    if same_cell_blocks(b0, e, prev_b0, prev_e) == 1:
+        return
     for dx in range(e[0] + 1):
         for dy in range(e[1] + 1):
             for dz in range(e[2] + 1):
@@ -253,12 +262,10 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centre
             edge = v0 - b0 * block_size + wp.vec3i(1, 1, 1)  # == block_size on the last layer
             r = b0 - lo
             e0 = (r[0] * dims[1] + r[1]) * dims[2] + r[2]
-            el = last_layers(edge - wp.vec3i(1, 1, 1), block_size)
-            # counted: a sample of the splat (s is already the next sample's index) whose cell reaches
-            # a block the previous sample's did not (`bin_segments`; most samples reach the same ones)
-            counted = n_count > 0 and s <= n_count and not (
-                b0[0] == prev_b0[0] and b0[1] == prev_b0[1] and b0[2] == prev_b0[2] and el[0] == prev_e[0] and (
-                    el[1] == prev_e[1] and el[2] == prev_e[2]))
+            el = last_layers(v0 - b0 * block_size, block_size)
+            # counted: a sample of the splat (s is already the next sample's index) whose cell may
+            # reach a block the previous sample's did not (`bin_segments`)
+            counted = n_count > 0 and s <= n_count and same_cell_blocks(b0, el, prev_b0, prev_e) == 0
             mark(table, e0)
             if counted and touched_before(b0, prev_b0, prev_e) == 0:
                 counts[run * n_table + e0] = counts[run * n_table + e0] + 1
