@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from jointfusion_ros.core.threads import release_openmp_workers
+
 _LOCK = threading.Lock()
 _STATE: dict[str, object] = {}
 
@@ -171,7 +173,10 @@ def launch(kernel, n_items: int, per_thread: int, inputs: list, device: torch.de
 
 def _side_by_side(kernel, run: Callable[[int], None], n: int) -> None:  # noqa: ANN001
     """`run(0)` ... `run(n - 1)` on the kernel pool's threads, waiting for all; a kernel's first
-    launch runs alone (Warp finishes building a kernel lazily, not thread-safely)."""
+    launch runs alone (Warp finishes building a kernel lazily, not thread-safely). The calling
+    thread's OpenMP workers, still spinning after its last PyTorch operation, are let go first
+    (`threads.release_openmp_workers`): they would take a core from the runs."""
+    release_openmp_workers()
     launched = _STATE.setdefault("launched", set())
     if n == 1 or kernel.key not in launched:
         with _LOCK:

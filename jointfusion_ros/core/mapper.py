@@ -20,6 +20,7 @@ from jointfusion_ros.core.integrator import Integrator
 from jointfusion_ros.core.labels import LabelMap
 from jointfusion_ros.core.mesh_layer import MeshJob, MeshLayer, MeshUpdate
 from jointfusion_ros.core.meshing import WELD_QUANTUM_VOX, ChunkKey, ChunkMesher, Mesh
+from jointfusion_ros.core.threads import release_openmp_workers
 
 MAP_FORMAT_VERSION = 1
 
@@ -148,6 +149,9 @@ class Mapper:
             self.map.mark_changed(slots[slots >= 0])  # the blend moved there: mesh those blocks again
             result = result.with_blend(blend)
         self.n_frames += 1
+        # no OpenMP workers left spinning for ~10 ms after the frame's last PyTorch operation, on
+        # the core that the segmenter, the outputs (or another program) would run on
+        release_openmp_workers()
         return result
 
     @property
