@@ -70,9 +70,10 @@ def release_openmp_workers() -> None:
     After a parallel region GNU OpenMP keeps its workers spinning for the next one, for
     milliseconds (9.6-10.1 ms of CPU after one region on this project's CPU, measured from the
     worker's schedstat). The map kernels' side-by-side CPU launches follow PyTorch operations,
-    so a spinning worker took one of their cores: on 2 cores the kernels ran three threads. Released, the workers exit; the next
-    parallel region starts new ones (about 55 us). Only the calling thread's workers are
-    affected; a no-op inside a parallel region or without libgomp."""
+    so a spinning worker took one of their cores: on 2 cores the kernels ran three threads.
+    Released, the workers exit; the next parallel region starts new ones (about 55 us). Only
+    the calling thread's workers are affected; a no-op inside a parallel region or without
+    libgomp (the runtimes are looked up at the first call)."""
     for pause in openmp_runtimes():
         pause(_OMP_PAUSE_SOFT)
 
