@@ -294,6 +294,11 @@ class MapperNode(Node):
                 self._done("label")
 
     def _work_loop(self) -> None:
+        # integration's PyTorch operations on this thread alone (the map kernels still run on two):
+        # the labelling stage runs beside it on the other core, and a team of two would spin
+        # against it or, once released before each kernel launch (`core/threads.py`), wait for
+        # its new worker to be scheduled there
+        torch.set_num_threads(1)
         while (item := self._take(self.labelled, "integrate")) is not None:
             try:
                 t0 = time.monotonic()
