@@ -259,10 +259,11 @@ def mark_blocks(first_item: int, n_items: int, per_thread: int, run: int, centre
             s += 1
             v0 = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
             b0 = block_of(v0, shift)
-            edge = v0 - b0 * block_size + wp.vec3i(1, 1, 1)  # == block_size on the last layer
+            l0 = v0 - b0 * block_size  # the voxel's (i, j, k) in its block
+            edge = l0 + wp.vec3i(1, 1, 1)  # == block_size on the last layer
             r = b0 - lo
             e0 = (r[0] * dims[1] + r[1]) * dims[2] + r[2]
-            el = last_layers(v0 - b0 * block_size, block_size)
+            el = last_layers(l0, block_size)
             # counted: a sample of the splat (s is already the next sample's index) whose cell may
             # reach a block the previous sample's did not (`bin_segments`)
             counted = n_count > 0 and s <= n_count and same_cell_blocks(b0, el, prev_b0, prev_e) == 0

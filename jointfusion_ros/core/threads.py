@@ -38,6 +38,7 @@ def intra_op_threads(n: int) -> Iterator[None]:
 
 
 _OPENMP: list | None = None  # the process's loaded GNU OpenMP runtimes, found once
+_OMP_PAUSE_SOFT = 1  # omp_pause_soft
 
 
 def openmp_runtimes() -> list:
@@ -76,6 +77,3 @@ def release_openmp_workers() -> None:
     libgomp (the runtimes are looked up at the first call)."""
     for pause in openmp_runtimes():
         pause(_OMP_PAUSE_SOFT)
-
-
-_OMP_PAUSE_SOFT = 1  # omp_pause_soft
