@@ -442,7 +442,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="our modes (default: all; projective_unfiltered: without the depth support filter; "
                             "projective_rgbd: depth and colour only, the inputs Open3D takes, no labels; "
                             "extract+integrate / extract+per_voxel: learned fusion's extraction with a stand-in "
-                            "network, then the splat / splat_weight projective; extract+integrate+blend: then also "
+                            "network, then the splat / splat_weight projective; extract+integrate_rgbd: the same splat "
+                            "from depth and colour only, no labels; extract+integrate+blend: then also "
                             "the classic layer of the default classic_blend)")
     integ.add_argument("--eager", action="store_true", help="also time the eager PyTorch reference of each mode")
     integ.add_argument("--peer", default=None, choices=["open3d"],

@@ -73,13 +73,17 @@ def test_bench_integrate_prints_a_table():
     assert r.returncode == 0, r.stderr
     rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| 32x24")]
     assert [row[2].strip() for row in rows] == ["projective", "projective_unfiltered", "projective_rgbd", "ray_splat",
-                                                "extract+integrate", "extract+per_voxel", "extract+integrate+blend"]
+                                                "extract+integrate", "extract+integrate_rgbd", "extract+per_voxel",
+                                                "extract+integrate+blend"]
     for row in rows:
         assert float(row[9]) > 0  # total ms
     # only the blend mode runs the classic pass
-    assert float(rows[6][8]) > 0 and all(float(row[8]) == 0.0 for row in rows[:6])
+    assert float(rows[7][8]) > 0 and all(float(row[8]) == 0.0 for row in rows[:7])
+    # the learned modes have a network stage (the stand-in's); projective fusion has none
+    assert all(float(row[6]) > 0 for row in rows[4:]) and all(float(row[6]) == 0.0 for row in rows[:3])
     # the classic modes' meshes are scored against the scene's ground truth (F@2cm of 4 cm voxels)
-    assert all(0.0 < float(row[13]) <= 100.0 for row in rows[:4])
+    assert all(0.0 < float(row[14]) <= 100.0 for row in rows[:4])
+    assert all(row[14].strip() == "-" for row in rows[4:])  # the stand-in's maps are not scored
 
 
 def test_bench_integrate_peer_open3d_runs_or_says_what_to_install():
@@ -94,4 +98,6 @@ def test_bench_integrate_peer_open3d_runs_or_says_what_to_install():
     assert r.returncode == 0, r.stderr
     rows = [line.split("|") for line in r.stdout.splitlines() if line.startswith("| 32x24")]
     assert [row[2].strip() for row in rows] == ["projective", "open3d VoxelBlockGrid"]
-    assert float(rows[0][11]) > 0 and 0.0 < float(rows[1][13]) <= 100.0  # speed ratio, Open3D's F@2cm
+    assert float(rows[0][11]) > 0 and 0.0 < float(rows[1][14]) <= 100.0  # speed ratio, Open3D's F@2cm
+    # no network stage in projective fusion: both ratios are the same
+    assert float(rows[0][12]) == float(rows[0][11]) and float(rows[1][12]) == 1.0

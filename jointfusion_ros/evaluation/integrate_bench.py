@@ -4,12 +4,14 @@ A generated test scene (never a training scene) is rendered at each input size w
 preset; every mode integrates the same frames in the same process: our classic fusion
 (voxel-projective with its depth support filter, the same without it, i.e. the algorithm of Open3D,
 and the ray-splat observation of the paper), the learned path with its network replaced by a
-parameter-free stand-in (extraction + integration, the network excluded), optionally the eager
+parameter-free stand-in (extraction + integration; with labels and colour, or, as Open3D takes them,
+depth and colour only), optionally the eager
 PyTorch reference of each, and, with `--peer open3d`, Open3D's `VoxelBlockGrid` at the same voxel
 size, truncation and depth range: each mode interleaved frame by frame with a grid of Open3D's own
 (`interleave`), so that the drift of a shared machine's speed moves both alike. Each row gives the
 median per-stage milliseconds, the frames per second, the speed against Open3D frame by frame
-(`paired_speed`) and, for the classic modes and Open3D, F-scores of the extracted mesh against the
+(`paired_speed`; also with the mode's network stage, the stand-in's `fuse`, left out of its time:
+the real-time core issue's "network excluded") and, for the classic modes and Open3D, F-scores of the extracted mesh against the
 ground truth on the seen surface (DESIGN.md §4.4).
 """
 
@@ -34,8 +36,9 @@ from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.resources import load_label_map
 
 STAGES = ("prepare_ms", "allocate_ms", "extract_ms", "fuse_ms", "integrate_ms", "blend_ms", "total_ms")
-MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate", "extract+per_voxel",
-         "extract+integrate+blend")
+MODES = ("projective", "projective_unfiltered", "projective_rgbd", "ray_splat", "extract+integrate",
+         "extract+integrate_rgbd", "extract+per_voxel", "extract+integrate+blend")
+RGBD_MODES = ("projective_rgbd", "extract+integrate_rgbd")  # depth and colour only: the inputs Open3D takes
 BENCH_WINDOW = 9  # samples per ray extracted and integrated by the stand-in network: the shipped v1's 9 of 9
 
 
@@ -72,6 +75,9 @@ class BenchRow:
     precision: list[float] = field(default_factory=list)
     recall: list[float] = field(default_factory=list)
     speed_vs_peer: float | None = None  # `paired_speed` against the peer at the same size
+    # the same with the mode's network stage (`fuse_ms`: the stand-in network) left out of its time,
+    # as the real-time core issue's learned target counts it; equal to `speed_vs_peer` without one
+    speed_vs_peer_no_network: float | None = None
 
     @property
     def fps(self) -> float:
@@ -79,7 +85,8 @@ class BenchRow:
 
     def to_dict(self) -> dict:
         return {"size": self.size, "mode": self.mode, "fps": self.fps, **self.stage_ms, "fscore": self.fscore,
-                "precision": self.precision, "recall": self.recall, "speed_vs_peer": self.speed_vs_peer}
+                "precision": self.precision, "recall": self.recall, "speed_vs_peer": self.speed_vs_peer,
+                "speed_vs_peer_no_network": self.speed_vs_peer_no_network}
 
 
 @dataclass(frozen=True)
@@ -156,12 +163,16 @@ class _Ours:
         self.timings: list = []
 
     def step(self, frame: Frame) -> None:
-        if self.mode == "projective_rgbd":  # depth and colour only, the inputs Open3D's integration takes
+        if self.mode in RGBD_MODES:  # depth and colour only, the inputs Open3D's integration takes
             frame = dataclasses.replace(frame, labels=None, confidence=None)
         self.timings.append(self.mapper.integrate(frame).timings)
 
     def total_ms(self) -> list[float]:
         return [t.total_ms for t in self.timings]
+
+    def no_network_ms(self) -> list[float]:
+        """Each frame's milliseconds without its network stage (`fuse_ms`)."""
+        return [t.total_ms - t.fuse_ms for t in self.timings]
 
     def row(self, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:
         timed = self.timings[s.warmup:] or self.timings
@@ -194,7 +205,7 @@ class _Peer:
         grid's mesh."""
         med = {k: 0.0 for k in STAGES}
         med["total_ms"] = statistics.median(timed_ms)
-        row = BenchRow(size, "open3d VoxelBlockGrid", med, speed_vs_peer=1.0)
+        row = BenchRow(size, "open3d VoxelBlockGrid", med, speed_vs_peer=1.0, speed_vs_peer_no_network=1.0)
         if scorer is not None:
             row.fscore, row.precision, row.recall = scorer.score(*self.fusion.mesh(s.min_weight))
         return row
@@ -237,6 +248,7 @@ def run_integrate_bench(s: IntegrateBenchSettings, progress=None) -> list[BenchR
                 rows.append(ours.row(s, scorer, size))
                 if peer is not None:
                     rows[-1].speed_vs_peer = paired_speed(peer.total_ms(), ours.total_ms(), s.warmup)
+                    rows[-1].speed_vs_peer_no_network = paired_speed(peer.total_ms(), ours.no_network_ms(), s.warmup)
                     peer_timed += peer.timed_ms(s.warmup)
                 del ours
                 if progress is not None:
@@ -254,17 +266,19 @@ def markdown(rows: list[BenchRow], s: IntegrateBenchSettings) -> str:
     lines = [f"device {s.device} ({s.storage} storage), {s.voxel_size_m * 100:g} cm voxels, truncation {s.truncation_m:g} m, "
              f"{s.n_frames} frames of test scene {s.seed} ({s.noise} noise), median after {s.warmup}; "
              + ("each mode interleaved frame by frame with Open3D; speed vs Open3D: the median over frames of "
-                "Open3D's time over the mode's on the same frame; " if s.peer else "")
+                "Open3D's time over the mode's on the same frame (and over the mode's without its network stage, "
+                "fuse); " if s.peer else "")
              + f"F-scores on the seen surface, outlier threshold {s.min_weight:g}", "",
              "| input | mode | prepare | allocate | extract | fuse | integrate | blend | total ms | fps | "
-             "speed vs Open3D | F@1cm | F@2cm | P@1cm | R@1cm |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "speed vs Open3D | speed vs Open3D, network excluded | F@1cm | F@2cm | P@1cm | R@1cm |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m = r.stage_ms
         ratio = f"{r.speed_vs_peer:.2f}" if r.speed_vs_peer is not None else "-"
+        ratio_nn = f"{r.speed_vs_peer_no_network:.2f}" if r.speed_vs_peer_no_network is not None else "-"
         f = (f"{r.fscore[0]:.1f} | {r.fscore[1]:.1f} | {r.precision[0]:.1f} | {r.recall[0]:.1f}" if r.fscore
              else "- | - | - | -")
         lines.append(f"| {r.size} | {r.mode} | {m['prepare_ms']:.1f} | {m['allocate_ms']:.1f} | {m['extract_ms']:.1f} | "
                      f"{m['fuse_ms']:.1f} | {m['integrate_ms']:.1f} | {m['blend_ms']:.1f} | {m['total_ms']:.1f} | "
-                     f"{r.fps:.1f} | {ratio} | {f} |")
+                     f"{r.fps:.1f} | {ratio} | {ratio_nn} | {f} |")
     return "\n".join(lines)

@@ -33,3 +33,26 @@ def test_the_paired_speed_is_unmoved_by_a_drift_that_moves_both_alike():
 def test_the_paired_speed_skips_the_warm_up_frames():
     assert paired_speed([10.0, 10.0, 10.0, 10.0], [100.0, 100.0, 10.0, 20.0], warmup=2) == pytest.approx(0.75)
     assert paired_speed([10.0], [20.0], warmup=2) == pytest.approx(0.5)  # too few frames: all of them
+
+
+def test_the_rgbd_modes_integrate_depth_and_colour_without_labels():
+    """The `_rgbd` modes feed what Open3D takes: their maps get colour but no label, where the
+    same mode with labels labels its voxels."""
+    from jointfusion_ros.evaluation import integrate_bench as ib
+
+    s = ib.IntegrateBenchSettings(sizes=((32, 24),), n_frames=2, warmup=0, voxel_size_m=0.04, truncation_m=0.16,
+                                  min_weight=0.5, accuracy=False)
+    scene = ib.render_scene(s.seed, s.n_frames, 32, 24, s.noise)
+    for labelled, bare in (("projective", "projective_rgbd"), ("extract+integrate", "extract+integrate_rgbd")):
+        maps = {}
+        for mode in (labelled, bare):
+            ours = ib._Ours(mode, "warp", s)
+            for frame in scene.frames:
+                ours.step(frame)
+            m = ours.mapper.map
+            slots = m.active_slots()
+            observed = m.weights[slots] > 0
+            maps[mode] = (int((m.labels[slots][observed] > 0).sum()), int((m.colors[slots][observed] > 0).sum()),
+                          int(observed.sum()))
+        assert maps[labelled][0] > 0 and maps[bare][0] == 0, maps
+        assert maps[bare][1] > 0 and maps[bare][2] == maps[labelled][2], maps  # colour, and the same voxels observed
