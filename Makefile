@@ -47,14 +47,15 @@ gpu-check: $(STAMP)
 	$(PY) test/benchmarks/gpu_check.py --out out/gpu_check
 
 # The recipe of the shipped fusion weights (jointfusion_ros/models/weights/): four online runs on
-# generated scenes 0-99, run side by side on 2 CPU cores (about 30 minutes); resumable with --resume.
+# generated scenes 0-99, run side by side on 2 CPU cores (about 30 minutes; v3 runs its 600 steps to the
+# end, 23 min beside one other run in session 29, longer beside three); resumable with --resume.
 WEIGHTS_DIR := jointfusion_ros/models/weights
 TRAIN := $(VENV)/bin/jointfusion train-fusion --accumulate 2 --threads 1 --checkpoint-every 50 --quiet
 weights: $(STAMP)
 	$(TRAIN) --out runs/v1_scalar --variant v1 --semantics scalar --steps 900 --tail 9 & \
 	$(TRAIN) --out runs/v1_none --variant v1 --semantics none --steps 900 --tail 9 & \
 	$(TRAIN) --out runs/v2_none --variant v2 --semantics none --steps 700 --tail 7 --max-minutes 30 & \
-	$(TRAIN) --out runs/v3_scalar --variant v3 --semantics scalar --steps 600 --tail 7 --max-minutes 30 & \
+	$(TRAIN) --out runs/v3_scalar --variant v3 --semantics scalar --steps 600 --tail 9 --max-minutes 60 & \
 	wait
 	cp runs/v1_scalar/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1.safetensors
 	cp runs/v1_none/fusion_v1.safetensors $(WEIGHTS_DIR)/fusion_v1_nosem.safetensors
