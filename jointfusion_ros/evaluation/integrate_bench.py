@@ -10,9 +10,9 @@ PyTorch reference of each, and, with `--peer open3d`, Open3D's `VoxelBlockGrid` 
 size, truncation and depth range: each mode interleaved frame by frame with a grid of Open3D's own
 (`interleave`), so that the drift of a shared machine's speed moves both alike. Each row gives the
 median per-stage milliseconds, the frames per second, the speed against Open3D frame by frame
-(`paired_speed`; also with the mode's network stage, the stand-in's `fuse`, left out of its time:
-the real-time core issue's "network excluded") and, for the classic modes and Open3D, F-scores of the extracted mesh against the
-ground truth on the seen surface (DESIGN.md §4.4).
+(`paired_speed`; also with the learned modes' network stage, the stand-in's `fuse`, left out of
+their time: the real-time core issue's "network excluded") and, for the classic modes and Open3D,
+F-scores of the extracted mesh against the ground truth on the seen surface (DESIGN.md §4.4).
 """
 
 from __future__ import annotations
@@ -171,7 +171,10 @@ class _Ours:
         return [t.total_ms for t in self.timings]
 
     def no_network_ms(self) -> list[float]:
-        """Each frame's milliseconds without its network stage (`fuse_ms`)."""
+        """Each frame's milliseconds without its network stage (`fuse_ms` of the learned modes; the
+        classic modes have no network: ray_splat's `fuse` is its classic observation)."""
+        if not self.mode.startswith("extract+"):
+            return self.total_ms()
         return [t.total_ms - t.fuse_ms for t in self.timings]
 
     def row(self, s: IntegrateBenchSettings, scorer: _Scorer | None, size: str) -> BenchRow:

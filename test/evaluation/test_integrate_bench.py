@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from jointfusion_ros.evaluation import integrate_bench as ib
 from jointfusion_ros.evaluation.integrate_bench import interleave, paired_speed
 
 
@@ -38,8 +39,6 @@ def test_the_paired_speed_skips_the_warm_up_frames():
 def test_the_rgbd_modes_integrate_depth_and_colour_without_labels():
     """The `_rgbd` modes feed what Open3D takes: their maps get colour but no label, where the
     same mode with labels labels its voxels."""
-    from jointfusion_ros.evaluation import integrate_bench as ib
-
     s = ib.IntegrateBenchSettings(sizes=((32, 24),), n_frames=2, warmup=0, voxel_size_m=0.04, truncation_m=0.16,
                                   min_weight=0.5, accuracy=False)
     scene = ib.render_scene(s.seed, s.n_frames, 32, 24, s.noise)
@@ -56,3 +55,17 @@ def test_the_rgbd_modes_integrate_depth_and_colour_without_labels():
                           int(observed.sum()))
         assert maps[labelled][0] > 0 and maps[bare][0] == 0, maps
         assert maps[bare][1] > 0 and maps[bare][2] == maps[labelled][2], maps  # colour, and the same voxels observed
+
+
+def test_only_the_learned_modes_leave_a_stage_out_of_the_network_excluded_time():
+    """ray_splat's `fuse` stage is its classic observation, not a network: its time stays whole."""
+    s = ib.IntegrateBenchSettings(sizes=((32, 24),), n_frames=2, warmup=0, voxel_size_m=0.04, truncation_m=0.16,
+                                  min_weight=0.5, accuracy=False)
+    scene = ib.render_scene(s.seed, s.n_frames, 32, 24, s.noise)
+    for mode, net in (("ray_splat", False), ("extract+integrate", True)):
+        ours = ib._Ours(mode, "warp", s)
+        for frame in scene.frames:
+            ours.step(frame)
+        assert all(t.fuse_ms > 0 for t in ours.timings), mode
+        expected = [t.total_ms - t.fuse_ms for t in ours.timings] if net else ours.total_ms()
+        assert ours.no_network_ms() == expected, mode
