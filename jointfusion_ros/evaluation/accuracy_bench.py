@@ -34,7 +34,8 @@ from jointfusion_ros.data.analytic import pinhole
 from jointfusion_ros.data.noise import noise_preset
 from jointfusion_ros.data.families import generate_family_scene
 from jointfusion_ros.data.scene_truth import scene_gt_mesh
-from jointfusion_ros.evaluation.metrics import geometry_scores, mesh_distances, sample_surface, semantic_scores
+from jointfusion_ros.evaluation.metrics import (geometry_scores, mesh_distances, plane_flatness, sample_surface,
+                                                semantic_scores)
 from jointfusion_ros.evaluation.open3d_peer import Open3dFusion
 from jointfusion_ros.evaluation.visibility import seen_mask
 from jointfusion_ros.models.factory import make_fusion
@@ -42,6 +43,9 @@ from jointfusion_ros.models.fusion_nets import count_parameters
 from jointfusion_ros.pipeline import build_pipeline, build_segmenter
 from jointfusion_ros.resources import load_label_map
 
+
+# the classes of the generated rooms' planes (walls, ceiling, floor), for `plane_flatness`
+PLANE_CLASSES = ("wall", "floor")
 
 # tsdf: our classic fusion (voxel-projective, the default); splat: the paper's ray-splat classic
 # baseline (`classic_mode: ray_splat`); open3d: Open3D's VoxelBlockGrid (a benchmark-only extra)
@@ -132,6 +136,7 @@ class SceneResult:
     recall_room: list[float]  # recall over the whole room's surface, seen or not
     seen_share: float  # share of the room's surface the trajectory saw (percent)
     per_class_iou: list[float | None] | None = None
+    plane_sigma_mm: float | None = None  # robust spread of the surface about the room's walls and floor (`plane_flatness`)
 
 
 @dataclass(frozen=True)
@@ -263,13 +268,16 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
     seen = seen_mask(gt_pts, np.asarray(test.frames[0].K), [np.asarray(f.T_W_C) for f in test.frames], test.clean_depths,
                      st.max_depth_m)
     thin = (gt.confidence[gt.faces[gt_face]] >= 0.5).all(axis=1) & seen
+    planar = np.isin(gt.labels[gt.faces[:, 0]], [label_map.ids[label_map.names.index(n)] for n in PLANE_CLASSES])
     frame_sets = _FrameSets(test.frames, st)
 
     def score(vertices: np.ndarray, faces: np.ndarray):  # noqa: ANN202
-        """Scores on the seen surface, over the whole room, and thin-part recall."""
+        """Scores on the seen surface, over the whole room, thin-part recall and the spread about
+        the room's planes (mm)."""
         d = mesh_distances(vertices, faces, gt.vertices, gt.faces, st.samples, gt_points=gt_pts)
         thin_r = 100.0 * float(np.mean(d.d_gt[thin] < 0.01)) if thin.any() else float("nan")
-        return geometry_scores(d.d_pred, d.d_gt[seen]), geometry_scores(d.d_pred, d.d_gt), thin_r
+        flat = plane_flatness(d.pred_points, d.pred_gt_faces, gt.vertices, gt.faces, planar).sigma_mm
+        return geometry_scores(d.d_pred, d.d_gt[seen]), geometry_scores(d.d_pred, d.d_gt), thin_r, flat
 
     def sweep(mesh_at, geo) -> dict[str, list[float]]:  # noqa: ANN001
         """[P, R, F] at 1 cm of the mesh at each outlier threshold (`mesh_at(w)`: its vertices, faces)."""
@@ -291,7 +299,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
             times = peer.integrate_all(test.frames)
             if progress is not None:
                 progress.update(len(test.frames))
-            geo, room, thin_r = score(*peer.mesh(st.min_weight))
+            geo, room, thin_r, flat = score(*peer.mesh(st.min_weight))
             sweep_rows = sweep(peer.mesh, geo)
         else:
             mapper = _mapper(method, st, st.min_weight, label_map)
@@ -303,7 +311,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
                 if progress is not None:
                     progress.update(1)
             mesh = mapper.extract_mesh()
-            geo, room, thin_r = score(mesh.vertices, mesh.faces)
+            geo, room, thin_r, flat = score(mesh.vertices, mesh.faces)
             if method.semantics != "none" or method.fusion == "tsdf":
                 sem = semantic_scores(gt_pts[seen], gt_lab[seen], mesh.vertices.astype(np.float64), mesh.labels,
                                       label_map.ids)
@@ -317,7 +325,7 @@ def run_scene(seed: int, methods: list[Method], settings: BenchSettings, progres
             sweep_rows = sweep(remeshed, geo)
         results.append(SceneResult(seed, method.label, list(geo.precision), list(geo.recall), list(geo.fscore), thin_r,
                                    miou, statistics.median(times[2:] or times), sweep_rows, list(room.recall),
-                                   100.0 * float(seen.mean()), per_class))
+                                   100.0 * float(seen.mean()), per_class, flat))
     return results
 
 
@@ -429,6 +437,7 @@ def summarise(results: list[SceneResult], methods: list[Method], params: dict[st
                      "recall_room_1cm": mean([r.recall_room[0] for r in rs]),
                      "seen_share": mean([r.seen_share for r in rs]),
                      "thin_recall_1cm": mean([r.thin_recall for r in rs]), "miou": mean(miou) if miou else None,
+                     "plane_sigma_mm": mean([r.plane_sigma_mm for r in rs if r.plane_sigma_mm is not None]),
                      "per_class_iou": _mean_per_class([r.per_class_iou for r in rs if r.per_class_iou]),
                      "fps": {str(k): v for k, v in fps.get(m.label, {}).items()}, "sweep": sweep,
                      "scenes": [r.seed for r in rs], "semantics": m.semantics, "upper_bound": upper})
@@ -448,7 +457,8 @@ def _mean_per_class(tables: list[list[float | None]]) -> list[float | None] | No
 
 def markdown_table(rows: list[dict]) -> str:
     sizes = sorted({int(k) for r in rows for k in r["fps"]})
-    head = ["method", "params", "P@1cm", "R@1cm", "F@1cm", "F@2cm", "thin R@1cm", "R@1cm room", "3D mIoU"]
+    head = ["method", "params", "P@1cm", "R@1cm", "F@1cm", "F@2cm", "thin R@1cm", "R@1cm room", "plane sigma mm",
+            "3D mIoU"]
     head += [f"fps {s}²" for s in sizes]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -456,7 +466,9 @@ def markdown_table(rows: list[dict]) -> str:
         cells = [r["method"], f"{r['parameters'] / 1000:.0f}k"]
         cells += [f"{r[k]:.1f}" for k in ("precision_1cm", "recall_1cm", "fscore_1cm", "fscore_2cm", "thin_recall_1cm",
                                           "recall_room_1cm")]
-        cells += [miou] + [f"{r['fps'].get(str(s), float('nan')):.2f}" for s in sizes]
+        sigma = r.get("plane_sigma_mm", float("nan"))
+        cells += ["-" if sigma != sigma else f"{sigma:.2f}", miou]
+        cells += [f"{r['fps'].get(str(s), float('nan')):.2f}" for s in sizes]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

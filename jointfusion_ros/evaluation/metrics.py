@@ -63,26 +63,119 @@ def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: 
     return out
 
 
-def point_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
-                        chunk: int = 65536) -> np.ndarray:
-    """Distance from each point (N, 3) to a triangle mesh: exact over the k triangles with the
-    nearest centroids (the nearest triangle is among them unless triangles are far larger than
-    the distances of interest)."""
+def nearest_triangles(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
+                      chunk: int = 65536) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from each point (N, 3) to a triangle mesh and the index of the nearest triangle:
+    exact over the k triangles with the nearest centroids (the nearest triangle is among them
+    unless triangles are far larger than the distances of interest).
+
+    Returns:
+        (N,) distances; (N,) int64 triangle indices (-1 for a mesh without faces).
+    """
     if faces.shape[0] == 0:
-        return cKDTree(vertices).query(points)[0] if len(vertices) else np.full(len(points), np.inf)
+        d = cKDTree(vertices).query(points)[0] if len(vertices) else np.full(len(points), np.inf)
+        return d, np.full(len(points), -1, np.int64)
     v = vertices.astype(np.float64)
     tri = v[faces]
     tree = cKDTree(tri.mean(axis=1))
     k = min(k, faces.shape[0])
     out = np.empty(len(points))
+    nearest = np.empty(len(points), np.int64)
     for start in range(0, len(points), chunk):
         p = points[start : start + chunk].astype(np.float64)
         _, idx = tree.query(p, k=k)
         idx = idx.reshape(len(p), k)
         t = tri[idx]
         q = closest_points_on_triangles(p[:, None, :], t[..., 0, :], t[..., 1, :], t[..., 2, :])
-        out[start : start + chunk] = np.linalg.norm(q - p[:, None, :], axis=-1).min(axis=1)
-    return out
+        d = np.linalg.norm(q - p[:, None, :], axis=-1)
+        best = d.argmin(axis=1)
+        rows = np.arange(len(p))
+        out[start : start + chunk] = d[rows, best]
+        nearest[start : start + chunk] = idx[rows, best]
+    return out, nearest
+
+
+def point_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
+                        chunk: int = 65536) -> np.ndarray:
+    """Distance from each point (N, 3) to a triangle mesh (`nearest_triangles`' distances)."""
+    return nearest_triangles(points, vertices, faces, k, chunk)[0]
+
+
+@dataclass(frozen=True)
+class PlaneFlatness:
+    """How flat a predicted surface is on the ground truth's planes.
+
+    Attributes:
+        sigma_mm: the robust spread of the predicted samples about each plane: 1.4826 times the
+            median absolute deviation from each plane's median offset (a surface shifted as a
+            whole is not uneven; the factor makes it the standard deviation of Gaussian noise),
+            pooled over the planes. Outliers within the inlier distance barely move it.
+        rms_mm: the root mean square about each plane's mean offset, pooled: the same with its
+            tails (noisy patches, surfaces a few cm off) counted in full.
+        n_points: samples that count.
+        n_planes: planes with at least `min_points` of them.
+    """
+
+    sigma_mm: float
+    rms_mm: float
+    n_points: int
+    n_planes: int
+
+
+def plane_flatness(points: np.ndarray, nearest_face: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
+                   plane_faces: np.ndarray, inlier_m: float = 0.03, min_points: int = 100,
+                   axis_tol: float = 1e-3) -> PlaneFlatness:
+    """The spread of predicted surface samples about the axis-aligned ground-truth planes they
+    lie on (the generated rooms' walls and floors).
+
+    A sample counts when its nearest ground-truth triangle (`nearest_face`) is one of
+    `plane_faces` whose normal is within `axis_tol` (1 - |n_axis|) of a coordinate axis, and it
+    lies within `inlier_m` of that triangle's plane (farther samples are precision errors, not
+    unevenness). Triangles are grouped into planes by axis and coordinate (to 1 mm), so a wall's
+    triangles form one plane.
+
+    Args:
+        points: (N, 3) predicted surface samples.
+        nearest_face: (N,) their nearest ground-truth triangles (`nearest_triangles`; -1: none).
+        gt_vertices, gt_faces: (V, 3), (F, 3) the ground-truth mesh.
+        plane_faces: (F,) bool, the triangles of planar parts (e.g. walls and floors).
+
+    Returns:
+        The pooled spreads in mm (nan when no plane has `min_points` samples).
+    """
+    if points.shape[0] != nearest_face.shape[0] or plane_faces.shape[0] != gt_faces.shape[0]:
+        raise ValueError(f"{points.shape[0]} samples with {nearest_face.shape[0]} nearest faces, "
+                         f"{gt_faces.shape[0]} faces with {plane_faces.shape[0]} flags")
+    none = PlaneFlatness(float("nan"), float("nan"), 0, 0)
+    tri = gt_vertices[gt_faces].astype(np.float64)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+    axis = np.abs(normal).argmax(axis=1)
+    on_axis = plane_faces & (np.abs(normal).max(axis=1) > 1.0 - axis_tol)
+    coord = tri[np.arange(len(tri)), :, axis].mean(axis=1)
+    ok = nearest_face >= 0
+    f = np.where(ok, nearest_face, 0)
+    ok &= on_axis[f]
+    offset = points[np.arange(len(points)), axis[f]] - coord[f]
+    ok &= np.abs(offset) < inlier_m
+    if not ok.any():
+        return none
+    key = axis[f[ok]] * (1 << 40) + np.round(coord[f[ok]] * 1000.0).astype(np.int64)
+    _, plane_of, counts = np.unique(key, return_inverse=True, return_counts=True)
+    big = counts >= min_points
+    if not big.any():
+        return none
+    keep = big[plane_of]
+    off, plane_of = offset[ok][keep], plane_of[keep]
+    order = np.argsort(plane_of, kind="stable")  # each plane's offsets together, for its median
+    bounds = np.r_[0, np.cumsum(np.bincount(plane_of, minlength=len(counts)))]
+    median = np.zeros(len(counts))
+    for p in np.flatnonzero(big):
+        median[p] = np.median(off[order[bounds[p]:bounds[p + 1]]])
+    mean = np.bincount(plane_of, weights=off, minlength=len(counts)) / np.maximum(counts, 1)
+    sigma = 1.4826 * float(np.median(np.abs(off - median[plane_of])))
+    rms = float(np.sqrt(np.mean((off - mean[plane_of]) ** 2)))
+    return PlaneFlatness(1000.0 * sigma, 1000.0 * rms, int(keep.sum()), int(big.sum()))
 
 
 @dataclass(frozen=True)
@@ -151,6 +244,7 @@ class MeshDistances:
     d_pred: np.ndarray
     gt_points: np.ndarray
     d_gt: np.ndarray
+    pred_gt_faces: np.ndarray | None = None  # (N,) the ground-truth triangle nearest each predicted sample
 
 
 def mesh_distances(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,
@@ -164,9 +258,11 @@ def mesh_distances(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertice
     else:
         pred_pts, pred_face = pred_vertices.astype(np.float64), np.full(len(pred_vertices), -1)
     if len(pred_pts) == 0:
-        return MeshDistances(pred_pts, pred_face, np.zeros(0), gt_pts, np.full(len(gt_pts), np.inf))
-    return MeshDistances(pred_pts, pred_face, point_mesh_distance(pred_pts, gt_vertices, gt_faces), gt_pts,
-                         point_mesh_distance(gt_pts, pred_vertices, pred_faces))
+        return MeshDistances(pred_pts, pred_face, np.zeros(0), gt_pts, np.full(len(gt_pts), np.inf),
+                             np.zeros(0, np.int64))
+    d_pred, nearest = nearest_triangles(pred_pts, gt_vertices, gt_faces)
+    return MeshDistances(pred_pts, pred_face, d_pred, gt_pts, point_mesh_distance(gt_pts, pred_vertices, pred_faces),
+                         nearest)
 
 
 def mesh_scores(pred_vertices: np.ndarray, pred_faces: np.ndarray, gt_vertices: np.ndarray, gt_faces: np.ndarray,

@@ -59,6 +59,9 @@ def test_bench_accuracy_writes_the_table_json_and_sweep(tmp_path):
         assert row["fps"]["32"] > 0
         # recall over the seen surface: at least the whole room's, since unseen surface only adds misses
         assert 0 < row["seen_share"] < 100 and row["recall_1cm"] >= row["recall_room_1cm"] > 0
+        # the surface's spread about the room's walls and floor: millimetres, under a voxel
+        assert 0 < row["plane_sigma_mm"] < 20
+    assert "plane sigma mm" in (out / "accuracy.md").read_text()
     # labels are fused only when the frames carry them: the upper-bound row has a real mIoU
     assert rows["tsdf + GT semantics"]["miou"] > rows["tsdf"]["miou"]
     # the segmenter's labels land in the map too (same geometry as classic fusion)
@@ -157,7 +160,9 @@ def test_bench_accuracy_scores_family_b_test_scenes(tmp_path):
     assert 0 < row["fscore_2cm"] <= 100 and row["miou"] > 15  # ground-truth labels fused into its geometry
     assert row["fps"] == {}
     head, rule, first = (out / "accuracy.md").read_text().splitlines()[:3]
-    assert head.endswith("| 3D mIoU |") and head.count("|") == rule.count("|") == first.count("|") == 10
+    assert head.endswith("| plane sigma mm | 3D mIoU |")
+    assert head.count("|") == rule.count("|") == first.count("|") == 11
+    assert 0 < row["plane_sigma_mm"] < 20  # the second generator's rooms have walls and a floor too
     assert "family b" in r.stdout
 
 

@@ -7,6 +7,8 @@ import trimesh
 from jointfusion_ros.evaluation.metrics import (
     closest_points_on_triangles,
     mesh_scores,
+    nearest_triangles,
+    plane_flatness,
     point_mesh_distance,
     semantic_scores,
 )
@@ -84,3 +86,67 @@ def test_thin_structure_recall_counts_only_thin_parts():
     assert thin_recall(a_v, a_f, gt_v, gt_f, thin, n_samples=5000) == 100.0
     assert thin_recall(b_v, b_f, gt_v, gt_f, thin, n_samples=5000) == 0.0
     assert np.isnan(thin_recall(a_v, a_f, gt_v, gt_f, np.zeros(len(gt_v), bool), n_samples=1000))
+
+
+def _box_room():
+    """A closed 2 x 2 x 2 m box (its six faces planes on the axes) with a 0.4 m cube on its floor."""
+    room = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    cube = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
+    cube.apply_translation((0.3, 0.2, -0.8))
+    mesh = trimesh.util.concatenate([room, cube])
+    planar = np.r_[np.ones(len(room.faces), bool), np.zeros(len(cube.faces), bool)]
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces), planar
+
+
+def test_nearest_triangles_names_the_triangle_whose_distance_it_gives():
+    v, f, _ = _box_room()
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-0.95, 0.95, size=(2000, 3))
+    d, face = nearest_triangles(p, v, f)
+    assert np.allclose(d, point_mesh_distance(p, v, f))
+    tri = v[f[face]]
+    q = closest_points_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
+    assert np.allclose(np.linalg.norm(q - p, axis=1), d)
+    # on an empty mesh: no triangle
+    d0, face0 = nearest_triangles(p[:5], v, f[:0])
+    assert np.all(face0 == -1) and np.all(np.isfinite(d0))
+
+
+def test_plane_flatness_measures_unevenness_about_each_plane_not_offsets():
+    v, f, planar = _box_room()
+    rng = np.random.default_rng(4)
+    n = 20000
+    # samples on the floor (z = -1) and on a wall (x = 1), each shifted as a whole, with 2 mm of noise
+    floor = np.c_[rng.uniform(-0.9, 0.9, (n, 2)), np.full(n, -1.0 + 0.004)]
+    wall = np.c_[np.full(n, 1.0 - 0.007), rng.uniform(-0.9, 0.9, (n, 2))]
+    pts = np.r_[floor, wall]
+    pts[:, 2] += np.r_[rng.normal(0, 0.002, n), np.zeros(n)]
+    pts[:, 0] += np.r_[np.zeros(n), rng.normal(0, 0.002, n)]
+    _, face = nearest_triangles(pts, v, f)
+    flat = plane_flatness(pts, face, v, f, planar)
+    assert flat.n_planes == 2 and 0.95 * 2 * n < flat.n_points <= 2 * n  # less what lies on the cube's base
+    assert flat.sigma_mm == pytest.approx(2.0, rel=0.05) and flat.rms_mm == pytest.approx(2.0, rel=0.05)
+    # the cube's faces are not planes of the room: samples on its top do not count
+    top = np.c_[rng.uniform(0.15, 0.45, (500, 1)), rng.uniform(0.05, 0.35, (500, 1)), np.full(500, -0.6)]
+    both = np.r_[pts, top]
+    _, face_b = nearest_triangles(both, v, f)
+    assert plane_flatness(both, face_b, v, f, planar).n_points == flat.n_points
+    # samples farther than the inlier distance are precision errors, not unevenness
+    far = np.r_[pts, np.c_[rng.uniform(-0.9, 0.9, (200, 2)), np.full(200, -0.9)]]
+    _, face_f = nearest_triangles(far, v, f)
+    assert plane_flatness(far, face_f, v, f, planar) == flat
+    # a tail of samples 1-3 cm off the floor: the robust spread barely moves, the RMS does
+    tail = np.r_[pts, np.c_[rng.uniform(-0.9, 0.9, (2000, 2)), -1.0 + 0.004 + rng.uniform(0.01, 0.025, 2000)]]
+    _, face_t = nearest_triangles(tail, v, f)
+    with_tail = plane_flatness(tail, face_t, v, f, planar)
+    assert with_tail.sigma_mm < 1.15 * flat.sigma_mm and with_tail.rms_mm > 2 * flat.rms_mm
+    # bumpier planes read as less flat (sqrt(2**2 + 4**2) = 4.5 mm)
+    bumpy = pts.copy()
+    bumpy[:n, 2] += rng.normal(0, 0.004, n)
+    bumpy[n:, 0] += rng.normal(0, 0.004, n)
+    _, face_u = nearest_triangles(bumpy, v, f)
+    assert plane_flatness(bumpy, face_u, v, f, planar).sigma_mm == pytest.approx(4.47, rel=0.05)
+    # nothing on a plane: nan; mismatched shapes: a clear error
+    assert np.isnan(plane_flatness(top, nearest_triangles(top, v, f)[1], v, f, planar).sigma_mm)
+    with pytest.raises(ValueError, match="nearest faces"):
+        plane_flatness(pts, face[:-1], v, f, planar)
