@@ -243,7 +243,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     if not Path(args.bag).exists():
         raise CliError(f"bag not found: {args.bag}")
     try:
-        return main_play(args.bag, args.rate, args.loop, args.wait, args.max_loops)
+        return main_play(args.bag, args.rate, args.loop, args.wait, args.max_loops, args.skip_corrupt)
     except BagError as exc:
         raise CliError(str(exc)) from None
 
@@ -365,8 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="world position of the map origin in metres (as the node's map_origin_m): poses far from "
                           "the world origin (UTM) keep full precision; outputs stay in world coordinates")
     rep.add_argument("--skip-corrupt", action="store_true",
-                     help="skip and count undecodable messages and MCAP chunks that fail their checksum "
-                          "(default: stop with an error naming them)")
+                     help="skip and count undecodable messages and MCAP chunks that fail their checksum, and read "
+                          "an unfinished MCAP recording (no summary) up to its cut (default: stop with an error "
+                          "naming them)")
     rep.add_argument("--quiet", action="store_true", help="no progress bar")
     rep.set_defaults(func=cmd_replay)
 
@@ -403,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("--loop", action="store_true", help="repeat (stamps keep increasing)")
     play.add_argument("--max-loops", type=int, default=None, help="stop after this many loops")
     play.add_argument("--wait", type=float, default=2.0, help="seconds to wait for subscribers (default: 2)")
+    play.add_argument("--skip-corrupt", action="store_true",
+                      help="skip and count MCAP chunks that fail their checksum, and play an unfinished MCAP "
+                           "recording (no summary) up to its cut (default: stop with an error)")
     play.set_defaults(func=cmd_play)
 
     ev = sub.add_parser("eval", help="F-score and semantic IoU of a mesh against a ground-truth mesh")

@@ -17,6 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from jointfusion_ros.core.frame import FrameArrays
 from jointfusion_ros.core.transforms import quaternion_from_matrix
+from jointfusion_ros.data import mcap_stream
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -237,13 +238,36 @@ class BagMessage:
         return TYPESTORE.deserialize_cdr(self.raw, self.msgtype)
 
 
+UNFINISHED_HINT = "an unfinished recording, without its summary: --skip-corrupt reads the messages it holds"
+
+
+def _open_error(path: str | Path, exc: Exception) -> BagError:
+    """The one-line error of a bag that does not open, naming an unfinished MCAP file as such."""
+    unfinished = any(mcap_stream.is_unfinished(f) for f in _mcap_files(Path(path)))
+    return BagError(f"cannot open bag {path}: {exc}" + (f" ({UNFINISHED_HINT})" if unfinished else ""))
+
+
+def require_finished(path: str | Path) -> None:
+    """Raise the one-line `BagError` of an unfinished MCAP recording (before any message is read).
+
+    Raises:
+        BagError: one of the bag's MCAP files has no summary and footer.
+    """
+    unfinished = [f.name for f in _mcap_files(Path(path)) if mcap_stream.is_unfinished(f)]
+    if unfinished:
+        raise BagError(f"cannot read bag {path}: {', '.join(unfinished)} ends without its summary ({UNFINISHED_HINT})")
+
+
 def bag_topics(path: str | Path) -> dict[str, str]:
-    """topic -> message type of a bag."""
+    """topic -> message type of a bag (of an unfinished MCAP recording: of its readable part)."""
     try:
         with Reader(Path(path)) as reader:
             return {c.topic: c.msgtype for c in reader.connections}
     except Exception as exc:  # rosbags raises several types for unreadable bags
-        raise BagError(f"cannot open bag {path}: {exc}") from None
+        scanned = mcap_stream.messages_by_topic(_mcap_files(Path(path)))
+        if scanned is not None:
+            return {topic: msgtype for topic, (msgtype, _) in scanned.items()}
+        raise _open_error(path, exc) from None
 
 
 @dataclass
@@ -304,12 +328,16 @@ def _read_mcap_skipping(files: list[Path], topics: set[str] | None, damage: BagD
 
 
 def bag_message_count(path: str | Path, topic: str) -> int:
-    """Messages on `topic` by the bag's own index (no message is read)."""
+    """Messages on `topic` by the bag's own index (no message is read; an unfinished MCAP
+    recording has none, and its readable part is counted)."""
     try:
         with Reader(Path(path)) as reader:
             return sum(c.msgcount for c in reader.connections if c.topic == topic)
     except Exception as exc:  # rosbags raises several types for unreadable bags
-        raise BagError(f"cannot open bag {path}: {exc}") from None
+        scanned = mcap_stream.messages_by_topic(_mcap_files(Path(path)))
+        if scanned is not None:
+            return scanned.get(topic, ("", 0))[1]
+        raise _open_error(path, exc) from None
 
 
 def read_bag(path: str | Path, topics: Iterable[str] | None = None,
@@ -317,17 +345,24 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None,
     """Messages in log-time order (raw CDR; `BagMessage.decode` deserialises).
 
     With `damage`, MCAP chunks that fail their checksum are skipped and counted there instead of
-    ending the read with a `BagError`.
+    ending the read with a `BagError`, and an unfinished MCAP recording (no summary: the recorder
+    stopped) is read up to its cut (`mcap_stream`), the cut counted there too.
     """
     files = _mcap_files(Path(path)) if damage is not None else []
     if files:
-        yield from _read_mcap_skipping(files, set(topics) if topics is not None else None, damage)
+        wanted = set(topics) if topics is not None else None
+        if any(mcap_stream.is_unfinished(f) for f in files):
+            for file in files:  # one after the other, as rosbags reads a split bag
+                yield from (mcap_stream.read_unfinished(file, wanted, damage) if mcap_stream.is_unfinished(file)
+                            else _read_mcap_skipping([file], wanted, damage))
+            return
+        yield from _read_mcap_skipping(files, wanted, damage)
         return
     try:
         reader = Reader(Path(path))
         reader.open()
     except Exception as exc:
-        raise BagError(f"cannot open bag {path}: {exc}") from None
+        raise _open_error(path, exc) from None
     try:
         wanted = set(topics) if topics is not None else None
         conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
@@ -335,6 +370,8 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None,
             for conn, stamp, raw in reader.messages(connections=conns):
                 yield BagMessage(conn.topic, conn.msgtype, int(stamp), bytes(raw))
         except Exception as exc:
-            raise BagError(f"bag {path} is corrupt or truncated: {exc}") from None
+            unfinished = any(mcap_stream.is_unfinished(f) for f in _mcap_files(Path(path)))
+            raise BagError(f"bag {path} is corrupt or truncated: {exc}"
+                           + (f" ({UNFINISHED_HINT})" if unfinished else "")) from None
     finally:
         reader.close()

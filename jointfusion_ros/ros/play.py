@@ -13,7 +13,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 
-from jointfusion_ros.data.bags import bag_topics, read_bag
+from jointfusion_ros.data.bags import BagDamage, bag_topics, read_bag, require_finished
 
 
 def message_class(msgtype: str) -> Any:
@@ -27,11 +27,14 @@ def message_class(msgtype: str) -> Any:
 
 
 def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, max_loops: int | None = None,
-         topics: list[str] | None = None) -> int:
+         topics: list[str] | None = None, skip_corrupt: bool = False) -> int:
     """Publish the bag; returns the number of messages published. Loops re-stamp headers so
-    stamps keep increasing."""
+    stamps keep increasing. With `skip_corrupt`, damaged MCAP chunks are skipped and an unfinished
+    recording is played up to its cut (`bags.read_bag`), and what was skipped is printed."""
     if not rate > 0:
         raise ValueError(f"rate must be positive, got {rate}")
+    if not skip_corrupt:
+        require_finished(bag)  # before the node: its read would fail after discovery
     types = bag_topics(bag)
     if topics:
         missing = [t for t in topics if t not in types]
@@ -65,7 +68,8 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, m
             first_log: int | None = None
             last_log = 0
             start = time.monotonic()
-            for m in read_bag(bag, list(types)):
+            damage = BagDamage() if skip_corrupt else None
+            for m in read_bag(bag, list(types), damage):
                 if first_log is None:
                     first_log = m.log_time_ns
                 last_log = m.log_time_ns
@@ -82,6 +86,9 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, m
                     payload = serialize_message(msg)
                 pubs[m.topic].publish(payload)
                 count += 1
+            if damage is not None and damage.chunks and loop_index == 0:
+                print(f"jointfusion play: skipped {damage.chunks} damaged chunk(s) of {bag} (first: {damage.first})",
+                      file=sys.stderr)
             loop_index += 1
             offset_ns = max(last_log - (first_log or 0), 1) + 100_000_000
             if not loop or (max_loops is not None and loop_index >= max_loops):
@@ -95,10 +102,11 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, wait_s: float = 2.0, m
     return count
 
 
-def main_play(bag: str, rate: float, loop: bool, wait_s: float, max_loops: int | None) -> int:
+def main_play(bag: str, rate: float, loop: bool, wait_s: float, max_loops: int | None,
+              skip_corrupt: bool = False) -> int:
     rclpy.init()
     try:
-        n = play(bag, rate, loop, wait_s, max_loops)
+        n = play(bag, rate, loop, wait_s, max_loops, skip_corrupt=skip_corrupt)
         print(f"published {n} messages from {bag}")
     except KeyboardInterrupt:
         pass

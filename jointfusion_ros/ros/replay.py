@@ -124,12 +124,13 @@ def detect_topics(bag: str, depth: str | None = None, color: str | None = None, 
                         confidence=confidence, world_frame=world_frame, camera_frame=camera_frame)
 
 
-def tf_buffer_of_bag(bag: str, tolerance_ns: int) -> TfBuffer:
-    """Every transform of the bag's /tf and /tf_static."""
+def tf_buffer_of_bag(bag: str, tolerance_ns: int, skip_corrupt: bool = False) -> TfBuffer:
+    """Every transform of the bag's /tf and /tf_static (with `skip_corrupt`, of the chunks that
+    read: the frames' own read counts the damage)."""
     buffer = TfBuffer(tolerance_ns=tolerance_ns)
     types = bag_topics(bag)
     tf_topics = [t for t in ("/tf", "/tf_static") if types.get(t) == TF_MESSAGE]
-    for m in read_bag(bag, tf_topics):
+    for m in read_bag(bag, tf_topics, BagDamage() if skip_corrupt else None):
         try:
             msg = m.decode()
         except Exception as exc:  # rosbags raises several types on undecodable CDR
@@ -142,9 +143,9 @@ def tf_buffer_of_bag(bag: str, tolerance_ns: int) -> TfBuffer:
 class _TfPoses:
     """Camera poses from the bag's TF tree, looked up at depth stamps."""
 
-    def __init__(self, bag: str, topics: ReplayTopics, tolerance_ns: int) -> None:
+    def __init__(self, bag: str, topics: ReplayTopics, tolerance_ns: int, skip_corrupt: bool = False) -> None:
         try:
-            self.buffer = tf_buffer_of_bag(bag, tolerance_ns)
+            self.buffer = tf_buffer_of_bag(bag, tolerance_ns, skip_corrupt)
         except TfError as exc:
             raise TopicError(f"{bag}: {exc}") from None
         self.topics = topics
@@ -188,7 +189,7 @@ def _dispatch_bag(bag: str, topics: ReplayTopics, dispatch: FrameDispatcher, pro
     for name in ("color", "labels", "confidence"):
         if getattr(topics, name):
             roles[getattr(topics, name)] = name
-    tf_poses = _TfPoses(bag, topics, dispatch.sync.tolerance_ns) if topics.pose_type == "tf" else None
+    tf_poses = _TfPoses(bag, topics, dispatch.sync.tolerance_ns, skip_corrupt) if topics.pose_type == "tf" else None
     damage = BagDamage() if skip_corrupt else None
     bar = tqdm(total=bag_message_count(bag, topics.depth) if progress else None, desc="replay", unit="frame",
                disable=not progress)

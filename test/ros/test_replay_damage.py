@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import pytest
-from ros_helpers import make_room_bag, rewrite_bag
+from ros_helpers import make_room_bag, random_domain, rewrite_bag, ros_env
 
 from jointfusion_ros.data.bags import read_bag
 
@@ -70,3 +70,62 @@ def test_a_chunk_that_fails_its_checksum_is_skipped_and_counted(room, tmp_path):
     assert times == sorted(times) and damage.chunks == 0
     assert sorted((m.topic, m.log_time_ns, m.raw) for m in whole) == sorted((m.topic, m.log_time_ns, m.raw)
                                                                             for m in read_bag(room["bag"]))
+
+
+def _cut_copy(src, dst, cut):
+    """A copy of the bag directory whose MCAP file stops at byte `cut(raw, summary_start)`: a
+    recording that was never finished (no summary, no footer)."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    mcap = next(dst.glob("*.mcap"))
+    raw = mcap.read_bytes()
+    # the file ends with the footer record (opcode, u64 length, u64 summary start, u64 summary
+    # offset start, u32 CRC) and the 8-byte magic
+    footer = len(raw) - 8 - (1 + 8 + 8 + 8 + 4)
+    assert raw[footer] == 0x02
+    summary_start = int.from_bytes(raw[footer + 9: footer + 17], "little")
+    mcap.write_bytes(raw[:cut(raw, summary_start)])
+    return dst
+
+
+def test_an_unfinished_recording_is_named_or_read_up_to_its_cut(room, tmp_path):
+    """A bag whose recorder stopped (no summary, no footer: mcap and rosbags cannot open it) is a
+    one-line error that says so, or with `--skip-corrupt` is read up to the cut (every complete
+    chunk), the cut counted; `play` reads it the same way."""
+    from jointfusion_ros.data.bags import BagDamage, bag_message_count, bag_topics
+
+    intact = list(read_bag(room["bag"]))
+    cut = _cut_copy(room["bag"], tmp_path / "cut", lambda raw, summary_start: int(len(raw) * 0.6))
+    r = jf("replay", cut, "--out", tmp_path / "o", "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "unfinished recording" in r.stderr and "--skip-corrupt" in r.stderr
+    r = jf("replay", cut, "--out", tmp_path / "o", "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet",
+           "--skip-corrupt")
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["errors"] == {"corrupt_chunk": 1} and 0 < metrics["frames_processed"] < 16
+    assert "unfinished recording" in r.stderr and "cut at byte" in r.stderr
+    # what it reads is the intact bag's messages up to the cut, in log-time order; the topics and the
+    # depth count come from the readable part too
+    damage = BagDamage()
+    part = list(read_bag(cut, damage=damage))
+    times = [m.log_time_ns for m in part]
+    assert damage.chunks == 1 and times == sorted(times) and 0 < len(part) < len(intact)
+    key = lambda m: (m.topic, m.log_time_ns, m.raw)  # noqa: E731
+    assert set(map(key, part)) <= set(map(key, intact))
+    assert bag_topics(cut) == bag_topics(room["bag"])
+    depth = "/camera/depth/image_raw"
+    assert bag_message_count(cut, depth) == sum(m.topic == depth for m in part) == metrics["frames_processed"]
+    # a file that lost only its summary keeps every message
+    no_summary = _cut_copy(room["bag"], tmp_path / "no_summary", lambda raw, summary_start: summary_start)
+    damage = BagDamage()
+    assert sorted(map(key, read_bag(no_summary, damage=damage))) == sorted(map(key, intact)) and damage.chunks == 1
+    # `play` without the flag: the same one-line error, before its node starts; with it, every
+    # readable message is published (on loopback, in a domain of its own)
+    r = jf("play", cut, "--wait", "0")
+    assert r.returncode == 2 and "unfinished recording" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run([sys.executable, "-m", "jointfusion_ros.cli", "play", str(cut), "--wait", "0", "--rate", "50",
+                        "--skip-corrupt"], env=ros_env(random_domain()), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert f"published {len(part)} messages" in r.stdout and "skipped 1 damaged chunk" in r.stderr
