@@ -28,15 +28,20 @@ def room(tmp_path_factory):
     return {"bag": make_room_bag(root / "bag", n=16, size=128), "root": root}
 
 
+def _refused_then_skipped(bag, out, what):
+    """`replay` of a damaged bag: a one-line error naming `what` and pointing to --skip-corrupt,
+    then, with it, a map; returns the second run and its metrics."""
+    r = jf("replay", bag, "--out", out, "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert what in r.stderr and "--skip-corrupt" in r.stderr, r.stderr
+    r = jf("replay", bag, "--out", out, "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet", "--skip-corrupt")
+    assert r.returncode == 0, r.stderr
+    return r, json.loads((out / "metrics.json").read_text())
+
+
 def test_an_undecodable_message_is_named_or_skipped_and_counted(room, tmp_path):
     bad = _copy_with_garbage(room["bag"], tmp_path / "garbage", garbage_index=3)
-    r = jf("replay", bad, "--out", tmp_path / "o", "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet")
-    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert "undecodable /camera/depth/image_raw message" in r.stderr and "--skip-corrupt" in r.stderr
-    r = jf("replay", bad, "--out", tmp_path / "o", "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet",
-           "--skip-corrupt")
-    assert r.returncode == 0, r.stderr
-    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    r, metrics = _refused_then_skipped(bad, tmp_path / "o", "undecodable /camera/depth/image_raw message")
     assert metrics["errors"] == {"corrupt_message": 1}
     assert metrics["frames_processed"] == 15 and metrics["frames_dropped"] == 0
     assert "corrupt_message: 1" in r.stdout
@@ -97,13 +102,7 @@ def test_an_unfinished_recording_is_named_or_read_up_to_its_cut(room, tmp_path):
 
     intact = list(read_bag(room["bag"]))
     cut = _cut_copy(room["bag"], tmp_path / "cut", lambda raw, summary_start: int(len(raw) * 0.6))
-    r = jf("replay", cut, "--out", tmp_path / "o", "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet")
-    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert "unfinished recording" in r.stderr and "--skip-corrupt" in r.stderr
-    r = jf("replay", cut, "--out", tmp_path / "o", "--fusion", "tsdf", "--voxel-size", "0.04", "--quiet",
-           "--skip-corrupt")
-    assert r.returncode == 0, r.stderr
-    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    r, metrics = _refused_then_skipped(cut, tmp_path / "o", "unfinished recording")
     assert metrics["errors"] == {"corrupt_chunk": 1} and 0 < metrics["frames_processed"] < 16
     assert "unfinished recording" in r.stderr and "cut at byte" in r.stderr
     # what it reads is the intact bag's messages up to the cut, in log-time order; the topics and the
