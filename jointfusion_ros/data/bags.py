@@ -282,8 +282,17 @@ class BagDamage:
         self.first = self.first or text
 
 
+def split_order(file: Path) -> tuple[str, int, str]:
+    """Sort key of a split bag's files: `bag_2.mcap` before `bag_10.mcap` (rosbag2 numbers its
+    splits `<name>_<index>`; a name sort put the eleventh split after the second)."""
+    stem = file.stem
+    digits = len(stem) - len(stem.rstrip("0123456789"))
+    return (stem[: len(stem) - digits], int(stem[len(stem) - digits:]) if digits else -1, file.name)
+
+
 def _mcap_files(path: Path) -> list[Path]:
-    return [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap")) if path.is_dir() else []
+    """The MCAP file, or a bag directory's MCAP files in split order."""
+    return [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap"), key=split_order) if path.is_dir() else []
 
 
 def _read_mcap_skipping(files: list[Path], topics: set[str] | None, damage: BagDamage) -> Iterator[BagMessage]:
