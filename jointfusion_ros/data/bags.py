@@ -241,10 +241,19 @@ class BagMessage:
 UNFINISHED_HINT = "an unfinished recording, without its summary: --skip-corrupt reads the messages it holds"
 
 
+def _unfinished(path: str | Path) -> list[str]:
+    """Names of the bag's MCAP files that end without their summary."""
+    return [f.name for f in _mcap_files(Path(path)) if mcap_stream.is_unfinished(f)]
+
+
+def _bag_error(text: str, path: str | Path) -> BagError:
+    """A one-line error about the bag, naming an unfinished MCAP recording as such."""
+    return BagError(text + (f" ({UNFINISHED_HINT})" if _unfinished(path) else ""))
+
+
 def _open_error(path: str | Path, exc: Exception) -> BagError:
-    """The one-line error of a bag that does not open, naming an unfinished MCAP file as such."""
-    unfinished = any(mcap_stream.is_unfinished(f) for f in _mcap_files(Path(path)))
-    return BagError(f"cannot open bag {path}: {exc}" + (f" ({UNFINISHED_HINT})" if unfinished else ""))
+    """The one-line error of a bag that does not open."""
+    return _bag_error(f"cannot open bag {path}: {exc}", path)
 
 
 def require_finished(path: str | Path) -> None:
@@ -253,7 +262,7 @@ def require_finished(path: str | Path) -> None:
     Raises:
         BagError: one of the bag's MCAP files has no summary and footer.
     """
-    unfinished = [f.name for f in _mcap_files(Path(path)) if mcap_stream.is_unfinished(f)]
+    unfinished = _unfinished(path)
     if unfinished:
         raise BagError(f"cannot read bag {path}: {', '.join(unfinished)} ends without its summary ({UNFINISHED_HINT})")
 
@@ -299,8 +308,6 @@ def _read_mcap_skipping(files: list[Path], topics: set[str] | None, damage: BagD
     """Messages of MCAP files in log-time order, chunk by chunk from the summary's chunk index;
     a chunk that fails its CRC or does not decompress is skipped and counted (the mcap library
     stops at the first bad chunk, which would lose the rest of the bag)."""
-    import heapq
-
     from mcap.reader import make_reader
     from mcap.records import Chunk, Message
     from mcap.stream_reader import breakup_chunk
@@ -314,26 +321,22 @@ def _read_mcap_skipping(files: list[Path], topics: set[str] | None, damage: BagD
                 raise BagError(f"{file}: no chunk index, cannot skip damaged chunks (replay without --skip-corrupt)")
             channels = {cid: c for cid, c in summary.channels.items() if topics is None or c.topic in topics}
             msgtype = {cid: summary.schemas[c.schema_id].name for cid, c in channels.items()}
-            heap: list[tuple[int, int, BagMessage]] = []
-            seq = 0
-            for index in sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)):
-                while heap and heap[0][0] < index.message_start_time:
-                    yield heapq.heappop(heap)[2]
-                try:
-                    f.seek(index.chunk_start_offset + 1 + 8)
-                    records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
-                except Exception as exc:  # CRC mismatch, truncation; zstd and lz4 raise their own types
-                    damage.add(f"chunk at byte {index.chunk_start_offset}, log time "
-                               f"{index.message_start_time * 1e-9:.3f}-{index.message_end_time * 1e-9:.3f} s: {exc}")
-                    continue
-                for r in records:
-                    if isinstance(r, Message) and r.channel_id in channels:
-                        seq += 1
-                        heapq.heappush(heap, (r.log_time, seq, BagMessage(channels[r.channel_id].topic,
-                                                                          msgtype[r.channel_id], int(r.log_time),
-                                                                          bytes(r.data))))
-            while heap:
-                yield heapq.heappop(heap)[2]
+
+            def chunks() -> Iterator[tuple[int, list[BagMessage]]]:
+                for index in sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)):
+                    try:
+                        f.seek(index.chunk_start_offset + 1 + 8)
+                        records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+                    except Exception as exc:  # CRC mismatch, truncation; zstd and lz4 raise their own types
+                        damage.add(f"chunk at byte {index.chunk_start_offset}, log time "
+                                   f"{index.message_start_time * 1e-9:.3f}-{index.message_end_time * 1e-9:.3f} s: "
+                                   f"{exc}")
+                        continue
+                    yield index.message_start_time, [
+                        BagMessage(channels[r.channel_id].topic, msgtype[r.channel_id], int(r.log_time), bytes(r.data))
+                        for r in records if isinstance(r, Message) and r.channel_id in channels]
+
+            yield from mcap_stream.in_log_time_order(chunks())
 
 
 def bag_message_count(path: str | Path, topic: str) -> int:
@@ -379,8 +382,6 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None,
             for conn, stamp, raw in reader.messages(connections=conns):
                 yield BagMessage(conn.topic, conn.msgtype, int(stamp), bytes(raw))
         except Exception as exc:
-            unfinished = any(mcap_stream.is_unfinished(f) for f in _mcap_files(Path(path)))
-            raise BagError(f"bag {path} is corrupt or truncated: {exc}"
-                           + (f" ({UNFINISHED_HINT})" if unfinished else "")) from None
+            raise _bag_error(f"bag {path} is corrupt or truncated: {exc}", path) from None
     finally:
         reader.close()

@@ -14,6 +14,7 @@ damage entry: the last, incomplete chunk is what is lost.
 from __future__ import annotations
 
 import heapq
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Protocol
 
@@ -41,7 +42,24 @@ def is_unfinished(path: Path) -> bool:
         return False
 
 
-def read_unfinished(path: Path, topics: set[str] | None, damage: Damage):  # noqa: ANN201 - an iterator of BagMessage
+def in_log_time_order(chunks: Iterable[tuple[int, list]]) -> Iterator:
+    """The messages (`bags.BagMessage`) of chunks given as (first log time, messages), in order
+    of their first log time, yielded in log-time order (file order where equal): a chunk's
+    messages may come after the next chunk's first, so each waits in a heap until no later chunk
+    can hold an earlier one."""
+    heap: list[tuple[int, int, object]] = []
+    seq = 0
+    for start, messages in chunks:
+        while heap and heap[0][0] < start:
+            yield heapq.heappop(heap)[2]
+        for m in messages:
+            seq += 1
+            heapq.heappush(heap, (m.log_time_ns, seq, m))
+    while heap:
+        yield heapq.heappop(heap)[2]
+
+
+def read_unfinished(path: Path, topics: set[str] | None, damage: Damage) -> Iterator:
     """The messages of an unfinished MCAP file (see the module docstring), as `bags.BagMessage`.
 
     Args:
@@ -57,11 +75,10 @@ def read_unfinished(path: Path, topics: set[str] | None, damage: Damage):  # noq
 
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, int]] = {}  # id -> (topic, schema id)
-    heap: list[tuple[int, int, BagMessage]] = []
-    seq = 0
 
-    def take(records: list) -> None:  # noqa: ANN001
-        nonlocal seq
+    def take(records: list) -> list:  # noqa: ANN001
+        """The messages of `records` on the wanted topics; their schemas and channels noted."""
+        out = []
         for r in records:
             if isinstance(r, Schema):
                 schemas[r.id] = r.name
@@ -70,43 +87,42 @@ def read_unfinished(path: Path, topics: set[str] | None, damage: Damage):  # noq
             elif isinstance(r, Message) and r.channel_id in channels:
                 topic, schema = channels[r.channel_id]
                 if (topics is None or topic in topics) and schema in schemas:
-                    seq += 1
-                    heapq.heappush(heap, (int(r.log_time), seq, BagMessage(topic, schemas[schema], int(r.log_time),
-                                                                          bytes(r.data))))
+                    out.append(BagMessage(topic, schemas[schema], int(r.log_time), bytes(r.data)))
+        return out
 
-    with path.open("rb") as f:
-        records = StreamReader(f, emit_chunks=True).records
-        offset = 0
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                damage.add(f"{path.name} ends after byte {f.tell()} without its summary (an unfinished recording): "
-                           "read to there")
-                break
-            except EndOfFile:
-                damage.add(f"{path.name} is cut at byte {f.tell()} inside a record (an unfinished recording): the "
-                           f"chunks before byte {offset} were read")
-                break
-            except Exception as exc:  # a record that does not parse: nothing after it can be framed
-                damage.add(f"{path.name}: unreadable record after byte {offset} ({exc.__class__.__name__}): read to "
-                           "there")
-                break
-            offset = f.tell()
-            if isinstance(record, Chunk):
-                while heap and heap[0][0] < record.message_start_time:
-                    yield heapq.heappop(heap)[2]
+    def chunks() -> Iterator[tuple[int, list]]:
+        with path.open("rb") as f:
+            records = StreamReader(f, emit_chunks=True).records
+            offset = 0
+            while True:
                 try:
-                    inner = breakup_chunk(record, validate_crc=True)
-                except Exception as exc:  # CRC mismatch; zstd and lz4 raise their own types
-                    damage.add(f"{path.name}: chunk before byte {offset}, log time "
-                               f"{record.message_start_time * 1e-9:.3f}-{record.message_end_time * 1e-9:.3f} s: {exc}")
-                    continue
-                take(inner)
-            else:  # schemas, channels and messages outside chunks (an unchunked file)
-                take([record])
-    while heap:
-        yield heapq.heappop(heap)[2]
+                    record = next(records)
+                except StopIteration:
+                    damage.add(f"{path.name} ends after byte {f.tell()} without its summary (an unfinished "
+                               "recording): read to there")
+                    return
+                except EndOfFile:
+                    damage.add(f"{path.name} is cut at byte {f.tell()} inside a record (an unfinished recording): "
+                               f"the chunks before byte {offset} were read")
+                    return
+                except Exception as exc:  # a record that does not parse: nothing after it can be framed
+                    damage.add(f"{path.name}: unreadable record after byte {offset} ({exc.__class__.__name__}): "
+                               "read to there")
+                    return
+                offset = f.tell()
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except Exception as exc:  # CRC mismatch; zstd and lz4 raise their own types
+                        damage.add(f"{path.name}: chunk before byte {offset}, log time "
+                                   f"{record.message_start_time * 1e-9:.3f}-{record.message_end_time * 1e-9:.3f} "
+                                   f"s: {exc}")
+                        continue
+                    yield record.message_start_time, take(inner)
+                else:  # schemas, channels and messages outside chunks (an unchunked file): held to the end
+                    yield -1, take([record])
+
+    yield from in_log_time_order(chunks())
 
 
 _SCANS: dict[tuple[str, int, int], dict[str, tuple[str, int]]] = {}
