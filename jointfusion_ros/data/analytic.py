@@ -1,7 +1,8 @@
 """Analytic scenes (planes, spheres, boxes, rooms) with exact depth, labels and signed distance.
 
-Used by tests and by the demo: rendering is vectorised ray-primitive intersection in numpy, and
-the signed distance is exact per primitive (positive in free space).
+Used by tests and by the demo: rendering is vectorised ray-primitive intersection in numpy, culled
+by pixel tile (`ray_bundle`), and the signed distance is exact per primitive (positive in free
+space).
 """
 
 from __future__ import annotations
@@ -9,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from jointfusion_ros.data.ray_bundle import RayBundle, first_hits
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,9 @@ class Sphere:
         t0, t1 = -b - sq, -b + sq
         t = np.where(t0 > 0, t0, t1)
         return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        return np.asarray(self.centre), self.radius
 
 
 @dataclass(frozen=True)
@@ -117,13 +123,9 @@ class AnalyticScene:
         dirs_C = np.stack([x, y, np.ones_like(x)], axis=-1).reshape(-1, 3)
         norm = np.linalg.norm(dirs_C, axis=1, keepdims=True)
         dirs_W = (dirs_C / norm) @ T_W_C[:3, :3].T
-        origin = T_W_C[:3, 3]
-        ts = np.stack([p.intersect(origin, dirs_W) for p in self.primitives])
-        best = np.argmin(ts, axis=0)
-        t = ts[best, np.arange(ts.shape[1])]
+        t, index = first_hits(self.primitives, RayBundle.from_pixels(T_W_C[:3, 3], dirs_W, height, width))
         hit = np.isfinite(t)
         depth = np.where(hit, t / norm[:, 0], 0.0)
-        index = np.where(hit, best, -1)
         return depth.reshape(height, width).astype(np.float32), index.reshape(height, width)
 
     def render(self, K: np.ndarray, T_W_C: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:

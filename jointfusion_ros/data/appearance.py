@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from jointfusion_ros.data.ray_bundle import RayBundle, first_hits
+
 # texture kinds beyond family A's (wood, fabric, paint, tiles, metal)
 EXTRA_KINDS = ("stripes", "checks", "noise", "image", "grain")
 
@@ -44,13 +46,16 @@ def random_lighting(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray) ->
 
 
 def shading(lighting: Lighting, geometry, points_W: np.ndarray, normals_W: np.ndarray,  # noqa: ANN001
-            view_W: np.ndarray) -> np.ndarray:
+            view_W: np.ndarray, tile_of_point: np.ndarray | None = None) -> np.ndarray:
     """(N,) brightness of surface points under `lighting`.
 
     Args:
         geometry: the scene's `AnalyticScene` (for the shadow rays).
         points_W: (N, 3) surface points; normals_W: (N, 3) their unit normals; view_W: (N, 3)
             unit vectors from the points to the camera (normals are flipped to face it).
+        tile_of_point: (N,) tile id of each point (`ray_bundle.pixel_tiles` of its pixel): the
+            shadow rays are culled by tile (`ray_bundle.first_hits`, the same result); None:
+            every 64 points in order form a tile.
     """
     L = np.asarray(lighting.light_W, float)
     n = np.where((np.einsum("ij,ij->i", normals_W, view_W) < 0)[:, None], -normals_W, normals_W)
@@ -60,7 +65,8 @@ def shading(lighting: Lighting, geometry, points_W: np.ndarray, normals_W: np.nd
     diffuse = np.clip(np.einsum("ij,ij->i", n, to_light), 0.0, 1.0) / (1.0 + 0.05 * dist**2)
     if lighting.shadows and points_W.shape[0]:
         d = -to_light
-        ts = np.min(np.stack([p.intersect(L, d) for p in geometry.primitives]), axis=0)
+        tiles = np.arange(d.shape[0]) // 64 if tile_of_point is None else tile_of_point
+        ts, _ = first_hits(geometry.primitives, RayBundle.from_tiles(L, d, tiles))
         diffuse = np.where(ts < dist - 0.01, 0.0, diffuse)
     return lighting.ambient + (1.0 - lighting.ambient) * lighting.intensity * diffuse
 

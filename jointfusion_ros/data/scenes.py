@@ -15,6 +15,7 @@ import numpy as np
 
 from jointfusion_ros.data.analytic import AnalyticScene, Box, Sphere, look_at
 from jointfusion_ros.data.appearance import EXTRA_KINDS, Lighting, extra_texture, shading
+from jointfusion_ros.data.ray_bundle import bounding_sphere, pixel_tiles
 
 # ScanNet-20 ids (config/labels/scannet20.yaml); kept as data next to the part recipes below.
 WALL, FLOOR, CABINET, BED, CHAIR, SOFA, TABLE, DOOR, WINDOW, BOOKSHELF = 1, 2, 3, 4, 5, 6, 7, 8, 9, 10
@@ -73,6 +74,9 @@ class OrientedBox:
     @property
     def thickness(self) -> float:
         return 2 * min(self.half_extents)
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        return np.asarray(self.centre), float(np.linalg.norm(self.half_extents))
 
 
 @dataclass(frozen=True)
@@ -133,6 +137,9 @@ class Cylinder:
     @property
     def thickness(self) -> float:
         return 2 * self.radius
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        return np.array([*self.centre_xy, (self.z0 + self.z1) / 2]), math.hypot(self.radius, (self.z1 - self.z0) / 2)
 
 
 @dataclass(frozen=True)
@@ -298,27 +305,20 @@ class IndoorScene:
         rgb = np.zeros((idx.size, 3))
         view = T_W_C[:3, 3] - pts
         view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
-        for i in np.unique(idx[idx >= 0]):
-            sel = idx == i
-            p = pts[sel]
-            n = _surface_normals(prims[i], p)
-            if light is None:
-                shade = 0.3 + 0.7 * np.abs(np.einsum("ij,ij->i", n, view[sel]))
-            else:
-                shade = shading(light, self.geometry, p, n, view[sel])
+        visible = np.unique(idx[idx >= 0])
+        selections = [idx == i for i in visible]
+        normals = np.zeros_like(pts)
+        for i, sel in zip(visible, selections):
+            normals[sel] = _surface_normals(prims[i], pts[sel])
+        if light is not None:  # one pass of shadow rays for every lit pixel, culled by pixel tile
+            lit = np.nonzero(idx >= 0)[0]
+            shade_all = np.zeros(idx.size)
+            shade_all[lit] = shading(light, self.geometry, pts[lit], normals[lit], view[lit], pixel_tiles(lit, width))
+        for i, sel in zip(visible, selections):
+            p, n = pts[sel], normals[sel]
+            shade = 0.3 + 0.7 * np.abs(np.einsum("ij,ij->i", n, view[sel])) if light is None else shade_all[sel]
             rgb[sel] = _texture(self.materials[prims[i].material], p, n) * shade[:, None]
         return depth, np.clip(rgb * 255, 0, 255).astype(np.uint8).reshape(height, width, 3), labels.astype(np.int64)
-
-
-def bounding_sphere(p) -> tuple[np.ndarray | None, float]:  # noqa: ANN001
-    """Centre and radius of a sphere holding a finite part (None for unbounded parts)."""
-    if isinstance(p, OrientedBox):
-        return np.asarray(p.centre), float(np.linalg.norm(p.half_extents))
-    if isinstance(p, Cylinder):
-        return np.array([*p.centre_xy, (p.z0 + p.z1) / 2]), math.hypot(p.radius, (p.z1 - p.z0) / 2)
-    if isinstance(p, Sphere):
-        return np.asarray(p.centre), p.radius
-    return None, math.inf
 
 
 def _surface_normals(prim, p: np.ndarray) -> np.ndarray:  # noqa: ANN001

@@ -148,6 +148,8 @@ def add_train_seg(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop (resumably) after this long")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--prefetch", action="store_true",
+                   help="render the batches ahead in a second process (the same batches; one more core busy)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_seg)
 
@@ -169,7 +171,7 @@ def cmd_train_seg(args: argparse.Namespace) -> int:
                      val_every=args.val_every, seed=args.seed)
     summary = train_seg(config, args.out, device=args.device, resume=args.resume, init_rgb=args.init_rgb,
                         init_depth=args.init_depth, max_minutes=args.max_minutes, progress=not args.quiet,
-                        init=args.init)
+                        init=args.init, prefetch=args.prefetch)
     if int(os.environ.get("RANK", 0)) == 0:
         print(json.dumps(summary))
     return 0

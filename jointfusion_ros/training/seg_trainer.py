@@ -33,8 +33,11 @@ from jointfusion_ros.models.hha import CAMERA_HEIGHT_PRIOR_M, hha_from_depth
 from jointfusion_ros.models.segmentation import SIZES, SegNet, SegNetConfig, encoder_state, segmentation_loss, \
     transfer_weights
 from jointfusion_ros.training import distributed as distributed_run
+from jointfusion_ros.training.prefetch import PrefetchedBatches
 from jointfusion_ros.training.scene_stream import TEST_SEEDS_START
 from jointfusion_ros.training.state_file import load_training_state, open_training_log
+
+SCENE_CACHE_MAX = 256  # generated scenes a sampler keeps (two families of 100 training seeds fit)
 
 
 @dataclass(frozen=True)
@@ -138,8 +141,10 @@ class SegBatches:
         return self.families == ("a",) and self.depth_input == "depth" and not self.appearance
 
     def _scene(self, seed: int, family: str = "a") -> IndoorScene:
+        # every scene the run draws from stays (up to SCENE_CACHE_MAX; a family-B scene holds
+        # about 1 MB): generating one took longer than rendering a batch of its frames
         if (family, seed) not in self._scenes:
-            if len(self._scenes) > 16:
+            if len(self._scenes) >= SCENE_CACHE_MAX:
                 self._scenes.pop(next(iter(self._scenes)))
             self._scenes[(family, seed)] = generate_family_scene(family, seed, n_frames=self.frames_per_scene)
         return self._scenes[(family, seed)]
@@ -209,8 +214,13 @@ class SegBatches:
             rgb = camera_effects(rgb, rng)
         return np.ascontiguousarray(rgb), np.ascontiguousarray(depth), np.ascontiguousarray(labels)
 
+    def samples(self, n: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The next `n` images (`sample`)."""
+        return [self.sample() for _ in range(n)]
+
     def batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return to_tensors([self.sample() for _ in range(n)])
+        """The next `n` images as tensors (`to_tensors`)."""
+        return to_tensors(self.samples(n))
 
 
 def _rescale(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray, scale: float, size: int,
@@ -328,13 +338,15 @@ def class_weights(data: SegBatches, n_classes: int, images: int = 64, power: flo
 
 def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", resume: bool = False,
               init_rgb: str | None = None, init_depth: str | None = None, max_minutes: float | None = None,
-              progress: bool = True, init: str | None = None) -> dict:
+              progress: bool = True, init: str | None = None, prefetch: bool = False) -> dict:
     """Train a segmentation network; writes state.pt, log.csv, curves.png, seg_<size>.safetensors.
 
     `init_rgb` / `init_depth` start the fused model's encoders from the unimodal stage-1 runs;
     `init` starts the whole network from an earlier run of the same network (a fine-tuning stage
     with a fresh optimizer and schedule), or from a weights file or shipped name ("light"),
-    widened where the run's net takes more depth channels (`transfer_weights`).
+    widened where the run's net takes more depth channels (`transfer_weights`). `prefetch`
+    renders the batches ahead in a second process (`prefetch.PrefetchedBatches`: the same
+    batches, on another core).
     """
     from tqdm import tqdm
 
@@ -376,10 +388,12 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     model: nn.Module = net
     if distributed:
         model = nn.parallel.DistributedDataParallel(net, find_unused_parameters=config.net.modality != "rgbd")
-    data = SegBatches(config.seeds, config.size, config.noise_presets,
-                      int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]),
-                      families=config.families, depth_input=config.net.depth_input, appearance=config.appearance,
-                      depth_scale_m=config.net.depth_scale_m, family_weights=config.family_weights)
+    data_kwargs = dict(seeds=config.seeds, size=config.size, noise_presets=config.noise_presets,
+                       rng_seed=int(np.random.SeedSequence([config.seed, rank, step]).generate_state(1)[0]),
+                       families=config.families, depth_input=config.net.depth_input, appearance=config.appearance,
+                       depth_scale_m=config.net.depth_scale_m, family_weights=config.family_weights)
+    data = SegBatches(**data_kwargs)
+    source = PrefetchedBatches(SegBatches, data_kwargs, config.batch, to_tensors) if prefetch else data
     weights = None
     if config.class_balance:
         freq, weights = class_weights(SegBatches(config.seeds, config.size, config.noise_presets, config.seed,
@@ -410,7 +424,7 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     miou = float("nan")
     try:
         while step < config.steps:
-            rgb, depth, labels = (t.to(device) for t in data.batch(config.batch))
+            rgb, depth, labels = (t.to(device) for t in source.batch(config.batch))
             loss = segmentation_loss(model(rgb, depth), labels, class_weights=weights)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -435,6 +449,8 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
     finally:
         bar.close()
         log_file.close()
+        if isinstance(source, PrefetchedBatches):
+            source.close()
     save_state()
     summary = {"size": config.net.size, "modality": config.net.modality, "step": step, "steps": config.steps,
                "seconds": round(seconds, 1), "val_miou": miou, "device": str(device) + (f" x{world}" if distributed

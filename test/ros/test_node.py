@@ -211,7 +211,8 @@ def test_latest_policy_at_4x_drops_backlog_and_stays_up(room, tmp_path):
         # (a frame the worker is integrating has left the queue but is not counted yet)
         assert listener.spin_until(lambda: int(listener.diagnostics.get("dropped_backlog", 0)) > 0
                                    and listener.diagnostics.get("queue_length") == "0"
-                                   and int(listener.diagnostics.get("frames_integrated", 0)) > 0, 60), listener.diagnostics
+                                   and int(listener.diagnostics.get("frames_integrated", 0)) > 0, 60), (
+            f"{listener.diagnostics}\n{node.stop()}")  # the node's log says where a stalled frame is
         assert node.alive()
         integrated = int(listener.diagnostics["frames_integrated"])
         assert 0 < integrated < 24

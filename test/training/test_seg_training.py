@@ -11,8 +11,9 @@ import torch
 
 from jointfusion_ros.models.seg_checkpoint import load_seg_net
 from jointfusion_ros.models.segmentation import SegNet, SegNetConfig, encoder_state
+from jointfusion_ros.training.prefetch import PrefetchedBatches
 from jointfusion_ros.training.seg_trainer import (SegBatches, SegTrainConfig, class_weights, confusion,
-                                                  iou_from_confusion)
+                                                  iou_from_confusion, to_tensors)
 
 TINY = ["--steps", "3", "--batch", "2", "--image-size", "32", "--val-every", "2", "--quiet", "--threads", "1"]
 
@@ -189,6 +190,35 @@ def test_a_resumed_run_continues_its_log_from_the_saved_step(tmp_path):
     assert [int(x["step"]) for x in rows] == [1, 2, 3, 4, 5]
     assert rows[3]["loss"] != "1.0" and rows[4]["val_miou"] not in ("", "12.5")  # the resumed run's own rows
     assert torch.load(out / "state.pt", weights_only=True)["step"] == 5
+
+
+def test_prefetched_batches_are_the_samplers_batches_and_a_failure_is_raised():
+    kwargs = dict(seeds=(0, 1, 2), size=32, noise_presets=("tof", "harsh"), rng_seed=4, families=("a", "b"),
+                  depth_input="hha", appearance=True)
+    direct = SegBatches(**kwargs)
+    expected = [direct.batch(2) for _ in range(3)]
+    with PrefetchedBatches(SegBatches, kwargs, 2, to_tensors) as ahead:
+        got = [ahead.batch(2) for _ in range(3)]
+        with pytest.raises(ValueError, match="batches of 2"):
+            ahead.batch(3)
+    for want, have in zip(expected, got):
+        for a, b in zip(want, have):  # the same values, dtypes and memory layout (the network's sums)
+            assert torch.equal(a, b) and a.dtype == b.dtype and a.stride() == b.stride()
+    assert not ahead._proc.is_alive()
+    broken = PrefetchedBatches(SegBatches, dict(kwargs, noise_presets=("no-such-preset",)), 2, to_tensors)
+    with pytest.raises(RuntimeError, match="prefetch process failed: .*no-such-preset"):
+        broken.batch(2)
+    broken.close()
+
+
+def test_a_prefetching_run_logs_the_same_losses(tmp_path):
+    logs = []
+    for flags in ([], ["--prefetch"]):
+        out = tmp_path / f"run{len(flags)}"
+        r = _cli("train-seg", "--out", out, *TINY, "--depth-input", "hha", "--appearance", *flags)
+        assert r.returncode == 0, r.stderr
+        logs.append([(x["step"], x["loss"], x["val_miou"]) for x in csv.DictReader((out / "log.csv").open())])
+    assert logs[0] == logs[1] and len(logs[0]) == 3
 
 
 class _Payload:
