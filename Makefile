@@ -70,7 +70,9 @@ weights: $(STAMP)
 # appearance randomisation and class-balanced losses, then a second stage at a lower rate, then a
 # third that draws family B twice as often as A with a stronger class balance (session 21). About
 # 5 h 25 min on 1 core (the three gravity-aware stages took 59, 23 and 95 min here, beside other runs).
-SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --quiet
+# --prefetch renders the batches on the second core (the same batches; with session 31's culled
+# renders a step of the third stage's recipe took 0.72-0.86 s against 3.1 s).
+SEG := $(VENV)/bin/jointfusion train-seg --batch 8 --threads 1 --prefetch --quiet
 seg-weights: $(STAMP)
 	$(SEG) --out runs/seg_rgb --modality rgb --steps 400 --val-every 100 --image-size 96
 	$(SEG) --out runs/seg_depth --modality depth --steps 400 --val-every 100 --image-size 96
