@@ -15,6 +15,7 @@ import numpy as np
 
 from jointfusion_ros.data.analytic import AnalyticScene, Box, Sphere, look_at
 from jointfusion_ros.data.appearance import EXTRA_KINDS, Lighting, extra_texture, shading
+from jointfusion_ros.data.point_chunks import PointChunks
 from jointfusion_ros.data.ray_bundle import bounding_sphere, pixel_tiles
 
 # ScanNet-20 ids (config/labels/scannet20.yaml); kept as data next to the part recipes below.
@@ -257,12 +258,13 @@ class IndoorScene:
         prims = self.geometry.primitives
         best = np.abs(prims[0].sdf(points))
         index = np.zeros(points.shape[0], np.int64)
+        chunks = PointChunks(points)
         for i, p in enumerate(prims[1:], start=1):
             c, r = bounding_sphere(p)
             if c is None:
                 near = np.arange(points.shape[0])
             else:
-                near = np.nonzero(np.einsum("ij,ij->i", points - c, points - c) <= (r + within_m) ** 2)[0]
+                near = chunks.within(c, r + within_m)
             if near.size:
                 d = np.abs(p.sdf(points[near]))
                 closer = d < best[near]
@@ -277,12 +279,13 @@ class IndoorScene:
         spheres, which makes this much faster than `geometry.sdf` on large point sets.
         """
         sdf = np.clip(self.room.sdf(points), -margin_m, margin_m)
+        chunks = PointChunks(points)
         for p in self.geometry.primitives[1:]:
             c, r = bounding_sphere(p)
             if c is None:
                 sdf = np.minimum(sdf, p.sdf(points))
                 continue
-            near = np.nonzero(np.einsum("ij,ij->i", points - c, points - c) <= (r + margin_m) ** 2)[0]
+            near = chunks.within(c, r + margin_m)
             if near.size:
                 sdf[near] = np.minimum(sdf[near], p.sdf(points[near]))
         return np.clip(sdf, -margin_m, margin_m)
