@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from jointfusion_ros.data.ray_bundle import concatenated_ranges
+
 CHUNK_POINTS = 256
 _BOX_SLACK = 1e-9  # relative slack of the box test, against rounding (the per-point test decides)
 
@@ -43,8 +45,6 @@ class PointChunks:
             return np.zeros(0, np.int64)
         n = self.points.shape[0]
         starts = close * self.chunk
-        lengths = np.minimum(starts + self.chunk, n) - starts
-        offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-        idx = offsets + np.arange(int(lengths.sum()))
+        idx = concatenated_ranges(starts, np.minimum(starts + self.chunk, n) - starts)
         rel = self.points[idx] - centre
         return idx[np.einsum("ij,ij->i", rel, rel) <= radius ** 2]

@@ -106,10 +106,14 @@ class RayBundle:
 
     def rays_of_tiles(self, tiles: np.ndarray) -> np.ndarray:
         """Stored indices of the rays of `tiles` (ascending tile ids), ascending."""
-        starts, ends = self.tile_start[tiles], self.tile_start[tiles + 1]
-        lengths = ends - starts
-        offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-        return offsets + np.arange(int(lengths.sum()))
+        starts = self.tile_start[tiles]
+        return concatenated_ranges(starts, self.tile_start[tiles + 1] - starts)
+
+
+def concatenated_ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """`np.concatenate([np.arange(s, s + n) for s, n in zip(starts, lengths)])`, without the loop."""
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    return (offsets + np.arange(int(lengths.sum()))).astype(np.int64)
 
 
 def first_hits(parts, bundle: RayBundle, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
