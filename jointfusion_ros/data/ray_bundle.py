@@ -82,13 +82,12 @@ class RayBundle:
         return RayBundle(np.asarray(origin, np.float64), d, order, tile_start, axes, half)
 
     @staticmethod
-    def from_pixels(origin: np.ndarray, dirs: np.ndarray, height: int, width: int,
-                    pixel_index: np.ndarray | None = None) -> "RayBundle":
-        """Rays through the pixels of an (height, width) image, tiled `TILE_PX` x `TILE_PX`:
-        every pixel in raster order, or the pixels `pixel_index` (N,) (raster indices)."""
-        if pixel_index is None:
-            pixel_index = np.arange(height * width)
-        return RayBundle.from_tiles(origin, dirs, pixel_tiles(pixel_index, width))
+    def from_pixels(origin: np.ndarray, dirs: np.ndarray, height: int, width: int) -> "RayBundle":
+        """Rays through every pixel of an (height, width) image in raster order, (height * width,
+        3) `dirs`, tiled `TILE_PX` x `TILE_PX`."""
+        if dirs.shape[0] != height * width:
+            raise ValueError(f"expected {height} x {width} rays, got {dirs.shape[0]}")
+        return RayBundle.from_tiles(origin, dirs, pixel_tiles(np.arange(height * width), width))
 
     @property
     def n(self) -> int:
@@ -128,30 +127,26 @@ def first_hits(parts, bundle: RayBundle, chunk: int = 512) -> tuple[np.ndarray, 
     n = bundle.n
     best = np.full(n, np.inf)
     index = np.full(n, -1, np.int64)
+    if n == 0:
+        return best, index
+    every_ray = np.arange(n)
     spheres = [bounding_sphere(p) for p in parts]
     for first in range(0, len(parts), chunk):
         group = range(first, min(first + chunk, len(parts)))
         bounded = [i for i in group if spheres[i][0] is not None]
-        meets = {}
-        if bounded and bundle.axes.shape[0]:
-            table = bundle.tiles_meeting(np.array([spheres[i][0] for i in bounded]),
-                                         np.array([spheres[i][1] for i in bounded]))
-            meets = dict(zip(bounded, table))
+        meets = dict(zip(bounded, bundle.tiles_meeting(np.array([spheres[i][0] for i in bounded]),
+                                                       np.array([spheres[i][1] for i in bounded])))) if bounded else {}
         for i in group:
-            if spheres[i][0] is None:
-                rays = None
+            if spheres[i][0] is None:  # unbounded (a room, a plane): every ray
+                rays = every_ray
             else:
-                tiles = np.nonzero(meets[i])[0] if i in meets else np.zeros(0, np.int64)
+                tiles = np.nonzero(meets[i])[0]
                 if tiles.size == 0:
                     continue
                 rays = bundle.rays_of_tiles(tiles)
-            t = parts[i].intersect(bundle.origin, bundle.dirs if rays is None else bundle.dirs[rays])
-            if rays is None:
-                closer = t < best
-                best[closer], index[closer] = t[closer], i
-            else:
-                closer = t < best[rays]
-                best[rays[closer]], index[rays[closer]] = t[closer], i
+            t = parts[i].intersect(bundle.origin, bundle.dirs[rays])
+            closer = t < best[rays]
+            best[rays[closer]], index[rays[closer]] = t[closer], i
     out_t, out_i = np.empty(n), np.empty(n, np.int64)
     out_t[bundle.order], out_i[bundle.order] = best, index
     return out_t, out_i

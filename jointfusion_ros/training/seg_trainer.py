@@ -393,7 +393,6 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
                        families=config.families, depth_input=config.net.depth_input, appearance=config.appearance,
                        depth_scale_m=config.net.depth_scale_m, family_weights=config.family_weights)
     data = SegBatches(**data_kwargs)
-    source = PrefetchedBatches(SegBatches, data_kwargs, config.batch, to_tensors) if prefetch else data
     weights = None
     if config.class_balance:
         freq, weights = class_weights(SegBatches(config.seeds, config.size, config.noise_presets, config.seed,
@@ -422,6 +421,8 @@ def train_seg(config: SegTrainConfig, out_dir: str | Path, device: str = "cpu", 
                disable=not progress or rank != 0)
     net.train()
     miou = float("nan")
+    # started here, so that the worker is stopped by the `finally` below whatever happens after
+    source = PrefetchedBatches(SegBatches, data_kwargs, config.batch, to_tensors) if prefetch else data
     try:
         while step < config.steps:
             rgb, depth, labels = (t.to(device) for t in source.batch(config.batch))
